@@ -1,0 +1,48 @@
+# crl: `make bc` and `make test` set everything up on first use, then run.
+# Set-up is idempotent: a second run checks two stamp files and does nothing.
+
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.crl-installed
+VULKAN_STAMP := .vulkan/.checked
+PYTEST_ARGS ?=
+
+.PHONY: setup bc test test-all bench clean-setup
+
+setup: $(STAMP) $(VULKAN_STAMP)
+
+$(STAMP): pyproject.toml
+	@echo "[setup] creating virtual environment $(VENV) with $$($(PYTHON) --version)"
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@$(PY) -m pip install -q --upgrade pip
+	@if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi >/dev/null 2>&1; then \
+		echo "[setup] NVIDIA GPU found: installing torch with CUDA"; \
+		$(PY) -m pip install -q "torch>=2.11"; \
+	else \
+		echo "[setup] no GPU: installing the CPU build torch==2.13.0 first (so nothing pulls a CUDA build)"; \
+		$(PY) -m pip install -q torch==2.13.0; \
+	fi
+	@echo "[setup] installing crl and its dependencies (pip install -e .[test])"
+	@$(PY) -m pip install -q -e ".[test]"
+	@touch $@
+	@echo "[setup] python environment ready"
+
+$(VULKAN_STAMP): scripts/setup_vulkan.py
+	@$(PYTHON) scripts/setup_vulkan.py
+	@mkdir -p .vulkan && touch $@
+
+bc: setup
+	$(PY) scripts/bc.py env=PickCube $(ARGS)
+
+test: setup
+	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+
+test-all: setup
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+bench: setup
+	$(PY) benchmarks/env_throughput.py
+
+clean-setup:
+	rm -rf $(VENV) .vulkan

@@ -1,0 +1,1 @@
+"""crl: closed-loop training of instruction-guided, token-compressed VLA policies."""

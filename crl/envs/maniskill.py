@@ -1,0 +1,373 @@
+"""ManiSkill3 tasks on the CPU simulator as TorchRL environments, in TorchRL's VLA key layout.
+
+One ``ManiSkillEnv`` hosts one simulator: the CPU simulator allows one env per process, so
+``make_env(..., num_envs=N)`` runs N of them in spawned worker processes (TorchRL ``ParallelEnv``).
+
+Output layout (batch size ``[]`` for one env, ``[N]`` for ``make_env(num_envs=N)``)::
+
+    observation:
+        image: {<camera>: uint8 [3, H, W]}    # one entry per configured camera ("rgb" mode only)
+        state: float32 [state_dim]            # qpos, qvel, then the task's extra entries (tcp pose, goal, ...)
+    language_instruction: str
+    success: bool [1]                         # the task's success condition holds now
+    episode_seed: int64 [1]                   # seed of this episode's initial scene
+    reward, done, terminated, truncated       # after a step
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from functools import partial
+from typing import Any, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase, ParallelEnv
+from torchrl.envs.common import _EnvWrapper
+
+from crl import keys
+from crl.envs.tasks import TaskSpec, get_task
+from crl.envs.vulkan import configure_vulkan
+
+__all__ = ["ManiSkillWrapper", "ManiSkillEnv", "make_env", "OBS_MODES"]
+
+_has_maniskill = importlib.util.find_spec("mani_skill") is not None
+OBS_MODES = ("rgb", "state")
+
+
+class ManiSkillWrapper(_EnvWrapper):
+    """Wraps a ManiSkill3 gym env built with ``sim_backend="physx_cpu"`` and ``num_envs=1``.
+
+    Args:
+        env: the ManiSkill env (``gym.make(...)``), ``obs_mode`` ``"rgb"`` or ``"state"``.
+
+    Keyword Args:
+        instruction: the language instruction written at ``language_instruction``.
+        cameras: cameras exposed under ``("observation", "image")``, in order. ``None``: all the
+            env renders. A camera the env does not render is an error naming the ones it does.
+        ignore_terminations: never terminate on success (ManiSkill's evaluation protocol for
+            policies learnt from demos: run the full episode, report success at any step).
+        device: device of the output tensordicts.
+
+    The action is one flat float vector. For multi-agent tasks ManiSkill's per-agent action dict
+    is the concatenation of the agents' actions in the env's agent order, e.g. for
+    ``TwoRobotPickCube`` with ``pd_ee_delta_pos``:
+    ``[panda-0: dx dy dz gripper | panda-1: dx dy dz gripper]`` (see :attr:`action_layout`).
+
+    Example:
+        >>> import gymnasium as gym, mani_skill.envs
+        >>> base = gym.make("PickCube-v1", obs_mode="rgb", sim_backend="physx_cpu", render_backend="cpu")
+        >>> env = ManiSkillWrapper(base, instruction="pick up the red cube")
+        >>> env.rollout(3)["observation", "image", "base_camera"].shape
+        torch.Size([3, 3, 128, 128])
+    """
+
+    git_url = "https://github.com/haosulab/ManiSkill"
+    libname = "mani_skill"
+
+    def __init__(
+        self,
+        env=None,
+        *,
+        instruction: str = "",
+        cameras: Sequence[str] | None = None,
+        ignore_terminations: bool = False,
+        **kwargs,
+    ):
+        self.instruction = instruction
+        self.cameras = tuple(cameras) if cameras is not None else None
+        self.ignore_terminations = ignore_terminations
+        self._next_seed: int | None = None
+        if env is not None:
+            kwargs["env"] = env
+        super().__init__(**kwargs)
+
+    @property
+    def lib(self):
+        import mani_skill
+
+        return mani_skill
+
+    def _check_kwargs(self, kwargs: dict) -> None:
+        if "env" not in kwargs:
+            raise TypeError("ManiSkillWrapper needs the ManiSkill env to wrap: ManiSkillWrapper(env)")
+
+    def _build_env(self, env, **kwargs):
+        return env
+
+    def _init_env(self) -> None:
+        pass  # _make_specs already reset the env once
+
+    # -- specs ----------------------------------------------------------------------------------
+
+    def _make_specs(self, env) -> None:
+        base = env.unwrapped
+        if base.num_envs != 1:
+            raise ValueError(
+                f"ManiSkillWrapper hosts one simulator, got num_envs={base.num_envs}; "
+                "use crl.envs.make_env(..., num_envs=N) for N processes"
+            )
+        self.obs_mode = base.obs_mode
+        if self.obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode={self.obs_mode!r} is not supported; expected one of {OBS_MODES}")
+        self._init_action_layout(env)
+        obs, _ = env.reset(seed=0)
+        rendered = tuple(obs["sensor_data"]) if self.obs_mode == "rgb" else ()
+        if self.cameras is None:
+            self.cameras = rendered
+        unknown = [c for c in self.cameras if c not in rendered]
+        if unknown:
+            raise ValueError(
+                f"unknown camera(s) {unknown} for {base.spec.id if base.spec else type(base).__name__} "
+                f"(obs_mode={self.obs_mode!r}, robot_uids={base.robot_uids!r}); it renders {list(rendered)}"
+            )
+        sample = self._read_obs(obs)
+
+        observation = Composite(state=Unbounded(sample["observation", "state"].shape, dtype=torch.float32), shape=())
+        if self.cameras:
+            observation["image"] = Composite(
+                {c: Unbounded(sample["observation", "image", c].shape, dtype=torch.uint8) for c in self.cameras},
+                shape=(),
+            )
+        self.observation_spec = Composite(
+            {
+                keys.OBSERVATION_KEY: observation,
+                keys.INSTRUCTION_KEY: NonTensor(shape=(), example_data=self.instruction),
+                keys.SUCCESS_KEY: Categorical(2, shape=(1,), dtype=torch.bool),
+                keys.EPISODE_SEED_KEY: Unbounded(shape=(1,), dtype=torch.int64),
+            },
+            shape=(),
+            device=self.device,
+        )
+        low, high = self._action_bounds
+        self.action_spec = Bounded(low=low, high=high, shape=low.shape, dtype=torch.float32, device=self.device)
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
+        self.done_spec = Composite(
+            {k: Categorical(2, shape=(1,), dtype=torch.bool) for k in (keys.DONE_KEY, keys.TERMINATED_KEY, keys.TRUNCATED_KEY)},
+            shape=(),
+            device=self.device,
+        )
+
+    def _init_action_layout(self, env) -> None:
+        import gymnasium as gym
+
+        space = env.unwrapped.single_action_space
+        parts = dict(space.spaces) if isinstance(space, gym.spaces.Dict) else {"": space}
+        self.action_layout: dict[str, slice] = {}
+        lows, highs, start = [], [], 0
+        for name, sub in parts.items():
+            if not isinstance(sub, gym.spaces.Box) or len(sub.shape) != 1:
+                raise TypeError(f"action space {name!r} is {sub}; only flat Box actions are supported")
+            self.action_layout[name] = slice(start, start + sub.shape[0])
+            start += sub.shape[0]
+            lows.append(torch.as_tensor(sub.low, dtype=torch.float32))
+            highs.append(torch.as_tensor(sub.high, dtype=torch.float32))
+        self._multi_agent = isinstance(space, gym.spaces.Dict)
+        self._action_bounds = (torch.cat(lows), torch.cat(highs))
+
+    # -- reading ManiSkill outputs --------------------------------------------------------------
+
+    def _read_state(self, obs) -> torch.Tensor:
+        if self.obs_mode == "state":
+            return obs.reshape(-1).to(torch.float32)  # ManiSkill's own flat state vector
+        parts = [_flatten_leaves(obs["agent"]), _flatten_leaves(obs.get("extra", {}))]
+        return torch.cat([p for p in parts if p.numel()], dim=-1)
+
+    def _read_obs(self, obs) -> TensorDict:
+        observation = TensorDict({"state": self._read_state(obs)}, batch_size=[])
+        if self.cameras:
+            sensors = obs["sensor_data"]
+            # (1, H, W, 3) -> (3, H, W)
+            observation["image"] = TensorDict(
+                {c: sensors[c]["rgb"][0].permute(2, 0, 1).contiguous() for c in self.cameras}, batch_size=[]
+            )
+        return TensorDict(
+            {
+                keys.OBSERVATION_KEY: observation,
+                keys.INSTRUCTION_KEY: self.instruction,
+                keys.EPISODE_SEED_KEY: torch.tensor([int(self._env.unwrapped._episode_seed[0])], dtype=torch.int64),
+            },
+            batch_size=[],
+        )
+
+    # -- EnvBase API ----------------------------------------------------------------------------
+
+    def _set_seed(self, seed: int | None) -> None:
+        # ManiSkill seeds at reset: the next reset draws its scene from `seed`, later resets from
+        # the sequence that seed starts, so the same seed replays the same episodes.
+        self._next_seed = None if seed is None else int(seed)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        obs, info = self._env.reset(seed=self._next_seed)
+        self._next_seed = None
+        out = self._read_obs(obs)
+        out[keys.SUCCESS_KEY] = _as_flag(info.get("success", False))
+        out.update(self.full_done_spec.zero())
+        return out.to(self.device) if self.device is not None else out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = self._check_action(tensordict.get(keys.ACTION_KEY))
+        obs, reward, terminated, truncated, info = self._env.step(self._to_maniskill_action(action))
+        success = _as_flag(info.get("success", False))
+        terminated = torch.zeros(1, dtype=torch.bool) if self.ignore_terminations else _as_flag(terminated)
+        truncated = _as_flag(truncated)
+        out = self._read_obs(obs)
+        out[keys.SUCCESS_KEY] = success
+        out[keys.REWARD_KEY] = torch.as_tensor(reward, dtype=torch.float32).reshape(1)
+        out[keys.TERMINATED_KEY] = terminated
+        out[keys.TRUNCATED_KEY] = truncated
+        out[keys.DONE_KEY] = terminated | truncated
+        return out.to(self.device) if self.device is not None else out
+
+    def _check_action(self, action: torch.Tensor | None) -> torch.Tensor:
+        expected = tuple(self.action_spec.shape)
+        if action is None:
+            raise KeyError(f"the input tensordict has no {keys.ACTION_KEY!r} entry")
+        if tuple(action.shape) != expected:
+            raise ValueError(f"action has shape {tuple(action.shape)}; expected {expected} ({self.action_layout_doc()})")
+        if not torch.isfinite(action).all():
+            bad = (~torch.isfinite(action)).nonzero().flatten().tolist()
+            raise ValueError(f"action has non-finite values at indices {bad}: {action.tolist()}")
+        return action
+
+    def _to_maniskill_action(self, action: torch.Tensor):
+        action = action.detach().to("cpu", torch.float32)
+        if not self._multi_agent:
+            return action
+        return {name: action[sl] for name, sl in self.action_layout.items()}
+
+    def action_layout_doc(self) -> str:
+        """Human-readable action layout, e.g. ``'panda-0: [0:4], panda-1: [4:8]'``."""
+        return ", ".join(f"{name or 'action'}: [{sl.start}:{sl.stop}]" for name, sl in self.action_layout.items())
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        if getattr(self, "_env", None) is not None:
+            self._env.close()
+        super().close(raise_if_closed=raise_if_closed)
+
+
+class ManiSkillEnv(ManiSkillWrapper):
+    """A registered crl task (see :mod:`crl.envs.tasks`) built on the CPU simulator.
+
+    Args:
+        task: a short task name (``"PickCube"``, ``"StackCube"``, ``"PushCube"``,
+            ``"PegInsertionSide"``, ``"TwoRobotPickCube"``, ``"TwoRobotStackCube"``) or a TaskSpec.
+
+    Keyword Args:
+        obs_mode: ``"rgb"`` (cameras + proprio) or ``"state"`` (ManiSkill's privileged state vector).
+        image_size: camera resolution, an int or ``(height, width)``.
+        cameras, control_mode, max_episode_steps, robot_uids, instruction: override the task's
+            registered settings.
+        reward_mode: ManiSkill reward (``"sparse"``, ``"dense"``, ``"normalized_dense"``);
+            ``None`` keeps ManiSkill's default.
+        shader: camera shader; ``"minimal"`` is the fastest on the CPU renderer.
+        env_kwargs: extra ``gym.make`` arguments.
+
+    Example:
+        >>> env = ManiSkillEnv("PickCube", image_size=64)
+        >>> td = env.rollout(5)
+        >>> td["observation", "image", "base_camera"].shape, td["language_instruction"][0]
+        (torch.Size([5, 3, 64, 64]), 'pick up the red cube and move it to the goal')
+    """
+
+    def __init__(
+        self,
+        task: str | TaskSpec = "PickCube",
+        *,
+        obs_mode: str = "rgb",
+        image_size: int | Sequence[int] = 128,
+        cameras: Sequence[str] | None = None,
+        control_mode: str | None = None,
+        max_episode_steps: int | None = None,
+        robot_uids: str | Sequence[str] | None = None,
+        instruction: str | None = None,
+        reward_mode: str | None = None,
+        shader: str = "minimal",
+        ignore_terminations: bool = False,
+        env_kwargs: dict[str, Any] | None = None,
+        **kwargs,
+    ):
+        overrides = dict(
+            cameras=cameras,
+            control_mode=control_mode,
+            max_episode_steps=max_episode_steps,
+            robot_uids=robot_uids,
+            instruction=instruction,
+        )
+        overrides = {k: v for k, v in overrides.items() if v is not None}
+        spec = task if isinstance(task, TaskSpec) else get_task(task)
+        self.task = spec.with_overrides(**overrides) if overrides else spec
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode={obs_mode!r} is not supported; expected one of {OBS_MODES}")
+        height, width = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
+        if min(height, width) < 16:
+            raise ValueError(f"image_size={image_size!r} is too small; expected at least 16 pixels per side")
+        if self.task.max_episode_steps <= 0:
+            raise ValueError(f"max_episode_steps={self.task.max_episode_steps} must be positive")
+        self.image_size = (int(height), int(width))
+        self._make_kwargs = dict(
+            obs_mode=obs_mode,
+            control_mode=self.task.control_mode,
+            max_episode_steps=self.task.max_episode_steps,
+            robot_uids=self.task.robot_uids,
+            sensor_configs=dict(width=int(width), height=int(height), shader_pack=shader),
+            sim_backend="physx_cpu",
+            render_backend="cpu",
+            num_envs=1,
+            **({"reward_mode": reward_mode} if reward_mode is not None else {}),
+            **(env_kwargs or {}),
+        )
+        super().__init__(
+            env=None,
+            instruction=self.task.instruction,
+            cameras=self.task.cameras if obs_mode == "rgb" else (),
+            ignore_terminations=ignore_terminations,
+            **kwargs,
+        )
+
+    def _check_kwargs(self, kwargs: dict) -> None:
+        pass
+
+    def _build_env(self, **kwargs):
+        if not _has_maniskill:
+            raise ImportError("mani_skill is not installed: run `make setup` (pip install mani-skill)")
+        configure_vulkan()
+        import gymnasium as gym
+        import mani_skill.envs  # noqa: F401  (registers the tasks)
+
+        return gym.make(self.task.env_id, **self._make_kwargs)
+
+
+def make_env(task: str | TaskSpec = "PickCube", *, num_envs: int = 1, **kwargs) -> EnvBase:
+    """One ``ManiSkillEnv``, or ``num_envs`` of them in spawned processes (``ParallelEnv``).
+
+    Keyword arguments go to :class:`ManiSkillEnv`. Seeding a ParallelEnv with ``s`` seeds its
+    workers ``s, s+1, ...``.
+
+    Example:
+        >>> env = make_env("PickCube", num_envs=2, image_size=64)
+        >>> env.rollout(4).batch_size
+        torch.Size([2, 4])
+    """
+    if num_envs < 1:
+        raise ValueError(f"num_envs={num_envs} must be >= 1")
+    if num_envs == 1:
+        return ManiSkillEnv(task, **kwargs)
+    # The CPU simulator allows one env per process; forked workers hang, spawned ones work.
+    return ParallelEnv(num_envs, partial(ManiSkillEnv, task, **kwargs), mp_start_method="spawn")
+
+
+def _flatten_leaves(tree) -> torch.Tensor:
+    """Concatenate the leaves of a (nested) dict of ``(1, ...)`` tensors in insertion order -> ``(D,)``."""
+    leaves = []
+    for value in tree.values():
+        if isinstance(value, dict):
+            leaves.append(_flatten_leaves(value))
+        else:
+            leaves.append(torch.as_tensor(value).reshape(-1).to(torch.float32))
+    return torch.cat(leaves) if leaves else torch.zeros(0)
+
+
+def _as_flag(value) -> torch.Tensor:
+    return torch.as_tensor(value, dtype=torch.bool).reshape(-1)[:1].reshape(1)

@@ -1,0 +1,110 @@
+"""The task registry: short names (used by ``configs/env/<Name>.yaml``) -> ManiSkill settings.
+
+Each task carries what a VLA needs and ManiSkill does not say: a natural-language instruction, the
+control mode the policy predicts in, an episode limit long enough for a motion-planned demo to
+finish, and which cameras to render.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+__all__ = ["TaskSpec", "TASKS", "get_task"]
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """How crl runs one ManiSkill task.
+
+    Args:
+        env_id: the ManiSkill gym id, e.g. ``"PickCube-v1"``.
+        instruction: the language instruction given to the policy.
+        control_mode: ManiSkill controller. ``pd_ee_delta_pos`` (end-effector position deltas and
+            the gripper, 4 numbers per arm) is the default: a reference BC policy measured on this
+            machine reached 96% on PickCube with it and 34-38% with ``pd_ee_delta_pose``
+            (``shared/MANISKILL_CPU.md``), and ManiSkill's own baselines use it.
+        max_episode_steps: episode limit. ManiSkill's baselines' values, longer than the registered
+            limits (PickCube registers 50, shorter than its ~75-step motion-planned demos).
+        cameras: the cameras exposed under ``("observation", "image")``, in this order.
+        robot_uids: ManiSkill robot(s). ``"panda"`` has no wrist camera; ``"panda_wristcam"``
+            adds ``hand_camera`` at ~50 ms per frame on the CPU renderer.
+        num_agents: arms in the scene; the bimanual tasks flatten their per-agent action dict.
+
+    The two-robot tasks register ``panda_wristcam`` arms only; crl defaults them to ``panda``
+    (same kinematics, no wrist cameras to render: ~3x faster on the CPU renderer). Override
+    ``robot_uids`` for the wrist cameras.
+    """
+
+    env_id: str
+    instruction: str
+    control_mode: str = "pd_ee_delta_pos"
+    max_episode_steps: int = 100
+    cameras: tuple[str, ...] = ("base_camera",)
+    robot_uids: str | tuple[str, ...] = "panda"
+    num_agents: int = 1
+
+    def with_overrides(self, **overrides) -> TaskSpec:
+        """A copy with some fields replaced; unknown field names are an error."""
+        known = set(self.__dataclass_fields__)
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise ValueError(f"unknown task setting(s) {unknown}; expected some of {sorted(known)}")
+        if "cameras" in overrides:
+            overrides["cameras"] = tuple(overrides["cameras"])
+        if isinstance(overrides.get("robot_uids"), list):
+            overrides["robot_uids"] = tuple(overrides["robot_uids"])
+        return replace(self, **overrides)
+
+
+TASKS: dict[str, TaskSpec] = {
+    "PickCube": TaskSpec(
+        env_id="PickCube-v1",
+        instruction="pick up the red cube and move it to the goal",
+        max_episode_steps=100,
+    ),
+    "StackCube": TaskSpec(
+        env_id="StackCube-v1",
+        instruction="stack the red cube on top of the green cube",
+        max_episode_steps=200,
+    ),
+    "PushCube": TaskSpec(
+        env_id="PushCube-v1",
+        instruction="push the blue cube to the red and white target",
+        max_episode_steps=100,
+    ),
+    "PegInsertionSide": TaskSpec(
+        env_id="PegInsertionSide-v1",
+        instruction="pick up the peg and insert its orange end into the hole in the box",
+        max_episode_steps=300,
+        cameras=("base_camera", "hand_camera"),
+        robot_uids="panda_wristcam",
+    ),
+    "TwoRobotPickCube": TaskSpec(
+        env_id="TwoRobotPickCube-v1",
+        instruction="with both arms, bring the red cube to the goal",
+        max_episode_steps=100,
+        robot_uids=("panda", "panda"),
+        num_agents=2,
+    ),
+    "TwoRobotStackCube": TaskSpec(
+        env_id="TwoRobotStackCube-v1",
+        instruction="with both arms, place the green cube on the target and stack the blue cube on it",
+        max_episode_steps=100,
+        robot_uids=("panda", "panda"),
+        num_agents=2,
+    ),
+}
+
+
+def get_task(name: str, **overrides) -> TaskSpec:
+    """The registered task ``name``, with optional field overrides.
+
+    Example:
+        >>> get_task("PickCube").env_id
+        'PickCube-v1'
+        >>> get_task("PickCube", max_episode_steps=50).max_episode_steps
+        50
+    """
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; known tasks: {sorted(TASKS)}")
+    return TASKS[name].with_overrides(**overrides) if overrides else TASKS[name]
