@@ -32,8 +32,10 @@ $(VULKAN_STAMP): scripts/setup_vulkan.py
 	@$(PYTHON) scripts/setup_vulkan.py
 	@mkdir -p .vulkan && touch $@
 
+# until behaviour cloning lands, the main job is an env rollout that checks simulator + renderer
 bc: setup
-	$(PY) scripts/bc.py env=PickCube $(ARGS)
+	@if [ -f scripts/bc.py ]; then $(PY) scripts/bc.py env=PickCube $(ARGS); \
+	else $(PY) scripts/env_rollout.py env=PickCube $(ARGS); fi
 
 test: setup
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)

@@ -30,7 +30,7 @@ from crl import keys
 from crl.envs.tasks import TaskSpec, get_task
 from crl.envs.vulkan import configure_vulkan
 
-__all__ = ["ManiSkillWrapper", "ManiSkillEnv", "make_env", "OBS_MODES"]
+__all__ = ["ManiSkillWrapper", "ManiSkillEnv", "make_env", "env_from_config", "OBS_MODES"]
 
 _has_maniskill = importlib.util.find_spec("mani_skill") is not None
 OBS_MODES = ("rgb", "state")
@@ -122,7 +122,7 @@ class ManiSkillWrapper(_EnvWrapper):
                 f"unknown camera(s) {unknown} for {base.spec.id if base.spec else type(base).__name__} "
                 f"(obs_mode={self.obs_mode!r}, robot_uids={base.robot_uids!r}); it renders {list(rendered)}"
             )
-        sample = self._read_obs(obs)
+        sample = TensorDict(self._read_obs(obs), batch_size=[])
 
         observation = Composite(state=Unbounded(sample["observation", "state"].shape, dtype=torch.float32), shape=())
         if self.cameras:
@@ -174,22 +174,18 @@ class ManiSkillWrapper(_EnvWrapper):
         parts = [_flatten_leaves(obs["agent"]), _flatten_leaves(obs.get("extra", {}))]
         return torch.cat([p for p in parts if p.numel()], dim=-1)
 
-    def _read_obs(self, obs) -> TensorDict:
-        observation = TensorDict({"state": self._read_state(obs)}, batch_size=[])
+    def _read_obs(self, obs) -> dict:
+        """The observation entries as a nested dict: one TensorDict is built per step, by the caller."""
+        observation = {"state": self._read_state(obs)}
         if self.cameras:
             sensors = obs["sensor_data"]
             # (1, H, W, 3) -> (3, H, W)
-            observation["image"] = TensorDict(
-                {c: sensors[c]["rgb"][0].permute(2, 0, 1).contiguous() for c in self.cameras}, batch_size=[]
-            )
-        return TensorDict(
-            {
-                keys.OBSERVATION_KEY: observation,
-                keys.INSTRUCTION_KEY: self.instruction,
-                keys.EPISODE_SEED_KEY: torch.tensor([int(self._env.unwrapped._episode_seed[0])], dtype=torch.int64),
-            },
-            batch_size=[],
-        )
+            observation["image"] = {c: sensors[c]["rgb"][0].permute(2, 0, 1).contiguous() for c in self.cameras}
+        return {
+            keys.OBSERVATION_KEY: observation,
+            keys.INSTRUCTION_KEY: self.instruction,
+            keys.EPISODE_SEED_KEY: torch.tensor([int(self._env.unwrapped._episode_seed[0])], dtype=torch.int64),
+        }
 
     # -- EnvBase API ----------------------------------------------------------------------------
 
@@ -203,8 +199,9 @@ class ManiSkillWrapper(_EnvWrapper):
         self._next_seed = None
         out = self._read_obs(obs)
         out[keys.SUCCESS_KEY] = _as_flag(info.get("success", False))
+        out = TensorDict(out, batch_size=[], device=self.device)
         out.update(self.full_done_spec.zero())
-        return out.to(self.device) if self.device is not None else out
+        return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = self._check_action(tensordict.get(keys.ACTION_KEY))
@@ -218,7 +215,7 @@ class ManiSkillWrapper(_EnvWrapper):
         out[keys.TERMINATED_KEY] = terminated
         out[keys.TRUNCATED_KEY] = truncated
         out[keys.DONE_KEY] = terminated | truncated
-        return out.to(self.device) if self.device is not None else out
+        return TensorDict(out, batch_size=[], device=self.device)
 
     def _check_action(self, action: torch.Tensor | None) -> torch.Tensor:
         expected = tuple(self.action_spec.shape)
@@ -343,7 +340,7 @@ def make_env(task: str | TaskSpec = "PickCube", *, num_envs: int = 1, **kwargs) 
     """One ``ManiSkillEnv``, or ``num_envs`` of them in spawned processes (``ParallelEnv``).
 
     Keyword arguments go to :class:`ManiSkillEnv`. Seeding a ParallelEnv with ``s`` seeds its
-    workers ``s, s+1, ...``.
+    first worker with ``s`` and the others with seeds TorchRL derives from it, deterministically.
 
     Example:
         >>> env = make_env("PickCube", num_envs=2, image_size=64)
@@ -371,3 +368,23 @@ def _flatten_leaves(tree) -> torch.Tensor:
 
 def _as_flag(value) -> torch.Tensor:
     return torch.as_tensor(value, dtype=torch.bool).reshape(-1)[:1].reshape(1)
+
+
+def env_from_config(cfg) -> EnvBase:
+    """Build the env an ``env`` config group describes (``configs/env/<Name>.yaml``).
+
+    ``id`` names the task, ``num_envs`` the processes; every other non-null field is a
+    :class:`ManiSkillEnv` argument.
+
+    Example:
+        >>> env = env_from_config({"id": "PickCube", "num_envs": 1, "image_size": 64, "cameras": None})
+    """
+    from omegaconf import DictConfig, OmegaConf
+
+    fields = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    if "id" not in fields:
+        raise KeyError(f"env config needs an 'id' naming the task; got keys {sorted(fields)}")
+    task = fields.pop("id")
+    num_envs = int(fields.pop("num_envs", 1))
+    kwargs = {k: v for k, v in fields.items() if v is not None}
+    return make_env(task, num_envs=num_envs, **kwargs)

@@ -1,0 +1,14 @@
+# ManiSkill task PickCube on the CPU simulator. Fields are crl.envs.make_env / ManiSkillEnv arguments;
+# null keeps the task's registered setting (crl/envs/tasks.py: instruction, control mode,
+# episode limit, cameras, robot).
+id: PickCube
+num_envs: 1
+obs_mode: rgb
+image_size: 128
+cameras: null
+control_mode: null
+max_episode_steps: null
+robot_uids: null
+instruction: null
+reward_mode: null
+ignore_terminations: false

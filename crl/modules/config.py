@@ -1,0 +1,188 @@
+"""Validated configuration of a Compressor-VLA policy.
+
+Field names are the Hydra keys (``configs/model/*.yaml`` fills ``vision`` and ``llm``,
+``configs/compressor/*.yaml`` fills ``compressor``) and the constructor arguments they feed.
+Cross-field constraints are checked in ``__post_init__`` so a bad value fails at build time with
+a message naming it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["VARIANTS", "CompressorConfig", "VisionConfig", "LLMConfig", "PolicyConfig"]
+
+#: The paper's compressor configurations (Table 2). ``stc_only``/``src_only`` keep one pathway
+#: (32 / 128 tokens for 2 images at paper scale); ``none`` is the OpenVLA-OFT MLP projector.
+VARIANTS: dict[str, dict[str, Any]] = {
+    "stc_src": dict(stc=True, stc_guided=True, src=True, src_guidance="add"),
+    "stc_src_film": dict(stc=True, stc_guided=True, src=True, src_guidance="film"),
+    "no_guidance": dict(stc=True, stc_guided=False, src=True, src_guidance=None),
+    "stc_only": dict(stc=True, stc_guided=True, src=False, src_guidance=None),
+    "src_only": dict(stc=False, stc_guided=False, src=True, src_guidance="add"),
+    "none": dict(stc=False, stc_guided=False, src=False, src_guidance=None),
+}
+VISION_BACKBONES = ("conv", "dinov2", "siglip")
+FINETUNE = ("auto", "full", "lora", "frozen")
+
+
+@dataclass
+class CompressorConfig:
+    """Which compressor, with k global queries (STC) and w x w windows (SRC)."""
+
+    variant: str = "stc_src"
+    k: int = 16
+    w: int = 2
+    num_heads: int = 8
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown compressor variant {self.variant!r}; expected one of {sorted(VARIANTS)}")
+        if self.k < 1:
+            raise ValueError(f"compressor.k={self.k} must be >= 1")
+        if self.w < 1:
+            raise ValueError(f"compressor.w={self.w} must be >= 1")
+
+    @property
+    def flags(self) -> dict[str, Any]:
+        return VARIANTS[self.variant]
+
+    def tokens_per_image(self, grid: tuple[int, int]) -> int:
+        """``k + (H/w)(W/w)`` for ``stc_src``; the single-path variants keep one term; ``none``: ``H*W``."""
+        height, width = grid
+        if self.variant == "none":
+            return height * width
+        if self.flags["src"] and (height % self.w or width % self.w):
+            raise ValueError(f"window size w={self.w} must divide the patch grid {height}x{width}")
+        return self.k * self.flags["stc"] + self.flags["src"] * (height // self.w) * (width // self.w)
+
+
+@dataclass
+class VisionConfig:
+    """The vision tower: one or more backbones whose patch features are concatenated (OFT's fusion).
+
+    ``backbones`` picks from ``"conv"`` (a light convolutional patch stem, the CPU default),
+    ``"dinov2"`` and ``"siglip"`` (transformers ``Dinov2Model`` / ``SiglipVisionModel``). Without
+    ``pretrained`` they are built from config at ``hidden_size`` / ``num_layers`` with random
+    weights; ``pretrained={"dinov2": "<name or path>"}`` loads weights and takes the size from them.
+    """
+
+    backbones: list[str] = field(default_factory=lambda: ["conv"])
+    image_size: int = 64
+    patch_size: int = 8
+    hidden_size: int = 64
+    num_layers: int = 2
+    num_heads: int = 4
+    pretrained: dict[str, str] = field(default_factory=dict)
+    finetune: str = "auto"  # auto: LoRA where weights were loaded, full training otherwise
+    # Architecture configs of transformers backbones, filled at build time so that a saved
+    # policy rebuilds without the original pretrained files.
+    hf_configs: dict[str, dict] = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.backbones = list(self.backbones)
+        self.pretrained = dict(self.pretrained or {})
+        unknown = [b for b in self.backbones if b not in VISION_BACKBONES]
+        if not self.backbones or unknown:
+            raise ValueError(f"vision.backbones={self.backbones}; expected a non-empty list of {VISION_BACKBONES}")
+        if "conv" in self.pretrained:
+            raise ValueError("vision.pretrained: the conv stem has no pretrained weights")
+        extra = sorted(set(self.pretrained) - set(self.backbones))
+        if extra:
+            raise ValueError(f"vision.pretrained names {extra}, which are not in vision.backbones={self.backbones}")
+        if self.image_size % self.patch_size:
+            raise ValueError(f"vision.image_size={self.image_size} must be a multiple of vision.patch_size={self.patch_size}")
+        if self.finetune not in FINETUNE:
+            raise ValueError(f"vision.finetune={self.finetune!r}; expected one of {FINETUNE}")
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        side = self.image_size // self.patch_size
+        return side, side
+
+
+@dataclass
+class LLMConfig:
+    """The LLaMA-style backbone (transformers ``LlamaModel``) and its tokenizer.
+
+    Built from config with random weights unless ``pretrained`` names a model (hub name or local
+    path); ``tokenizer`` a tokenizer path (default: the pretrained model's, else an offline
+    byte-level tokenizer).
+    """
+
+    hidden_size: int = 128
+    num_layers: int = 2
+    num_heads: int = 4
+    intermediate_size: int = 256
+    pretrained: str | None = None
+    tokenizer: str | None = None
+    finetune: str = "auto"
+    max_instruction_tokens: int = 64
+    hf_config: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.finetune not in FINETUNE:
+            raise ValueError(f"llm.finetune={self.finetune!r}; expected one of {FINETUNE}")
+        if self.hidden_size % self.num_heads:
+            raise ValueError(f"llm.num_heads={self.num_heads} must divide llm.hidden_size={self.hidden_size}")
+
+
+@dataclass
+class PolicyConfig:
+    """A whole Compressor-VLA policy.
+
+    Args:
+        action_dim: size of one action (4 for ``pd_ee_delta_pos`` on one Panda).
+        chunk_size: actions predicted per forward pass (parallel decoding, OFT).
+        proprio_dim: size of ``("observation", "state")``; 0 for no proprio token.
+        cameras: the image entries read, in order; each becomes its own set of tokens.
+        lora_rank / lora_alpha: LoRA on pretrained backbones (the paper: rank 32).
+        head_hidden: width of the L1 action head's MLP (default: the LLM width).
+    """
+
+    action_dim: int = 4
+    chunk_size: int = 8
+    proprio_dim: int = 0
+    cameras: list[str] = field(default_factory=lambda: ["base_camera"])
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    compressor: CompressorConfig = field(default_factory=CompressorConfig)
+    llm: LLMConfig = field(default_factory=LLMConfig)
+    lora_rank: int = 32
+    lora_alpha: int = 32
+    head_hidden: int | None = None
+
+    def __post_init__(self):
+        if isinstance(self.vision, dict):
+            self.vision = VisionConfig(**self.vision)
+        if isinstance(self.compressor, dict):
+            self.compressor = CompressorConfig(**self.compressor)
+        if isinstance(self.llm, dict):
+            self.llm = LLMConfig(**self.llm)
+        self.cameras = list(self.cameras)
+        if self.action_dim < 1 or self.chunk_size < 1:
+            raise ValueError(f"action_dim={self.action_dim} and chunk_size={self.chunk_size} must be >= 1")
+        if self.proprio_dim < 0:
+            raise ValueError(f"proprio_dim={self.proprio_dim} must be >= 0")
+        if not self.cameras:
+            raise ValueError("cameras must name at least one image entry")
+        if self.lora_rank < 1:
+            raise ValueError(f"lora_rank={self.lora_rank} must be >= 1")
+        self.compressor.tokens_per_image(self.vision.grid)  # checks that w divides the grid
+
+    @property
+    def visual_tokens(self) -> int:
+        """Visual tokens fed to the LLM, all cameras together (160 at paper scale for ``stc_src``)."""
+        return len(self.cameras) * self.compressor.tokens_per_image(self.vision.grid)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> PolicyConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown policy config field(s) {unknown}; expected some of {sorted(known)}")
+        return cls(**data)

@@ -1,0 +1,180 @@
+"""crl.envs on the real ManiSkill CPU simulator (no mocks)."""
+
+import gymnasium as gym
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from crl import keys
+from crl.envs import TASKS, ManiSkillEnv, get_task, make_env
+from crl.envs.vulkan import configure_vulkan
+
+IMAGE = 32  # small frames keep the suite fast; the renderer's cost barely depends on size
+
+
+@pytest.fixture(scope="module")
+def pick_cube():
+    env = ManiSkillEnv("PickCube", image_size=IMAGE)
+    yield env
+    env.close()
+
+
+def motion_planned_actions(seed: int) -> list[torch.Tensor]:
+    """Joint-position actions of one successful motion-planned PickCube episode (ManiSkill's mplib solution)."""
+    from mani_skill.examples.motionplanning.panda.solutions.pick_cube import solve
+
+    class Record(gym.Wrapper):
+        def __init__(self, env):
+            super().__init__(env)
+            self.actions = []
+
+        def step(self, action):
+            self.actions.append(torch.as_tensor(action, dtype=torch.float32).reshape(-1))
+            return self.env.step(action)
+
+    configure_vulkan()
+    raw = Record(gym.make("PickCube-v1", obs_mode="state", control_mode="pd_joint_pos", sim_backend="physx_cpu", render_backend="cpu"))
+    result = solve(raw, seed=seed, debug=False, vis=False)
+    raw.close()
+    assert result != -1 and bool(result[-1]["success"]), "the motion planner failed on this seed"
+    return raw.actions
+
+
+class TestManiSkillEnv:
+    @pytest.mark.parametrize("task", sorted(TASKS))
+    def test_check_env_specs_rgb(self, task):
+        env = ManiSkillEnv(task, image_size=IMAGE)
+        try:
+            check_env_specs(env, seed=0)
+            spec = get_task(task)
+            assert tuple(env.observation_spec[keys.IMAGE_KEY].keys()) == spec.cameras
+            assert env.action_spec.shape[-1] == 4 * spec.num_agents  # pd_ee_delta_pos: xyz + gripper per arm
+        finally:
+            env.close()
+
+    def test_rollout_contents(self, pick_cube):
+        td = pick_cube.rollout(6, break_when_any_done=False)
+        image = td["next", "observation", "image", "base_camera"]
+        assert image.shape == (6, 3, IMAGE, IMAGE) and image.dtype == torch.uint8
+        assert image.float().std() > 1.0  # a real rendered frame, not a blank one
+        state = td["next", keys.STATE_KEY]
+        assert state.shape == (6, 29) and torch.isfinite(state).all()  # qpos 9, qvel 9, is_grasped 1, tcp 7, goal 3
+        assert td[keys.INSTRUCTION_KEY][0] == "pick up the red cube and move it to the goal"
+        assert td["next", keys.SUCCESS_KEY].dtype == torch.bool
+        assert not td["next", keys.SUCCESS_KEY].any()  # random actions do not pick the cube in 6 steps
+
+    def test_state_mode(self):
+        env = ManiSkillEnv("PickCube", obs_mode="state")
+        try:
+            td = env.rollout(3)
+            assert keys.IMAGE_KEY not in td.keys(True)
+            assert td[keys.STATE_KEY].shape == (3, 42) and torch.isfinite(td[keys.STATE_KEY]).all()
+        finally:
+            env.close()
+
+    def test_episode_limit(self):
+        env = ManiSkillEnv("PickCube", obs_mode="state", max_episode_steps=7)
+        try:
+            td = env.rollout(50, break_when_any_done=True)
+            assert td.shape == (7,)
+            assert td["next", keys.TRUNCATED_KEY][-1].item() and not td["next", keys.DONE_KEY][:-1].any()
+        finally:
+            env.close()
+
+    def test_default_limits_are_the_baselines(self):
+        assert get_task("PickCube").max_episode_steps == 100  # registered 50 is shorter than the demos
+        assert get_task("StackCube").max_episode_steps == 200
+        assert get_task("PegInsertionSide").max_episode_steps == 300
+
+    def test_same_seed_same_scene(self, pick_cube):
+        pick_cube.set_seed(123)
+        first = pick_cube.reset()
+        pick_cube.rand_step()
+        pick_cube.set_seed(123)
+        again = pick_cube.reset()
+        pick_cube.set_seed(124)
+        other = pick_cube.reset()
+        assert torch.equal(first[keys.STATE_KEY], again[keys.STATE_KEY])
+        assert torch.equal(first["observation", "image", "base_camera"], again["observation", "image", "base_camera"])
+        assert first[keys.EPISODE_SEED_KEY].item() == 123
+        assert not torch.equal(first["observation", "image", "base_camera"], other["observation", "image", "base_camera"])
+
+    def test_replayed_demo_succeeds(self):
+        seed = 3
+        actions = motion_planned_actions(seed)
+        env = ManiSkillEnv("PickCube", image_size=IMAGE, control_mode="pd_joint_pos", max_episode_steps=len(actions) + 5)
+        try:
+            env.set_seed(seed)
+            td = env.reset()
+            success = []
+            for action in actions:
+                td = env.step(td.set(keys.ACTION_KEY, action))
+                success.append(td["next", keys.SUCCESS_KEY].item())
+                td = td["next"]
+            assert any(success), "replaying the motion-planned actions in the crl env did not reach success"
+            assert not success[0]
+        finally:
+            env.close()
+
+    def test_bimanual_action_layout(self):
+        env = ManiSkillEnv("TwoRobotPickCube", image_size=IMAGE)
+        try:
+            assert env.action_layout == {"panda-0": slice(0, 4), "panda-1": slice(4, 8)}
+            td = env.rollout(2)
+            assert td[keys.ACTION_KEY].shape == (2, 8)
+            assert td[keys.STATE_KEY].shape[-1] == 2 * 18 + 2 * 7
+        finally:
+            env.close()
+
+
+class TestBadInput:
+    def test_unknown_task_lists_known(self):
+        with pytest.raises(ValueError, match=r"unknown task 'PickSphere'.*PegInsertionSide.*PickCube"):
+            ManiSkillEnv("PickSphere")
+
+    def test_unknown_camera(self):
+        with pytest.raises(ValueError, match=r"unknown camera\(s\) \['hand_camera'\].*renders \['base_camera'\]"):
+            ManiSkillEnv("PickCube", image_size=IMAGE, cameras=["hand_camera"])
+
+    def test_unknown_task_setting(self):
+        with pytest.raises(ValueError, match="unknown task setting"):
+            get_task("PickCube", episode_len=3)
+
+    def test_bad_obs_mode(self):
+        with pytest.raises(ValueError, match="obs_mode='depth'"):
+            ManiSkillEnv("PickCube", obs_mode="depth")
+
+    def test_action_wrong_shape(self, pick_cube):
+        td = pick_cube.reset()
+        with pytest.raises(ValueError, match=r"action has shape \(7,\); expected \(4,\)"):
+            pick_cube.step(td.set(keys.ACTION_KEY, torch.zeros(7)))
+
+    def test_action_nan(self, pick_cube):
+        td = pick_cube.reset()
+        action = torch.zeros(4)
+        action[2] = float("nan")
+        with pytest.raises(ValueError, match=r"non-finite values at indices \[2\]"):
+            pick_cube.step(td.set(keys.ACTION_KEY, action))
+
+    def test_bad_num_envs(self):
+        with pytest.raises(ValueError, match="num_envs=0"):
+            make_env("PickCube", num_envs=0)
+
+
+class TestParallel:
+    def test_two_workers_step_and_reset(self):
+        env = make_env("PickCube", num_envs=2, image_size=IMAGE)
+        try:
+            env.set_seed(0)
+            td = env.reset()
+            assert td.batch_size == (2,)
+            seeds = td[keys.EPISODE_SEED_KEY].flatten().tolist()
+            assert seeds[0] == 0 and seeds[1] != 0  # TorchRL derives the second worker's seed from the first
+            assert not torch.equal(td["observation", "image", "base_camera"][0], td["observation", "image", "base_camera"][1])
+            out = env.rollout(3, break_when_any_done=False)
+            assert out["next", "observation", "image", "base_camera"].shape == (2, 3, 3, IMAGE, IMAGE)
+            assert list(out[keys.INSTRUCTION_KEY][0]) == [get_task("PickCube").instruction] * 3
+            env.set_seed(0)
+            assert env.reset()[keys.EPISODE_SEED_KEY].flatten().tolist() == seeds
+        finally:
+            env.close()
