@@ -20,6 +20,15 @@ from torchrl.data.vla import (
 SUCCESS_KEY = "success"
 #: int64 ``[1]``: the seed ManiSkill drew this episode's initial scene from.
 EPISODE_SEED_KEY = "episode_seed"
+#: float ``[T, D]``: compressed visual tokens in the LLM width, all cameras (the policy encoder's
+#: output and the decoder's input; what replay buffers store to train the decoder alone).
+VISUAL_TOKENS_KEY = ("vla_observation", "visual_tokens")
+#: float ``[cameras, k, N]``: STC attention of each global query over the patch grid.
+STC_ATTENTION_KEY = ("vla_observation", "stc_attention")
+#: float ``[cameras, windows, w*w]``: SRC attention of each window's query over its tokens.
+SRC_ATTENTION_KEY = ("vla_observation", "src_attention")
+#: float ``[chunk, action_dim]``: the predicted chunk in normalised units (what the BC loss compares).
+ACTION_CHUNK_NORMALIZED_KEY = (VLA_ACTION_KEY, "chunk_normalized")
 REWARD_KEY = "reward"
 DONE_KEY = "done"
 TERMINATED_KEY = "terminated"
@@ -27,6 +36,10 @@ TRUNCATED_KEY = "truncated"
 
 __all__ = [
     "ACTION_CHUNK_KEY",
+    "ACTION_CHUNK_NORMALIZED_KEY",
+    "SRC_ATTENTION_KEY",
+    "STC_ATTENTION_KEY",
+    "VISUAL_TOKENS_KEY",
     "ACTION_IS_PAD_KEY",
     "ACTION_KEY",
     "DONE_KEY",

@@ -33,6 +33,12 @@ def _mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(), nn.Linear(hidden, out_dim))
 
 
+def _language_mlp(lang_dim: int, dim: int) -> nn.Sequential:
+    """MLP_STC / MLP_SRC. A LayerNorm comes first: LLM input embeddings have a small,
+    model-dependent scale (LLaMA's are ~0.02), which would otherwise make the guidance vanish."""
+    return nn.Sequential(nn.LayerNorm(lang_dim), *_mlp(lang_dim, dim, dim))
+
+
 class FiLM(nn.Module):
     """Feature-wise linear modulation of ``n`` vectors by a conditioning vector.
 
@@ -83,7 +89,7 @@ class SemanticTaskCompressor(nn.Module):
         self.num_queries, self.guided = num_queries, guided
         self.queries = nn.Parameter(torch.randn(num_queries, dim) * dim**-0.5)  # Q
         if guided:
-            self.lang_mlp = _mlp(lang_dim, dim, dim)  # MLP_STC
+            self.lang_mlp = _language_mlp(lang_dim, dim)  # MLP_STC
             self.film = FiLM(dim, dim, num_queries)  # MLP_FiLM
         self.norm_kv = nn.LayerNorm(dim)
         self.attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
@@ -133,7 +139,7 @@ class SpatialRefinementCompressor(nn.Module):
         _check_heads(dim, num_heads)
         self.window, self.guidance = window, guidance
         if guidance is not None:
-            self.lang_mlp = _mlp(lang_dim, dim, dim)  # MLP_SRC
+            self.lang_mlp = _language_mlp(lang_dim, dim)  # MLP_SRC
         if guidance == "film":
             self.film = FiLM(dim, dim, 1)
         self.norm_kv = nn.LayerNorm(dim)

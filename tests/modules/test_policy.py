@@ -1,0 +1,158 @@
+"""The whole Compressor-VLA policy as TensorDict modules: real transformers models at tiny sizes."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from crl import keys
+from crl.modules import VARIANTS, CompressorVLA, CompressorVLAPolicy, PolicyConfig
+from crl.modules.language import build_byte_tokenizer
+
+PICK, PUSH = "pick up the red cube and move it to the goal", "push the blue cube to the red and white target"
+
+
+def config(variant="stc_src", **kw):
+    kw.setdefault("proprio_dim", 5)
+    kw.setdefault("compressor", {"variant": variant, "num_heads": 4})
+    return PolicyConfig(action_dim=4, chunk_size=4, **kw)
+
+
+def batch(n=3, size=64, instruction=PICK, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            "observation": {
+                "image": {"base_camera": torch.randint(0, 256, (n, 3, size, size), dtype=torch.uint8, generator=g)},
+                "state": torch.randn(n, 5, generator=g),
+            },
+            "language_instruction": instruction,
+        },
+        batch_size=[n],
+    )
+
+
+def trained_film(policy):
+    """FiLM starts as the identity (zero last layer); give it the weights a few updates would."""
+    for module in policy.modules():
+        if type(module).__name__ == "FiLM":
+            torch.nn.init.normal_(module.mlp[-1].weight, std=0.05)
+    return policy
+
+
+class TestCompressorVLAPolicy:
+    @pytest.mark.parametrize("variant", sorted(VARIANTS))
+    def test_shapes_and_token_counts(self, variant):
+        policy = CompressorVLAPolicy(config(variant))
+        out = policy(batch())
+        expected = {"stc_src": 16 + 16, "stc_src_film": 32, "no_guidance": 32, "stc_only": 16, "src_only": 16, "none": 64}
+        assert out[keys.VISUAL_TOKENS_KEY].shape == (3, expected[variant], 128) == (3, policy.config.visual_tokens, 128)
+        assert out[keys.ACTION_CHUNK_KEY].shape == (3, 4, 4)
+        assert torch.equal(out[keys.ACTION_KEY], out[keys.ACTION_CHUNK_KEY][:, 0])
+
+    def test_two_cameras_concatenate(self):
+        policy = CompressorVLAPolicy(config(cameras=["base_camera", "hand_camera"]))
+        td = batch()
+        td["observation", "image", "hand_camera"] = td["observation", "image", "base_camera"].flip(-1)
+        assert policy(td)[keys.VISUAL_TOKENS_KEY].shape == (3, 64, 128)
+
+    @pytest.mark.parametrize("variant", ["stc_src", "stc_src_film", "stc_only", "src_only", "no_guidance", "none"])
+    def test_instruction_guidance(self, variant):
+        policy = trained_film(CompressorVLAPolicy(config(variant))).eval()
+        a = policy.encoder(batch(instruction=PICK))[keys.VISUAL_TOKENS_KEY]
+        b = policy.encoder(batch(instruction=PUSH))[keys.VISUAL_TOKENS_KEY]
+        guided = variant not in ("no_guidance", "none")
+        assert (not torch.allclose(a, b, atol=1e-6)) == guided
+
+    def test_any_batch_shape(self):
+        policy = CompressorVLAPolicy(config()).eval()
+        td = batch(6)
+        flat = policy(td.clone())[keys.ACTION_CHUNK_KEY]
+        nested = policy(td.clone().reshape(2, 3))[keys.ACTION_CHUNK_KEY]
+        single = policy(td[0].clone())[keys.ACTION_CHUNK_KEY]
+        assert nested.shape == (2, 3, 4, 4) and single.shape == (4, 4)
+        torch.testing.assert_close(nested.reshape(6, 4, 4), flat)
+        torch.testing.assert_close(single, flat[0], atol=1e-5, rtol=1e-4)
+
+    def test_attention_maps(self):
+        policy = CompressorVLAPolicy(config(), return_attention=True)
+        out = policy(batch())
+        assert out[keys.STC_ATTENTION_KEY].shape == (3, 1, 16, 64)  # (B, cameras, k, N)
+        assert out[keys.SRC_ATTENTION_KEY].shape == (3, 1, 16, 4)  # (B, cameras, windows, w*w)
+
+    def test_gradients_reach_every_trainable_parameter(self):
+        policy = CompressorVLAPolicy(config())
+        opt = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=1e-3)
+        td = batch()
+        for _ in range(3):  # after one update the zero-initialised FiLM layers pass gradient on
+            opt.zero_grad()
+            policy(td.clone())[keys.ACTION_CHUNK_NORMALIZED_KEY].abs().mean().backward()
+            opt.step()
+        named = dict(policy.model.named_parameters())
+        no_grad = [n for n, p in named.items() if p.requires_grad and (p.grad is None or not p.grad.abs().sum() > 0)]
+        assert not no_grad
+        assert all(p.requires_grad for p in named.values())  # random weights: everything trains
+
+    def test_overfits_a_fixed_batch(self):
+        torch.manual_seed(0)
+        policy = CompressorVLAPolicy(config())
+        td = batch(8)
+        target = torch.randn(8, 4, 4)
+        opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+        losses = []
+        for _ in range(150):
+            opt.zero_grad()
+            loss = (policy(td.clone())[keys.ACTION_CHUNK_NORMALIZED_KEY] - target).abs().mean()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        assert losses[-1] < 0.2 * losses[0], losses[::25]
+
+    def test_normalisation_travels_with_the_model(self, tmp_path):
+        policy = CompressorVLAPolicy(config()).eval()
+        policy.model.set_normalization(action_mean=torch.full((4,), 2.0), action_std=torch.full((4,), 3.0))
+        out = policy(batch())
+        torch.testing.assert_close(out[keys.ACTION_CHUNK_KEY], out[keys.ACTION_CHUNK_NORMALIZED_KEY] * 3 + 2)
+        with pytest.raises(ValueError, match=r"action_std has shape \(3,\); expected \(4,\)"):
+            policy.model.set_normalization(action_std=torch.ones(3))
+
+    def test_save_load_round_trip(self, tmp_path):
+        policy = trained_film(CompressorVLAPolicy(config(), return_attention=True)).eval()
+        policy.model.set_normalization(state_mean=torch.arange(5.0), action_std=torch.full((4,), 0.5))
+        before = policy(batch())
+        policy.save_pretrained(tmp_path / "ckpt")
+        policy.save_pretrained(tmp_path / "ckpt")  # overwriting an existing save is atomic too
+        assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["config.json", "model.safetensors", "tokenizer"]
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]  # no staging leftovers
+        loaded = CompressorVLAPolicy.from_pretrained(tmp_path / "ckpt", return_attention=True).eval()
+        after = loaded(batch())
+        for key in (keys.VISUAL_TOKENS_KEY, keys.ACTION_CHUNK_KEY, keys.STC_ATTENTION_KEY):
+            assert torch.equal(before[key], after[key]), key
+
+
+class TestBadInput:
+    def test_wrong_image_size(self):
+        with pytest.raises(ValueError, match=r"image of shape \(3, 32, 32\); the vision tower expects \(3, 64, 64\)"):
+            CompressorVLAPolicy(config())(batch(size=32))
+
+    def test_bad_window(self):
+        with pytest.raises(ValueError, match="window size w=3 must divide the patch grid 8x8"):
+            config(compressor={"variant": "stc_src", "w": 3})
+
+    def test_empty_instruction(self):
+        with pytest.raises(ValueError, match="language_instruction must be a non-empty string, got ' '"):
+            CompressorVLAPolicy(config())(batch(instruction=" "))
+
+    def test_missing_key(self):
+        td = batch()
+        del td["observation", "state"]
+        policy = CompressorVLAPolicy(config())
+        with pytest.raises(KeyError, match=r"CompressorVLADecoder needs \('observation', 'state'\)"):
+            policy(td)
+
+    def test_wrong_state_size(self):
+        with pytest.raises(ValueError, match="state has size 5; the policy expects proprio_dim=7"):
+            CompressorVLAPolicy(config(proprio_dim=7))(batch())
+
+    def test_missing_checkpoint(self, tmp_path):
+        with pytest.raises(FileNotFoundError, match="no Compressor-VLA checkpoint"):
+            CompressorVLAPolicy.from_pretrained(tmp_path / "nope")
