@@ -29,7 +29,9 @@ from crl import keys
 from crl.modules.config import PolicyConfig
 from crl.modules.vla import CompressorVLA
 
-__all__ = ["CompressorVLAEncoder", "CompressorVLADecoder", "CompressorVLAPolicy", "make_closed_loop_actor", "with_init_tracker"]
+__all__ = [
+    "CompressorVLAEncoder", "CompressorVLADecoder", "CompressorVLAPolicy", "ChunkedActor", "make_closed_loop_actor", "with_init_tracker",
+]
 
 
 def _get(td: TensorDictBase, key, reader: TensorDictModuleBase):
@@ -155,6 +157,20 @@ class CompressorVLAPolicy(TensorDictSequential):
         return cls(CompressorVLA.from_pretrained(directory), return_attention=return_attention)
 
 
+class ChunkedActor(MultiStepActorWrapper):
+    """TorchRL's ``MultiStepActorWrapper``, also for an unbatched env (batch size ``[]``).
+
+    The TorchRL wrapper selects the envs to re-plan with ``tensordict[is_init]``, which on a
+    0-dim tensordict adds a dimension and corrupts the cached chunk; here one env is run as a
+    batch of one and the result written back.
+    """
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_dims:
+            return super().forward(tensordict)
+        return tensordict.update(super().forward(tensordict.unsqueeze(0)).squeeze(0))
+
+
 def make_closed_loop_actor(policy: CompressorVLAPolicy, replan_interval: int | None = None) -> MultiStepActorWrapper:
     """Execute each predicted chunk step by step, re-planning every ``replan_interval`` steps.
 
@@ -169,7 +185,7 @@ def make_closed_loop_actor(policy: CompressorVLAPolicy, replan_interval: int | N
     chunk = policy.config.chunk_size
     if replan_interval is not None and not 1 <= replan_interval <= chunk:
         raise ValueError(f"replan_interval={replan_interval} must be in [1, chunk_size={chunk}]")
-    return MultiStepActorWrapper(
+    return ChunkedActor(
         policy, n_steps=chunk, action_keys=[keys.ACTION_KEY], chunk_keys=[keys.ACTION_CHUNK_KEY], replan_interval=replan_interval
     )
 

@@ -1,0 +1,100 @@
+"""Latency of one chunk prediction and actions/s, ``none`` (OFT baseline) vs ``stc_src``, side by side.
+
+    python benchmarks/policy_latency.py [--model cpu] [--repeats 50] [--threads 2] [--output outputs/benchmarks/policy_latency.json]
+
+Default CPU model config, batch 1 (one env step), eval mode, no grad. actions/s is OpenVLA-OFT's
+metric: chunk length / latency of one forward pass. Variants alternate within each repeat, so
+machine noise hits both alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+
+from crl.modules.factory import load_config_group, policy_from_config  # noqa: E402
+from crl.modules.flops import count_macs  # noqa: E402
+
+VARIANTS = ("none", "stc_src")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default="cpu")
+    parser.add_argument("--repeats", type=int, default=50)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--action-dim", type=int, default=4)
+    parser.add_argument("--proprio-dim", type=int, default=29)
+    parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/policy_latency.json"))
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+
+    model_cfg = load_config_group("model", args.model)
+    policies = {
+        v: policy_from_config(model_cfg, load_config_group("compressor", v), action_dim=args.action_dim, proprio_dim=args.proprio_dim).eval()
+        for v in VARIANTS
+    }
+    size = policies["stc_src"].config.vision.image_size
+    td = TensorDict(
+        {
+            "observation": {
+                "image": {c: torch.randint(0, 256, (3, size, size), dtype=torch.uint8) for c in policies["stc_src"].config.cameras},
+                "state": torch.randn(args.proprio_dim),
+            },
+            "language_instruction": "pick up the red cube and move it to the goal",
+        },
+        batch_size=[],
+    )
+    times: dict[str, list[float]] = {v: [] for v in VARIANTS}
+    with torch.inference_mode():
+        for policy in policies.values():  # warm-up
+            for _ in range(5):
+                policy(td.clone())
+        for _ in range(args.repeats):
+            for v, policy in policies.items():
+                start = time.perf_counter()
+                policy(td.clone())
+                times[v].append(time.perf_counter() - start)
+
+    rows = []
+    for v, policy in policies.items():
+        latency = statistics.median(times[v])
+        chunk = policy.config.chunk_size
+        rows.append(
+            {
+                "variant": v,
+                "visual_tokens": policy.config.visual_tokens,
+                "latency_ms": 1e3 * latency,
+                "latency_ms_p90": 1e3 * sorted(times[v])[int(0.9 * len(times[v]))],
+                "actions_per_s": chunk / latency,
+                "chunk_size": chunk,
+                "gmacs_per_chunk": count_macs(policy.config, text_tokens=45)["total"] / 1e9,
+                "parameters": sum(p.numel() for p in policy.parameters()),
+            }
+        )
+    ratio = rows[1]["latency_ms"] / rows[0]["latency_ms"]
+    print(f"\nmodel={args.model}, batch 1, {args.threads} threads, median of {args.repeats}")
+    print(f"{'variant':>8} {'tokens':>6} {'latency ms':>10} {'p90 ms':>7} {'actions/s':>9} {'GMACs':>7} {'params':>9}")
+    for r in rows:
+        print(f"{r['variant']:>8} {r['visual_tokens']:>6} {r['latency_ms']:10.2f} {r['latency_ms_p90']:7.2f} {r['actions_per_s']:9.1f} {r['gmacs_per_chunk']:7.3f} {r['parameters']:9d}")
+    print(f"stc_src / none latency: {ratio:.3f}")
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.output.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps({"model": args.model, "threads": args.threads, "rows": rows, "stc_src_over_none_latency": ratio}, indent=2))
+    os.replace(tmp, args.output)
+    print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,49 @@
+"""Count a policy's forward pass with ``torch.utils.flop_counter`` on the meta device.
+
+The meta device holds shapes, not data, so a 7B-parameter model builds in a fraction of a second
+and costs no memory. Figures are MACs (multiply-accumulates, FLOPs / 2): the convention of the
+``thop`` library that the paper uses for its "FLOPs".
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from crl.modules.config import PolicyConfig
+from crl.modules.vla import CompressorVLA
+
+__all__ = ["count_macs"]
+
+PARTS = {"vision": "vision_tower", "compressor": "compressor", "projector": "multi_modal_projector", "llm": "language_model"}
+
+
+def count_macs(config: PolicyConfig, text_tokens: int = 20) -> dict[str, float]:
+    """MACs of one chunk prediction (one forward pass, batch 1), in total and per part.
+
+    LoRA adapters are left out (``finetune="frozen"``): at inference they merge into the weights.
+
+    Example:
+        >>> macs = count_macs(PolicyConfig(action_dim=4))
+        >>> sorted(macs)[:3]
+        ['compressor', 'head', 'llm']
+    """
+    config = copy.deepcopy(config)
+    config.llm.finetune = config.vision.finetune = "frozen"
+    with torch.device("meta"):
+        model = CompressorVLA(config)
+        size = config.vision.image_size
+        images = {c: torch.empty(1, 3, size, size) for c in config.cameras}
+        state = torch.empty(1, config.proprio_dim) if config.proprio_dim else None
+        instruction = ["x" * text_tokens]  # the byte tokenizer: one token per character
+        with FlopCounterMode(display=False) as counter:
+            model(images, state, instruction)
+    by_module = counter.get_flop_counts()
+    total = counter.get_total_flops()
+    macs = {part: sum(by_module.get(f"CompressorVLA.{name}", {}).values()) / 2 for part, name in PARTS.items()}
+    macs["total"] = total / 2
+    macs["head"] = macs["total"] - sum(macs[p] for p in PARTS)  # action head, proprio projector
+    macs["llm_tokens"] = 1 + model.tokens_per_image * len(config.cameras) + (config.proprio_dim > 0) + text_tokens + config.chunk_size * config.action_dim
+    return macs
