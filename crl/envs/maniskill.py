@@ -122,6 +122,7 @@ class ManiSkillWrapper(_EnvWrapper):
                 f"unknown camera(s) {unknown} for {base.spec.id if base.spec else type(base).__name__} "
                 f"(obs_mode={self.obs_mode!r}, robot_uids={base.robot_uids!r}); it renders {list(rendered)}"
             )
+        self.state_layout = _leaf_paths(obs) if self.obs_mode == "rgb" else []
         sample = TensorDict(self._read_obs(obs), batch_size=[])
 
         observation = Composite(state=Unbounded(sample["observation", "state"].shape, dtype=torch.float32), shape=())
@@ -233,6 +234,17 @@ class ManiSkillWrapper(_EnvWrapper):
         if not self._multi_agent:
             return action
         return {name: action[sl] for name, sl in self.action_layout.items()}
+
+    def observe_state(self, env_state: dict) -> TensorDict:
+        """Set the simulator to a recorded ``env_state`` (ManiSkill ``get_state_dict`` layout) and
+        return what the env would observe there: how demo frames are rendered without replaying.
+
+        Contact-derived proprio entries (e.g. ``is_grasped``) need a physics step to update, so
+        take the state vector from the recorded trajectory, not from here.
+        """
+        base = self._env.unwrapped
+        base.set_state_dict(env_state)
+        return TensorDict(self._read_obs(base.get_obs()), batch_size=[])
 
     def action_layout_doc(self) -> str:
         """Human-readable action layout, e.g. ``'panda-0: [0:4], panda-1: [4:8]'``."""
@@ -364,6 +376,19 @@ def _flatten_leaves(tree) -> torch.Tensor:
         else:
             leaves.append(torch.as_tensor(value).reshape(-1).to(torch.float32))
     return torch.cat(leaves) if leaves else torch.zeros(0)
+
+
+def _leaf_paths(obs: dict) -> list[tuple[str, ...]]:
+    """The ``(group, ..., name)`` paths of the entries ``_read_state`` concatenates, in order."""
+
+    def walk(tree, prefix):
+        for name, value in tree.items():
+            if isinstance(value, dict):
+                yield from walk(value, (*prefix, name))
+            else:
+                yield (*prefix, name)
+
+    return [*walk(obs["agent"], ("agent",)), *walk(obs.get("extra", {}), ("extra",))]
 
 
 def _as_flag(value) -> torch.Tensor:

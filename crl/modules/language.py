@@ -13,33 +13,51 @@ from typing import Sequence
 import torch
 from transformers import AutoTokenizer, PreTrainedTokenizerBase, PreTrainedTokenizerFast
 
-__all__ = ["build_byte_tokenizer", "load_tokenizer", "InstructionTokenizer", "masked_mean"]
+__all__ = ["build_byte_tokenizer", "task_instructions", "load_tokenizer", "InstructionTokenizer", "masked_mean"]
 
 PAD, BOS, EOS = "<pad>", "<s>", "</s>"
 
 
-def build_byte_tokenizer() -> PreTrainedTokenizerFast:
-    """A byte-level tokenizer (259 ids: 256 bytes + pad, bos, eos), built offline.
+def build_byte_tokenizer(corpus: Sequence[str] = (), vocab_size: int = 512) -> PreTrainedTokenizerFast:
+    """A byte-level BPE tokenizer built offline: 256 byte tokens + pad, bos, eos, plus merges
+    learnt from ``corpus`` (none: one token per byte).
+
+    Any text still tokenises (every byte has a token); merges only make the corpus' words short,
+    which matters on a CPU, where instruction tokens are a large part of the LLM's sequence.
 
     Example:
-        >>> tok = build_byte_tokenizer()
-        >>> tok("pick")["input_ids"]
-        [115, 108, 102, 110]
+        >>> build_byte_tokenizer()("pick")["input_ids"]
+        [82, 75, 69, 77]
+        >>> len(build_byte_tokenizer(["pick up the cube"] * 4)("pick up the cube")["input_ids"]) < 16
+        True
     """
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 
     alphabet = sorted(pre_tokenizers.ByteLevel.alphabet())
     vocab = {PAD: 0, BOS: 1, EOS: 2, **{ch: i + 3 for i, ch in enumerate(alphabet)}}
     tok = Tokenizer(models.BPE(vocab=vocab, merges=[]))
-    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False)
+    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
     tok.decoder = decoders.ByteLevel()
+    if corpus:
+        trainer = trainers.BpeTrainer(
+            vocab_size=vocab_size, special_tokens=[PAD, BOS, EOS], initial_alphabet=alphabet, show_progress=False
+        )
+        tok.train_from_iterator(list(corpus), trainer=trainer)
     return PreTrainedTokenizerFast(tokenizer_object=tok, pad_token=PAD, bos_token=BOS, eos_token=EOS)
 
 
+def task_instructions() -> list[str]:
+    """The registered tasks' instructions: the default tokenizer's BPE corpus."""
+    from crl.envs.tasks import TASKS
+
+    return [task.instruction for task in TASKS.values()]
+
+
 def load_tokenizer(path: str | None) -> PreTrainedTokenizerBase:
-    """``AutoTokenizer.from_pretrained(path)``, or the offline byte tokenizer for ``None``."""
+    """``AutoTokenizer.from_pretrained(path)``, or for ``None`` the offline byte-level BPE with
+    merges learnt from the registered tasks' instructions."""
     if path is None:
-        return build_byte_tokenizer()
+        return build_byte_tokenizer(task_instructions())
     tok = AutoTokenizer.from_pretrained(path)
     if tok.pad_token is None:  # LLaMA tokenizers ship without one
         tok.pad_token = tok.eos_token or tok.unk_token

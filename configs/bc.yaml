@@ -1,0 +1,52 @@
+# python scripts/bc.py env=PickCube [compressor=none] [seed=1] [checkpoint_dir=DIR] [+experiment=smoke]
+defaults:
+  - env: PickCube
+  - model: cpu
+  - compressor: stc_src
+  - _self_
+
+seed: 0
+device: cpu
+# one directory per run: re-running with the same one resumes from its last checkpoint
+checkpoint_dir: runs/bc/${env.id}-${compressor.variant}-seed${seed}
+
+env:
+  image_size: ${model.vision.image_size}  # the env renders what the vision tower reads
+
+data:
+  num_demos: 1000        # ~100 do not generalise to new cube/goal positions (shared/MANISKILL_CPU.md)
+  frame_stride: 4        # render every 4th demo step: frames are the cost of RGB demos on a CPU
+  demo_path: null        # your own ManiSkill .h5 trajectories (with env states) instead of planning
+  dir: data              # the demo cache
+  num_procs: 2
+
+optim:
+  lr: 5e-4
+  weight_decay: 0.01
+  batch_size: 64
+  grad_clip: 1.0
+
+train:
+  steps: 8000
+  warmup_steps: 500
+  decay_at: 0.667
+  decay_factor: 0.1
+  random_shift: 4
+  log_every: 50
+  eval_every: 2000
+  eval_episodes: 10
+  checkpoint_every: 500
+  replan_interval: null  # null: execute whole chunks (8 of 8 beat 4 of 8 for the reference policy)
+
+eval:
+  episodes: 100
+  seed: 1000000          # demos use seeds from 0 up
+  full_episodes: false   # true: run every episode to its limit (adds success_at_end); false: stop at success
+
+logger:
+  backend: wandb         # wandb (offline) + csv, or csv
+  project: crl
+
+hydra:
+  run:
+    dir: ${checkpoint_dir}/hydra

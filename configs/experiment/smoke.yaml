@@ -1,0 +1,17 @@
+# @package _global_
+# The same path as the default run, in about two minutes: for tests and first checks.
+checkpoint_dir: runs/smoke/${env.id}-${compressor.variant}-seed${seed}
+data:
+  num_demos: 4
+  frame_stride: 8
+train:
+  steps: 20
+  warmup_steps: 5
+  log_every: 5
+  eval_every: 20
+  eval_episodes: 1
+  checkpoint_every: 10
+optim:
+  batch_size: 8
+eval:
+  episodes: 2

@@ -1,0 +1,267 @@
+"""Demonstrations as a TensorDict dataset in TorchRL's VLA layout, built once and cached.
+
+``build_demo_dataset`` runs: motion planning -> conversion to the control mode (both ManiSkill
+tools, :mod:`crl.data.demos`) -> rendering of every ``frame_stride``-th step from the recorded
+simulator states (in spawned worker processes, one simulator each) -> a memory-mapped TensorDict.
+The cache directory is named by everything that changes the data (task, number of demos, control
+mode, cameras, resolution, stride, robot, source file); it is assembled under a temporary name and
+renamed into place only when complete, so an interrupted run leaves nothing a later run mistakes
+for a finished cache.
+
+``load_demo_dataset`` turns the cache into training rows with TorchRL's ``ActionChunkTransform``
+(chunk targets and ``action_is_pad`` at episode ends) and the dataset's statistics.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from tqdm import tqdm
+
+from crl import keys
+from crl.data.demos import convert_demos, demo_seeds, plan_demos
+from crl.envs.tasks import get_task
+
+__all__ = ["DemoDatasetSpec", "DemoDataset", "build_demo_dataset", "load_demo_dataset"]
+
+META_FILE, FRAMES_DIR, EPISODES_DIR = "meta.json", "frames", "episodes"
+
+
+@dataclass(frozen=True)
+class DemoDatasetSpec:
+    """Everything that changes the cached data (and so names the cache)."""
+
+    task: str
+    num_demos: int
+    image_size: int
+    frame_stride: int = 1
+    control_mode: str | None = None  # None: the task's
+    cameras: tuple[str, ...] | None = None  # None: the task's
+    robot_uids: str | tuple[str, ...] | None = None  # None: the task's
+    demo_path: str | None = None  # your own ManiSkill .h5 trajectories (with env states)
+
+    def __post_init__(self):
+        task = get_task(self.task)  # an unknown task fails here, listing the known ones
+        object.__setattr__(self, "control_mode", self.control_mode or task.control_mode)
+        object.__setattr__(self, "cameras", tuple(self.cameras or task.cameras))
+        robot = self.robot_uids or task.robot_uids
+        object.__setattr__(self, "robot_uids", tuple(robot) if isinstance(robot, list) else robot)
+        if self.num_demos < 1:
+            raise ValueError(f"data.num_demos={self.num_demos} must be >= 1")
+        if self.frame_stride < 1:
+            raise ValueError(f"data.frame_stride={self.frame_stride} must be >= 1")
+        if self.demo_path is not None and not Path(self.demo_path).is_file():
+            raise FileNotFoundError(f"data.demo_path={self.demo_path} does not exist (expected a ManiSkill .h5 trajectory file)")
+
+    @property
+    def key(self) -> str:
+        fields = asdict(self)
+        if self.demo_path:  # a different file at the same path is different data
+            stat = Path(self.demo_path).stat()
+            fields["demo_file"] = [str(Path(self.demo_path).resolve()), stat.st_size, stat.st_mtime_ns]
+        digest = hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:10]
+        return f"{self.task}-{self.num_demos}demos-{self.image_size}px-s{self.frame_stride}-{digest}"
+
+
+@dataclass
+class DemoDataset:
+    """Training rows ``[M]`` in the VLA layout, with the statistics the policy normalises by."""
+
+    data: TensorDict  # observation.image.<cam> u8 [M,3,H,W], observation.state [M,P], vla_action.chunk [M,H,A], action_is_pad [M,H]
+    instruction: str
+    stats: dict[str, torch.Tensor]
+    seeds: list[int]  # episode seeds of the demos: evaluate on others
+    meta: dict = field(default_factory=dict)
+
+
+def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_procs: int = 2) -> Path:
+    """The cache directory for ``spec`` under ``data_dir``, built if missing (with progress)."""
+    data_dir = Path(data_dir)
+    final = data_dir / spec.key
+    if (final / META_FILE).is_file():
+        print(f"[crl.data] reusing demo cache {final}", flush=True)
+        return final
+    data_dir.mkdir(parents=True, exist_ok=True)
+    for stale in data_dir.glob(f".partial-{spec.key}-*"):  # left by an interrupted build
+        shutil.rmtree(stale, ignore_errors=True)
+    work = data_dir / f".partial-{spec.key}-{os.getpid()}"
+    work.mkdir()
+    timings = {}
+    task = get_task(spec.task, control_mode=spec.control_mode, cameras=spec.cameras, robot_uids=spec.robot_uids)
+
+    start = time.perf_counter()
+    if spec.demo_path:
+        source = work / "source" / Path(spec.demo_path).name
+        source.parent.mkdir()
+        shutil.copy(spec.demo_path, source)
+        shutil.copy(Path(spec.demo_path).with_suffix(".json"), source.with_suffix(".json"))
+    else:
+        source = plan_demos(task, spec.num_demos, work / "planned", num_procs=num_procs)
+    timings["plan_s"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    converted = convert_demos(source, spec.control_mode, num_procs=num_procs)
+    timings["convert_s"] = time.perf_counter() - start
+
+    seeds = _unique_by_seed(demo_seeds(converted))
+    if len(seeds) < spec.num_demos and not spec.demo_path:
+        raise RuntimeError(f"got {len(seeds)} usable demos of {spec.task}, fewer than data.num_demos={spec.num_demos}")
+    chosen = sorted(seeds, key=lambda k: int(k.split("_")[1]))[: spec.num_demos]
+
+    start = time.perf_counter()
+    frames, episodes = _render(converted, chosen, spec, num_procs)
+    timings["render_s"] = time.perf_counter() - start
+    frames.memmap(work / FRAMES_DIR)
+    episodes.memmap(work / EPISODES_DIR)
+    meta = {
+        "spec": asdict(spec),
+        "instruction": task.instruction,
+        "seeds": [seeds[k] for k in chosen],
+        "num_frames": frames.shape[0],
+        "num_steps": int(episodes["length"].sum()),
+        "timings": timings,
+    }
+    (work / META_FILE).write_text(json.dumps(meta, indent=2))
+    for scratch in ("planned", "source"):  # the converted .h5 stays: it is the full-rate record
+        shutil.rmtree(work / scratch, ignore_errors=True)
+    if final.exists():  # a concurrent build finished first
+        shutil.rmtree(work, ignore_errors=True)
+    else:
+        os.replace(work, final)
+    print(f"[crl.data] demo cache ready: {final} ({meta['num_frames']} frames, {timings})", flush=True)
+    return final
+
+
+def load_demo_dataset(cache: str | os.PathLike, chunk_size: int) -> DemoDataset:
+    """Training rows with ``chunk_size``-step action chunks (TorchRL ``ActionChunkTransform``)."""
+    from torchrl.envs.transforms import ActionChunkTransform
+
+    cache = Path(cache)
+    if not (cache / META_FILE).is_file():
+        raise FileNotFoundError(f"no complete demo cache at {cache} (missing {META_FILE})")
+    meta = json.loads((cache / META_FILE).read_text())
+    frames = TensorDict.load_memmap(cache / FRAMES_DIR)
+    episodes = TensorDict.load_memmap(cache / EPISODES_DIR)
+    chunker = ActionChunkTransform(chunk_size)
+    chunks, pads = [], []
+    for i in range(episodes.shape[0]):
+        length = int(episodes["length"][i])
+        steps = TensorDict({keys.ACTION_KEY: episodes[keys.ACTION_KEY][i, :length]}, batch_size=[length])
+        steps = chunker(steps)  # chunk [T, H, A], action_is_pad [T, H]: pads repeat the last action
+        chunks.append(steps[keys.ACTION_CHUNK_KEY])
+        pads.append(steps[keys.ACTION_IS_PAD_KEY])
+    episode, step = frames["episode"], frames["step"]
+    chunk = torch.stack([chunks[e][t] for e, t in zip(episode.tolist(), step.tolist())])
+    is_pad = torch.stack([pads[e][t] for e, t in zip(episode.tolist(), step.tolist())])
+    data = frames.clone(recurse=False)
+    data[keys.ACTION_CHUNK_KEY] = chunk
+    data[keys.ACTION_IS_PAD_KEY] = is_pad
+    all_actions = torch.cat([episodes[keys.ACTION_KEY][i, : int(n)] for i, n in enumerate(episodes["length"])])
+    state = frames[keys.STATE_KEY]
+    stats = {
+        "state_mean": state.mean(0), "state_std": state.std(0),
+        "action_mean": all_actions.mean(0), "action_std": all_actions.std(0),
+    }
+    return DemoDataset(data=data, instruction=meta["instruction"], stats=stats, seeds=meta["seeds"], meta=meta)
+
+
+def _unique_by_seed(seeds: dict[str, int]) -> dict[str, int]:
+    """Keep the first trajectory of each episode seed (planner processes can overlap)."""
+    seen, out = set(), {}
+    for traj in sorted(seeds, key=lambda k: int(k.split("_")[1])):
+        if seeds[traj] not in seen:
+            seen.add(seeds[traj])
+            out[traj] = seeds[traj]
+    return out
+
+
+# -- rendering, in worker processes -----------------------------------------------------------
+
+_ENV = None
+
+
+def _init_worker(spec_fields: dict) -> None:
+    global _ENV
+    import warnings
+
+    warnings.filterwarnings("ignore")
+    torch.set_num_threads(1)
+    from crl.envs import ManiSkillEnv
+
+    spec = DemoDatasetSpec(**spec_fields)
+    _ENV = ManiSkillEnv(spec.task, image_size=spec.image_size, cameras=spec.cameras, control_mode=spec.control_mode, robot_uids=spec.robot_uids)
+
+
+def _render_episode(job: tuple[str, str, int]) -> dict:
+    """Frames, proprio and actions of one converted trajectory, rendered at its recorded states."""
+    import h5py
+
+    path, traj, stride = job
+    with h5py.File(path, "r") as f:
+        group = f[traj]
+        actions = torch.from_numpy(group["actions"][:]).float()  # (T, A)
+        steps = list(range(0, actions.shape[0], stride))
+        obs = group["obs"]
+        state = torch.cat(
+            [torch.from_numpy(obs["/".join(p)][:]).float().reshape(actions.shape[0] + 1, -1) for p in _ENV.state_layout], dim=-1
+        )[steps]
+        env_states = {kind: {name: torch.from_numpy(v[:]) for name, v in group["env_states"][kind].items()}
+                      for kind in group["env_states"]}
+    env_states = _match_robot_names(env_states, _ENV)
+    images: dict[str, list] = {c: [] for c in _ENV.cameras}
+    for t in steps:
+        frame = _ENV.observe_state({kind: {n: v[t : t + 1] for n, v in d.items()} for kind, d in env_states.items()})
+        for c in _ENV.cameras:
+            images[c].append(frame["observation", "image", c])
+    return {"actions": actions, "steps": torch.tensor(steps), "state": state, "images": {c: torch.stack(v) for c, v in images.items()}}
+
+
+def _match_robot_names(env_states: dict, env) -> dict:
+    """Rename a recorded robot articulation to the env's (e.g. ``panda_wristcam`` -> ``panda``:
+    same kinematics, one camera mount more), so demos planned with ManiSkill's default robot
+    render in a crl env configured without wrist cameras."""
+    expected = set(env._env.unwrapped.get_state_dict()["articulations"])
+    recorded = env_states.get("articulations", {})
+    missing, extra = sorted(expected - set(recorded)), sorted(set(recorded) - expected)
+    if len(missing) == len(extra) == 1:
+        recorded = dict(recorded)
+        recorded[missing[0]] = recorded.pop(extra[0])
+        env_states = {**env_states, "articulations": recorded}
+    elif missing:
+        raise ValueError(f"demo states have articulations {sorted(recorded)}; the env has {sorted(expected)}")
+    return env_states
+
+
+def _render(converted: Path, trajs: list[str], spec: DemoDatasetSpec, num_procs: int) -> tuple[TensorDict, TensorDict]:
+    jobs = [(str(converted), t, spec.frame_stride) for t in trajs]
+    ctx = mp.get_context("spawn")
+    results = []
+    with ctx.Pool(max(1, num_procs), initializer=_init_worker, initargs=(asdict(spec),)) as pool:
+        for result in tqdm(pool.imap(_render_episode, jobs), total=len(jobs), desc=f"rendering {spec.task} demo frames"):
+            results.append(result)
+    lengths = torch.tensor([r["actions"].shape[0] for r in results])
+    actions = torch.zeros(len(results), int(lengths.max()), results[0]["actions"].shape[-1])
+    for i, r in enumerate(results):
+        actions[i, : r["actions"].shape[0]] = r["actions"]
+    episodes = TensorDict({keys.ACTION_KEY: actions, "length": lengths}, batch_size=[len(results)])
+    frames = TensorDict(
+        {
+            keys.OBSERVATION_KEY: {
+                "image": {c: torch.cat([r["images"][c] for r in results]) for c in spec.cameras},
+                "state": torch.cat([r["state"] for r in results]),
+            },
+            "episode": torch.cat([torch.full((len(r["steps"]),), i) for i, r in enumerate(results)]),
+            "step": torch.cat([r["steps"] for r in results]),
+        },
+        batch_size=[sum(len(r["steps"]) for r in results)],
+    )
+    return frames, episodes

@@ -1,0 +1,93 @@
+"""Closed-loop evaluation of a policy in a crl env, on chosen seeds.
+
+ManiSkill's protocol for policies learnt from demos: run each episode for the task's full limit
+(``ignore_terminations``), report ``success_once`` (success at any step) and ``success_at_end``.
+``stop_on_success=True`` ends an episode at its first success instead: the same success rate
+(``success_once``) for less simulation, for the evaluations made during training.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Sequence
+
+import torch
+from tqdm import tqdm
+
+from crl import keys
+from crl.envs import make_env
+from crl.modules.policy import CompressorVLAPolicy, make_closed_loop_actor, with_init_tracker
+
+__all__ = ["evaluate", "EVAL_SEED_BASE"]
+
+#: evaluation seeds start here; motion-planned demos use seeds from 0 up
+EVAL_SEED_BASE = 1_000_000
+
+
+def evaluate(
+    policy: CompressorVLAPolicy,
+    task: str,
+    *,
+    episodes: int,
+    seed: int = EVAL_SEED_BASE,
+    replan_interval: int | None = None,
+    stop_on_success: bool = False,
+    exclude_seeds: Sequence[int] = (),
+    env=None,
+    env_kwargs: dict | None = None,
+    progress: bool = True,
+) -> dict:
+    """Run ``episodes`` episodes on seeds ``seed, seed+1, ...`` and report success.
+
+    Args:
+        policy: the policy (its encoder's image size decides the env's).
+        task: a crl task name.
+        replan_interval: steps of each chunk executed before re-planning (None: the whole chunk).
+        exclude_seeds: seeds that must not be evaluated on (the demos'): overlapping is an error.
+        env: an env to reuse (built with ``ignore_terminations=not stop_on_success``); else one is made.
+
+    Returns:
+        ``success_rate`` (success once), ``success_at_end``, ``episodes``, ``mean_episode_length``,
+        ``policy_latency_ms`` (per chunk), ``seeds``.
+    """
+    seeds = list(range(seed, seed + episodes))
+    overlap = sorted(set(seeds) & set(exclude_seeds))
+    if overlap:
+        raise ValueError(f"evaluation seeds {overlap[:5]}... are demo seeds: evaluate on seeds the demos did not use")
+    own_env = env is None
+    if own_env:
+        size = policy.config.vision.image_size
+        env = make_env(task, image_size=size, cameras=policy.config.cameras, ignore_terminations=not stop_on_success, **(env_kwargs or {}))
+    env = with_init_tracker(env) if not hasattr(env, "transform") else env
+    actor = make_closed_loop_actor(policy, replan_interval)
+    latencies: list[float] = []
+    timer = policy.register_forward_pre_hook(lambda *a: latencies.append(-time.perf_counter()))
+    timer_end = policy.register_forward_hook(lambda *a: latencies.__setitem__(-1, latencies[-1] + time.perf_counter()))
+    success_once, success_end, lengths = [], [], []
+    was_training = policy.training
+    policy.eval()
+    try:
+        for s in tqdm(seeds, desc=f"evaluating on {task}", disable=not progress, leave=False):
+            env.set_seed(s)
+            with torch.no_grad():
+                td = env.rollout(env.base_env.task.max_episode_steps, actor, break_when_any_done=True)
+            success = td["next", keys.SUCCESS_KEY].reshape(-1)
+            success_once.append(bool(success.any()))
+            success_end.append(bool(success[-1]))
+            lengths.append(int(td.shape[-1]))
+    finally:
+        timer.remove()
+        timer_end.remove()
+        policy.train(was_training)
+        if own_env:
+            env.close()
+    n = max(len(seeds), 1)
+    return {
+        "success_rate": sum(success_once) / n,
+        "success_at_end": sum(success_end) / n,
+        "episodes": len(seeds),
+        "mean_episode_length": sum(lengths) / n,
+        "policy_latency_ms": 1e3 * sum(latencies) / max(len(latencies), 1),
+        "seeds": seeds,
+        "success_per_episode": success_once,
+    }

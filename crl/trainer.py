@@ -1,0 +1,251 @@
+"""The behaviour-cloning loop: sample demos, step AdamW, evaluate in closed loop, log, checkpoint.
+
+Checkpoints are written atomically (a complete directory renamed over the last one), hold the
+policy (``save_pretrained``) plus the optimizer, scheduler, RNG states and history, and a run
+started with the same ``checkpoint_dir`` resumes from the last one at the saved step.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import random
+import shutil
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from torchrl.data import RandomSampler, ReplayBuffer, TensorStorage
+from tqdm import tqdm
+
+from crl import keys
+from crl.data.dataset import DemoDataset
+from crl.evaluation import EVAL_SEED_BASE, evaluate
+from crl.modules.policy import CompressorVLAPolicy
+from crl.modules.vla import CompressorVLA
+from crl.objectives import ChunkBCLoss
+
+__all__ = ["TrainConfig", "BCTrainer", "paper_schedule", "random_shift", "write_history_csv", "plot_history"]
+
+LAST, TRAINER_STATE = "last", "trainer.pt"
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation and bookkeeping (``optim.*``, ``train.*`` in ``configs/bc.yaml``)."""
+
+    steps: int = 10_000
+    batch_size: int = 64
+    lr: float = 5e-4
+    weight_decay: float = 0.01
+    warmup_steps: int = 500
+    decay_at: float = 2 / 3  # the paper: 5e-4 -> 5e-5 after 100k of 150k steps
+    decay_factor: float = 0.1
+    grad_clip: float = 1.0
+    random_shift: int = 4  # pixels of random-shift augmentation (DrQ); 0 disables
+    log_every: int = 50
+    eval_every: int = 2_000
+    eval_episodes: int = 10
+    checkpoint_every: int = 1_000
+    replan_interval: int | None = None
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "log_every", "eval_every", "checkpoint_every"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be positive")
+        if self.lr <= 0:
+            raise ValueError(f"optim.lr={self.lr} must be positive")
+
+
+def paper_schedule(optimizer: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
+    """Linear warm-up from 10% of the rate, constant, then one step decay (the paper's shape)."""
+    decay_step = int(cfg.decay_at * cfg.steps)
+
+    def factor(step: int) -> float:
+        if step < cfg.warmup_steps:
+            return 0.1 + 0.9 * step / cfg.warmup_steps
+        return cfg.decay_factor if step >= decay_step else 1.0
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Pad by replicating edges, then crop back at a random offset per image. (B, 3, H, W) uint8."""
+    if pad <= 0:
+        return images
+    batch, _, height, width = images.shape
+    padded = torch.nn.functional.pad(images.float(), (pad,) * 4, mode="replicate")
+    dx = torch.randint(0, 2 * pad + 1, (batch,), generator=generator)
+    dy = torch.randint(0, 2 * pad + 1, (batch,), generator=generator)
+    rows = (torch.arange(height)[None] + dy[:, None])[:, None, :, None]  # (B, 1, H, 1)
+    cols = (torch.arange(width)[None] + dx[:, None])[:, None, None, :]  # (B, 1, 1, W)
+    out = padded[torch.arange(batch)[:, None, None, None], torch.arange(3)[None, :, None, None], rows, cols]
+    return out.to(images.dtype)
+
+
+class BCTrainer:
+    """Train ``policy`` on ``dataset``; see :meth:`run`.
+
+    Example:
+        >>> trainer = BCTrainer(policy, dataset, TrainConfig(steps=100), run_dir="runs/x", task="PickCube")
+        >>> summary = trainer.run()
+    """
+
+    def __init__(self, policy: CompressorVLAPolicy, dataset: DemoDataset, cfg: TrainConfig, *, run_dir, task: str,
+                 seed: int = 0, logger=None):
+        self.policy, self.dataset, self.cfg, self.task, self.seed = policy, dataset, cfg, task, seed
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.logger = logger
+        policy.model.set_normalization(**dataset.stats)
+        self.loss = ChunkBCLoss(policy)
+        params = [p for p in policy.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.scheduler = paper_schedule(self.optimizer, cfg)
+        self.buffer = ReplayBuffer(
+            storage=TensorStorage(dataset.data), sampler=RandomSampler(), batch_size=cfg.batch_size
+        )
+        self.step = 0
+        self.history: list[dict] = []
+        self.generator = torch.Generator().manual_seed(seed)
+
+    # -- checkpoints ------------------------------------------------------------------------------
+
+    @property
+    def last_checkpoint(self) -> Path:
+        return self.run_dir / LAST
+
+    def save_checkpoint(self) -> Path:
+        staging = Path(tempfile.mkdtemp(prefix=".ckpt-", dir=self.run_dir))
+        self.policy.save_pretrained(staging / "policy")
+        torch.save(
+            {
+                "step": self.step,
+                "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(),
+                "history": self.history,
+                "config": asdict(self.cfg),
+                "rng": {"torch": torch.get_rng_state(), "python": random.getstate(), "sampler": self.generator.get_state()},
+            },
+            staging / TRAINER_STATE,
+        )
+        final = self.last_checkpoint
+        if final.exists():
+            old = self.run_dir / f".old-{os.getpid()}"
+            os.replace(final, old)
+            os.replace(staging, final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(staging, final)
+        return final
+
+    def maybe_resume(self) -> bool:
+        """Load the last checkpoint of this run directory, if any. True when resumed."""
+        if not (self.last_checkpoint / TRAINER_STATE).is_file():
+            return False
+        loaded = CompressorVLA.from_pretrained(self.last_checkpoint / "policy")
+        self.policy.model.load_state_dict(loaded.state_dict())
+        state = torch.load(self.last_checkpoint / TRAINER_STATE, weights_only=False)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.step, self.history = state["step"], state["history"]
+        torch.set_rng_state(state["rng"]["torch"])
+        random.setstate(state["rng"]["python"])
+        self.generator.set_state(state["rng"]["sampler"])
+        print(f"[crl.train] resumed {self.last_checkpoint} at step {self.step}", flush=True)
+        return True
+
+    # -- the loop ---------------------------------------------------------------------------------
+
+    def train_step(self) -> float:
+        batch = self.buffer.sample()
+        for camera in self.policy.config.cameras:
+            key = (*keys.IMAGE_KEY, camera)
+            batch.set(key, random_shift(batch.get(key), self.cfg.random_shift, self.generator))
+        batch.set_non_tensor(keys.INSTRUCTION_KEY, self.dataset.instruction)
+        loss = self.loss(batch)["loss_bc"]
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.optimizer.param_groups[0]["params"], self.cfg.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.step += 1
+        return loss.item()
+
+    def evaluate(self, episodes: int, *, stop_on_success: bool, seed: int = EVAL_SEED_BASE) -> dict:
+        return evaluate(
+            self.policy, self.task, episodes=episodes, seed=seed, replan_interval=self.cfg.replan_interval,
+            stop_on_success=stop_on_success, exclude_seeds=self.dataset.seeds,
+        )
+
+    def log(self, row: dict) -> None:
+        self.history.append(row)
+        if self.logger is not None:
+            for name, value in row.items():
+                if name != "step" and isinstance(value, (int, float)):
+                    self.logger.log_scalar(name, value, step=row["step"])
+
+    def run(self) -> dict:
+        """Train to ``cfg.steps`` (from the last checkpoint if there is one); returns a summary."""
+        self.policy.train()
+        start_step = self.step
+        losses, tick = [], time.perf_counter()
+        with tqdm(total=self.cfg.steps, initial=self.step, desc="behaviour cloning") as bar:
+            while self.step < self.cfg.steps:
+                losses.append(self.train_step())
+                bar.update(1)
+                if self.step % self.cfg.log_every == 0:
+                    elapsed = time.perf_counter() - tick
+                    row = {"step": self.step, "loss_bc": sum(losses) / len(losses),
+                           "lr": self.scheduler.get_last_lr()[0], "steps_per_s": len(losses) / elapsed}
+                    self.log(row)
+                    bar.set_postfix(loss=f"{row['loss_bc']:.4f}")
+                    losses, tick = [], time.perf_counter()
+                if self.step % self.cfg.eval_every == 0 or self.step == self.cfg.steps:
+                    result = self.evaluate(self.cfg.eval_episodes, stop_on_success=True)
+                    self.log({"step": self.step, "eval_success": result["success_rate"]})
+                    bar.write(f"[crl.train] step {self.step}: success {result['success_rate']:.0%} over {result['episodes']} episodes")
+                    tick = time.perf_counter()
+                if self.step % self.cfg.checkpoint_every == 0 or self.step == self.cfg.steps:
+                    self.save_checkpoint()
+        return {"start_step": start_step, "steps": self.step, "history": self.history}
+
+
+def write_history_csv(history: list[dict], path: Path) -> None:
+    """All logged rows in one CSV (columns: every key that appears)."""
+    columns = sorted({k for row in history for k in row}, key=lambda k: (k != "step", k))
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(history)
+
+
+def plot_history(history: list[dict], path: Path) -> None:
+    """The training curve: loss and evaluation success against steps, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    train = [(r["step"], r["loss_bc"]) for r in history if "loss_bc" in r]
+    if train:
+        ax.plot(*zip(*train), label="L1 loss (normalised)", color="tab:blue")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_yscale("log")
+    evals = [(r["step"], r["eval_success"]) for r in history if "eval_success" in r]
+    if evals:
+        ax2 = ax.twinx()
+        ax2.plot(*zip(*evals), "o-", label="closed-loop success", color="tab:green")
+        ax2.set_ylabel("success rate")
+        ax2.set_ylim(-0.02, 1.02)
+    ax.set_title("behaviour cloning")
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)
+
