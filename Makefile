@@ -32,10 +32,8 @@ $(VULKAN_STAMP): scripts/setup_vulkan.py
 	@$(PYTHON) scripts/setup_vulkan.py
 	@mkdir -p .vulkan && touch $@
 
-# until behaviour cloning lands, the main job is an env rollout that checks simulator + renderer
 bc: setup
-	@if [ -f scripts/bc.py ]; then $(PY) scripts/bc.py env=PickCube $(ARGS); \
-	else $(PY) scripts/env_rollout.py env=PickCube $(ARGS); fi
+	$(PY) scripts/bc.py env=PickCube $(ARGS)
 
 test: setup
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)

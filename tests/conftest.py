@@ -5,3 +5,20 @@ import warnings
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("WANDB_MODE", "offline")
 warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
+
+import pytest
+
+SMOKE_DEMOS = dict(task="PickCube", num_demos=4, image_size=64, frame_stride=8)  # = configs/experiment/smoke.yaml
+
+
+@pytest.fixture(scope="session")
+def demo_root(tmp_path_factory):
+    """A demo cache root shared by the whole session (motion planning + rendering run once)."""
+    return tmp_path_factory.mktemp("demos")
+
+
+@pytest.fixture(scope="session")
+def smoke_cache(demo_root):
+    from crl.data.dataset import DemoDatasetSpec, build_demo_dataset
+
+    return build_demo_dataset(DemoDatasetSpec(**SMOKE_DEMOS), demo_root)

@@ -33,7 +33,7 @@ from crl.envs.tasks import get_task
 
 __all__ = ["DemoDatasetSpec", "DemoDataset", "build_demo_dataset", "load_demo_dataset"]
 
-META_FILE, FRAMES_DIR, EPISODES_DIR = "meta.json", "frames", "episodes"
+META_FILE, FRAMES_DIR, EPISODES_DIR, TRAJECTORIES = "meta.json", "frames", "episodes", "trajectories.h5"
 
 
 @dataclass(frozen=True)
@@ -91,31 +91,28 @@ def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_p
         print(f"[crl.data] reusing demo cache {final}", flush=True)
         return final
     data_dir.mkdir(parents=True, exist_ok=True)
-    for stale in data_dir.glob(f".partial-{spec.key}-*"):  # left by an interrupted build
-        shutil.rmtree(stale, ignore_errors=True)
+    clear_partial_builds(data_dir, spec.key)
     work = data_dir / f".partial-{spec.key}-{os.getpid()}"
     work.mkdir()
     timings = {}
     task = get_task(spec.task, control_mode=spec.control_mode, cameras=spec.cameras, robot_uids=spec.robot_uids)
 
-    start = time.perf_counter()
     if spec.demo_path:
+        start = time.perf_counter()
         source = work / "source" / Path(spec.demo_path).name
         source.parent.mkdir()
         shutil.copy(spec.demo_path, source)
         shutil.copy(Path(spec.demo_path).with_suffix(".json"), source.with_suffix(".json"))
+        timings["plan_s"] = time.perf_counter() - start
+        start = time.perf_counter()
+        converted = convert_demos(source, spec.control_mode, num_procs=num_procs)
+        timings["convert_s"] = time.perf_counter() - start
+        seeds = _unique_by_seed(demo_seeds(converted))
     else:
-        source = plan_demos(task, spec.num_demos, work / "planned", num_procs=num_procs)
-    timings["plan_s"] = time.perf_counter() - start
-
-    start = time.perf_counter()
-    converted = convert_demos(source, spec.control_mode, num_procs=num_procs)
-    timings["convert_s"] = time.perf_counter() - start
-
-    seeds = _unique_by_seed(demo_seeds(converted))
-    if len(seeds) < spec.num_demos and not spec.demo_path:
-        raise RuntimeError(f"got {len(seeds)} usable demos of {spec.task}, fewer than data.num_demos={spec.num_demos}")
+        converted, seeds = _plan_and_convert(task, spec, work, num_procs, timings)
     chosen = sorted(seeds, key=lambda k: int(k.split("_")[1]))[: spec.num_demos]
+    if not chosen:
+        raise RuntimeError(f"no demo of {spec.demo_path or spec.task} converted to {spec.control_mode}")
 
     start = time.perf_counter()
     frames, episodes = _render(converted, chosen, spec, num_procs)
@@ -131,7 +128,10 @@ def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_p
         "timings": timings,
     }
     (work / META_FILE).write_text(json.dumps(meta, indent=2))
-    for scratch in ("planned", "source"):  # the converted .h5 stays: it is the full-rate record
+    # the converted trajectories stay, as the full-rate record (every step's action and state)
+    os.replace(converted, work / TRAJECTORIES)
+    os.replace(converted.with_suffix(".json"), (work / TRAJECTORIES).with_suffix(".json"))
+    for scratch in ("planned", "source"):
         shutil.rmtree(work / scratch, ignore_errors=True)
     if final.exists():  # a concurrent build finished first
         shutil.rmtree(work, ignore_errors=True)
@@ -139,6 +139,14 @@ def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_p
         os.replace(work, final)
     print(f"[crl.data] demo cache ready: {final} ({meta['num_frames']} frames, {timings})", flush=True)
     return final
+
+
+def clear_partial_builds(data_dir: Path, key: str) -> list[Path]:
+    """Remove what interrupted builds of ``key`` left in ``data_dir``; returns what was removed."""
+    stale = sorted(Path(data_dir).glob(f".partial-{key}-*"))
+    for path in stale:
+        shutil.rmtree(path, ignore_errors=True)
+    return stale
 
 
 def load_demo_dataset(cache: str | os.PathLike, chunk_size: int) -> DemoDataset:
@@ -172,6 +180,33 @@ def load_demo_dataset(cache: str | os.PathLike, chunk_size: int) -> DemoDataset:
         "action_mean": all_actions.mean(0), "action_std": all_actions.std(0),
     }
     return DemoDataset(data=data, instruction=meta["instruction"], stats=stats, seeds=meta["seeds"], meta=meta)
+
+
+def _plan_and_convert(task, spec: DemoDatasetSpec, work: Path, num_procs: int, timings: dict, attempts: int = 3):
+    """Plan and convert until ``spec.num_demos`` distinct demos survive conversion.
+
+    Some conversions fail (a controller cannot track every planned motion), and the planner always
+    starts from seed 0, so a retry plans a larger superset rather than topping up.
+    """
+    request = spec.num_demos
+    for attempt in range(attempts):
+        shutil.rmtree(work / "planned", ignore_errors=True)
+        start = time.perf_counter()
+        source = plan_demos(task, request, work / "planned", num_procs=num_procs)
+        timings["plan_s"] = timings.get("plan_s", 0.0) + time.perf_counter() - start
+        start = time.perf_counter()
+        converted = convert_demos(source, spec.control_mode, num_procs=num_procs)
+        timings["convert_s"] = timings.get("convert_s", 0.0) + time.perf_counter() - start
+        seeds = _unique_by_seed(demo_seeds(converted))
+        if len(seeds) >= spec.num_demos:
+            return converted, seeds
+        survived = max(len(seeds), 1) / request
+        print(f"[crl.data] {len(seeds)} of {request} planned demos converted to {spec.control_mode}; planning more", flush=True)
+        request = int(spec.num_demos / survived * 1.2) + 2
+    raise RuntimeError(
+        f"got {len(seeds)} usable demos of {spec.task} after {attempts} attempts, fewer than data.num_demos={spec.num_demos}: "
+        f"ManiSkill's conversion to {spec.control_mode} fails for most of them; try another env.control_mode"
+    )
 
 
 def _unique_by_seed(seeds: dict[str, int]) -> dict[str, int]:

@@ -78,6 +78,10 @@ TASKS: dict[str, TaskSpec] = {
         max_episode_steps=300,
         cameras=("base_camera", "hand_camera"),
         robot_uids="panda_wristcam",
+        # the peg must be turned to the hole: position-only control cannot, and ManiSkill's
+        # conversion of the motion-planned demos to pd_ee_delta_pos failed for 6 of 6 (4 of 6
+        # converted to pd_ee_delta_pose)
+        control_mode="pd_ee_delta_pose",
     ),
     "TwoRobotPickCube": TaskSpec(
         env_id="TwoRobotPickCube-v1",

@@ -1,0 +1,112 @@
+"""Demos from ManiSkill's motion planner, converted and rendered into a cached TensorDict dataset."""
+
+import json
+
+import h5py
+import pytest
+import torch
+
+from crl import keys
+from crl.data.dataset import META_FILE, DemoDatasetSpec, build_demo_dataset, load_demo_dataset
+from tests.conftest import SMOKE_DEMOS
+
+
+class TestBuildDemoDataset:
+    def test_requested_number_of_successful_demos(self, smoke_cache):
+        meta = json.loads((smoke_cache / META_FILE).read_text())
+        assert len(meta["seeds"]) == len(set(meta["seeds"])) == 4
+        with h5py.File(smoke_cache / "trajectories.h5") as f:
+            assert all(bool(f[k]["success"][-1]) for k in f)  # every recorded demo ends in success
+            assert f["traj_0"]["actions"].shape[-1] == 4  # converted to pd_ee_delta_pos
+
+    def test_frames_are_rendered_images_and_finite_state(self, smoke_cache):
+        ds = load_demo_dataset(smoke_cache, chunk_size=8)
+        images = ds.data[(*keys.IMAGE_KEY, "base_camera")]
+        assert images.dtype == torch.uint8 and images.shape[1:] == (3, 64, 64)
+        assert images.float().std() > 5  # a scene, not a blank frame
+        assert torch.isfinite(ds.data[keys.STATE_KEY]).all() and ds.data[keys.STATE_KEY].shape[-1] == 29
+        assert ds.data["step"].remainder(8).eq(0).all()  # frame_stride=8
+        assert ds.instruction == "pick up the red cube and move it to the goal"
+
+    def test_chunks_and_pad_masks_at_episode_ends(self, smoke_cache):
+        from tensordict import TensorDict
+
+        ds = load_demo_dataset(smoke_cache, chunk_size=8)
+        episodes = TensorDict.load_memmap(smoke_cache / "episodes")
+        checked_end = False
+        for row in range(ds.data.shape[0]):
+            e, t = int(ds.data["episode"][row]), int(ds.data["step"][row])
+            length = int(episodes["length"][e])
+            actions = episodes[keys.ACTION_KEY][e, :length]
+            expected_pad = torch.arange(t, t + 8) >= length
+            assert torch.equal(ds.data[keys.ACTION_IS_PAD_KEY][row], expected_pad)
+            expected = actions[torch.arange(t, t + 8).clamp_max(length - 1)]  # pads repeat the last action
+            assert torch.equal(ds.data[keys.ACTION_CHUNK_KEY][row], expected)
+            checked_end |= bool(expected_pad.any())
+        assert checked_end, "no frame near an episode end was checked"
+
+    def test_statistics(self, smoke_cache):
+        ds = load_demo_dataset(smoke_cache, chunk_size=4)
+        assert ds.stats["action_mean"].shape == (4,) and (ds.stats["action_std"] > 0).all()
+        assert ds.stats["state_mean"].shape == (29,)
+
+    def test_second_build_reuses_the_cache(self, smoke_cache, demo_root, capsys):
+        assert build_demo_dataset(DemoDatasetSpec(**SMOKE_DEMOS), demo_root) == smoke_cache
+        assert "reusing demo cache" in capsys.readouterr().out
+
+    def test_cache_key_names_what_changes_the_data(self):
+        base = DemoDatasetSpec(**SMOKE_DEMOS)
+        for change in (dict(num_demos=5), dict(image_size=128), dict(frame_stride=4), dict(control_mode="pd_ee_delta_pose"),
+                       dict(task="PushCube"), dict(cameras=("base_camera", "hand_camera"), robot_uids="panda_wristcam")):
+            assert DemoDatasetSpec(**{**SMOKE_DEMOS, **change}).key != base.key, change
+
+    def test_incomplete_cache_is_not_used(self, smoke_cache, tmp_path):
+        """A directory without meta.json (an interrupted build) is never loaded as a dataset."""
+        broken = tmp_path / smoke_cache.name
+        broken.mkdir()
+        with pytest.raises(FileNotFoundError, match="no complete demo cache"):
+            load_demo_dataset(broken, chunk_size=8)
+
+    def test_interrupted_build_leaves_no_cache(self, smoke_cache, tmp_path, monkeypatch):
+        """Interrupt a build half-way: nothing that looks complete is left, and the next build starts clean."""
+        import crl.data.dataset as dataset
+
+        spec = DemoDatasetSpec(task="PickCube", num_demos=2, image_size=64, frame_stride=16,
+                               demo_path=str(smoke_cache / "trajectories.h5"))
+
+        def interrupted(*args, **kwargs):
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(dataset, "_render", interrupted)
+        with pytest.raises(KeyboardInterrupt):
+            build_demo_dataset(spec, tmp_path)
+        assert not (tmp_path / spec.key).exists()
+        partial = list(tmp_path.glob(f".partial-{spec.key}-*"))
+        assert len(partial) == 1
+        monkeypatch.undo()
+        cache = build_demo_dataset(spec, tmp_path)
+        assert (cache / META_FILE).is_file() and not list(tmp_path.glob(".partial-*"))
+        assert len(json.loads((cache / META_FILE).read_text())["seeds"]) == 2
+
+
+class TestBadInput:
+    def test_unknown_task(self):
+        with pytest.raises(ValueError, match="unknown task 'PickSphere'"):
+            DemoDatasetSpec(task="PickSphere", num_demos=1, image_size=64)
+
+    def test_missing_demo_path(self, tmp_path):
+        with pytest.raises(FileNotFoundError, match=r"data.demo_path=.*nope.h5 does not exist"):
+            DemoDatasetSpec(task="PickCube", num_demos=1, image_size=64, demo_path=str(tmp_path / "nope.h5"))
+
+    def test_bad_counts(self):
+        with pytest.raises(ValueError, match="num_demos=0"):
+            DemoDatasetSpec(task="PickCube", num_demos=0, image_size=64)
+        with pytest.raises(ValueError, match="frame_stride=0"):
+            DemoDatasetSpec(task="PickCube", num_demos=1, image_size=64, frame_stride=0)
+
+    def test_task_without_a_planner(self, tmp_path):
+        from crl.data.demos import plan_demos
+        from crl.envs import get_task
+
+        with pytest.raises(ValueError, match="no motion-planning solution for TwoRobotPickCube-v1"):
+            plan_demos(get_task("TwoRobotPickCube"), 1, tmp_path)

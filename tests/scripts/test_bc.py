@@ -1,0 +1,49 @@
+"""scripts/bc.py end to end through Hydra, as a user runs it (+experiment=smoke)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from crl.modules import CompressorVLAPolicy
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def bc(*overrides, timeout=600):
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "bc.py"), *overrides], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+class TestBCScript:
+    def test_smoke_run_writes_a_loadable_checkpoint_and_resumes(self, smoke_cache, demo_root, tmp_path):
+        run = tmp_path / "run"
+        result = bc("env=PickCube", "+experiment=smoke", f"data.dir={demo_root}", f"checkpoint_dir={run}", "logger.backend=csv")
+        assert result.returncode == 0, result.stderr[-3000:]
+        assert "success rate" in result.stdout and f"checkpoint: {run}/last/policy" in result.stdout
+        policy = CompressorVLAPolicy.from_pretrained(run / "last" / "policy")
+        assert policy.config.action_dim == 4 and policy.config.proprio_dim == 29
+        results = json.loads((run / "results.json").read_text())
+        assert results["steps"] == 20 and results["episodes"] == 2 and 0 <= results["success_rate"] <= 1
+        assert (run / "training_curve.png").stat().st_size > 1000 and (run / "history.csv").is_file()
+
+        again = bc("env=PickCube", "+experiment=smoke", f"data.dir={demo_root}", f"checkpoint_dir={run}", "logger.backend=csv",
+                   "train.steps=25")
+        assert again.returncode == 0, again.stderr[-3000:]
+        assert "resumed" in again.stdout and "at step 20" in again.stdout
+        assert json.loads((run / "results.json").read_text())["steps"] == 25
+
+    @pytest.mark.parametrize(
+        "override,message",
+        [
+            ("env=PickSphere", "Could not find 'env/PickSphere'"),
+            ("train.steps=-5", "steps=-5 must be positive"),
+            ("data.demo_path=/nonexistent/demos.h5", "data.demo_path=/nonexistent/demos.h5 does not exist"),
+        ],
+    )
+    def test_bad_config_values(self, override, message, tmp_path):
+        result = bc("+experiment=smoke", override, f"checkpoint_dir={tmp_path}", f"data.dir={tmp_path}", timeout=120)
+        assert result.returncode != 0
+        assert message in result.stderr + result.stdout

@@ -1,0 +1,81 @@
+"""The BC loop on a real (tiny) motion-planned dataset: the loss falls, checkpoints resume exactly."""
+
+import pytest
+import torch
+
+from crl.data.dataset import load_demo_dataset
+from crl.modules import CompressorVLAPolicy
+from crl.modules.factory import load_config_group, policy_from_config
+from crl.trainer import BCTrainer, TrainConfig, paper_schedule, random_shift
+
+
+def make_trainer(cache, run_dir, **cfg):
+    torch.manual_seed(0)
+    dataset = load_demo_dataset(cache, chunk_size=8)
+    policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=4, proprio_dim=29)
+    defaults = dict(steps=40, batch_size=8, warmup_steps=5, eval_every=10_000, checkpoint_every=10_000, log_every=10)
+    return BCTrainer(policy, dataset, TrainConfig(**{**defaults, **cfg}), run_dir=run_dir, task="PickCube")
+
+
+class TestBCTrainer:
+    def test_loss_falls_on_a_small_dataset(self, smoke_cache, tmp_path):
+        trainer = make_trainer(smoke_cache, tmp_path, batch_size=32, random_shift=0, lr=1e-3, steps=150)
+        losses = [trainer.train_step() for _ in range(120)]
+        assert sum(losses[-10:]) / 10 < 0.6 * sum(losses[:10]) / 10, losses[::5]
+
+    def test_resume_continues_at_the_saved_step(self, smoke_cache, tmp_path):
+        first = make_trainer(smoke_cache, tmp_path)
+        for _ in range(6):
+            first.train_step()
+        first.save_checkpoint()
+        continued = [first.train_step() for _ in range(3)]
+
+        second = make_trainer(smoke_cache, tmp_path)  # fresh weights, then the checkpoint
+        assert second.maybe_resume() and second.step == 6
+        a, b = first.optimizer.state_dict(), second.optimizer.state_dict()
+        assert a["param_groups"][0]["lr"] != 0
+        resumed = [second.train_step() for _ in range(3)]
+        assert resumed == pytest.approx(continued, rel=1e-5)  # same data order, weights and optimizer moments
+        assert second.scheduler.last_epoch == first.scheduler.last_epoch
+
+    def test_checkpoint_is_a_loadable_policy(self, smoke_cache, tmp_path):
+        trainer = make_trainer(smoke_cache, tmp_path)
+        trainer.train_step()
+        path = trainer.save_checkpoint()
+        trainer.save_checkpoint()  # replacing it leaves one complete checkpoint
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["last"]
+        loaded = CompressorVLAPolicy.from_pretrained(path / "policy")
+        torch.testing.assert_close(loaded.model.action_std, trainer.policy.model.action_std)  # stats travel along
+
+
+class TestSchedule:
+    def test_paper_shape(self):
+        cfg = TrainConfig(steps=300, warmup_steps=10, decay_at=2 / 3, decay_factor=0.1, lr=5e-4)
+        opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=cfg.lr)
+        sched = paper_schedule(opt, cfg)
+        lrs = []
+        for _ in range(300):
+            lrs.append(opt.param_groups[0]["lr"])
+            opt.step()
+            sched.step()
+        assert lrs[0] == pytest.approx(5e-5) and lrs[10] == pytest.approx(5e-4) and lrs[199] == pytest.approx(5e-4)
+        assert lrs[200] == pytest.approx(5e-5)
+
+    def test_bad_values(self):
+        with pytest.raises(ValueError, match="steps=-1 must be positive"):
+            TrainConfig(steps=-1)
+        with pytest.raises(ValueError, match="optim.lr=0"):
+            TrainConfig(lr=0)
+
+
+class TestRandomShift:
+    def test_shifts_within_pad(self):
+        images = torch.randint(0, 256, (16, 3, 32, 32), dtype=torch.uint8)
+        out = random_shift(images, 4, torch.Generator().manual_seed(0))
+        assert out.shape == images.shape and out.dtype == torch.uint8
+        assert not torch.equal(out, images)
+        assert torch.equal(random_shift(images, 0), images)
+        # the centre of a shifted image is a translated copy of the original
+        centre = out[:, :, 8:24, 8:24]
+        found = [any(torch.equal(centre[i], images[i, :, 8 + dy : 24 + dy, 8 + dx : 24 + dx]) for dy in range(-4, 5) for dx in range(-4, 5)) for i in range(16)]
+        assert all(found)
