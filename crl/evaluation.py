@@ -36,6 +36,7 @@ def evaluate(
     env=None,
     env_kwargs: dict | None = None,
     progress: bool = True,
+    record: int = 0,
 ) -> dict:
     """Run ``episodes`` episodes on seeds ``seed, seed+1, ...`` and report success.
 
@@ -45,6 +46,8 @@ def evaluate(
         replan_interval: steps of each chunk executed before re-planning (None: the whole chunk).
         exclude_seeds: seeds that must not be evaluated on (the demos'): overlapping is an error.
         env: an env to reuse (built with ``ignore_terminations=not stop_on_success``); else one is made.
+        record: keep the camera frames of the first ``record`` episodes (``frames`` in the result:
+            one ``{camera: uint8 (T+1, 3, H, W)}`` per episode).
 
     Returns:
         ``success_rate`` (success once), ``success_at_end``, ``episodes``, ``mean_episode_length``,
@@ -63,7 +66,7 @@ def evaluate(
     latencies: list[float] = []
     timer = policy.register_forward_pre_hook(lambda *a: latencies.append(-time.perf_counter()))
     timer_end = policy.register_forward_hook(lambda *a: latencies.__setitem__(-1, latencies[-1] + time.perf_counter()))
-    success_once, success_end, lengths = [], [], []
+    success_once, success_end, lengths, recorded = [], [], [], []
     was_training = policy.training
     policy.eval()
     try:
@@ -75,6 +78,11 @@ def evaluate(
             success_once.append(bool(success.any()))
             success_end.append(bool(success[-1]))
             lengths.append(int(td.shape[-1]))
+            if len(recorded) < record:
+                recorded.append({
+                    c: torch.cat([td[(*keys.IMAGE_KEY, c)][:1], td[("next", *keys.IMAGE_KEY, c)]])
+                    for c in policy.config.cameras
+                })
     finally:
         timer.remove()
         timer_end.remove()
@@ -90,4 +98,5 @@ def evaluate(
         "policy_latency_ms": 1e3 * sum(latencies) / max(len(latencies), 1),
         "seeds": seeds,
         "success_per_episode": success_once,
+        "frames": recorded,
     }

@@ -1,0 +1,58 @@
+"""scripts/rollout_eval.py on a tiny checkpoint: JSON fields, real media files, clear errors."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import imageio.v2 as imageio
+import pytest
+import torch
+from PIL import Image
+
+from crl.modules.factory import load_config_group, policy_from_config
+
+ROOT = Path(__file__).resolve().parents[2]
+FIELDS = {"success_rate", "success_at_end", "episodes", "mean_episode_length", "policy_latency_ms", "actions_per_s",
+          "visual_tokens", "gflops_per_chunk", "seeds", "checkpoint", "videos", "attention_maps"}
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=4, proprio_dim=29)
+    return policy.save_pretrained(tmp_path_factory.mktemp("ckpt") / "policy")
+
+
+def rollout_eval(*overrides):
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "rollout_eval.py"), *overrides], capture_output=True,
+                          text=True, timeout=600, cwd=ROOT)
+
+
+class TestRolloutEval:
+    def test_two_episodes_end_to_end(self, checkpoint, tmp_path):
+        out = tmp_path / "results.json"
+        result = rollout_eval(f"checkpoint={checkpoint}", "env=PickCube", "episodes=2", "seed=1000000", f"output={out}",
+                              "videos=1", "attention_steps=[0,5]", "env.max_episode_steps=20")
+        assert result.returncode == 0, result.stderr[-3000:]
+        report = json.loads(out.read_text())
+        assert FIELDS <= set(report)
+        assert report["episodes"] == 2 and report["seeds"] == [1000000, 1000001] and report["visual_tokens"] == 32
+        assert report["actions_per_s"] == pytest.approx(8 / (report["policy_latency_ms"] / 1e3))
+        gif = imageio.mimread(report["videos"][0])
+        assert len(gif) > 5 and gif[0].shape[0] > 64 and gif[0].std() > 5  # enlarged, captioned, not blank
+        for png in report["attention_maps"]:
+            image = Image.open(png)
+            assert image.size[0] > 300 and (Image.open(png).convert("L").getextrema()[1] > 0)
+        assert "success_rate" in result.stdout
+
+    def test_missing_checkpoint(self, tmp_path):
+        result = rollout_eval(f"checkpoint={tmp_path}/nope", "episodes=1")
+        assert result.returncode != 0 and f"checkpoint={tmp_path}/nope does not exist" in result.stderr
+
+    def test_action_size_mismatch_names_both(self, tmp_path):
+        policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=8, proprio_dim=29)
+        path = policy.save_pretrained(tmp_path / "bimanual")
+        result = rollout_eval(f"checkpoint={path}", "env=PickCube", "episodes=1")
+        assert result.returncode != 0
+        assert "predicts 8-D actions" in result.stderr and "PickCube takes 4-D actions" in result.stderr

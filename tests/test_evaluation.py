@@ -1,0 +1,27 @@
+"""Closed-loop evaluation on the real simulator: determinism and seed bookkeeping."""
+
+import pytest
+import torch
+
+from crl.evaluation import evaluate
+from crl.modules.factory import load_config_group, policy_from_config
+
+
+@pytest.fixture(scope="module")
+def policy():
+    torch.manual_seed(0)
+    return policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=4, proprio_dim=29)
+
+
+class TestEvaluate:
+    def test_same_policy_and_seed_same_episodes(self, policy):
+        runs = [evaluate(policy, "PickCube", episodes=1, seed=1000007, record=1, progress=False,
+                         env_kwargs=dict(max_episode_steps=12)) for _ in range(2)]
+        assert runs[0]["seeds"] == runs[1]["seeds"] == [1000007]
+        assert torch.equal(runs[0]["frames"][0]["base_camera"], runs[1]["frames"][0]["base_camera"])
+        assert runs[0]["frames"][0]["base_camera"].shape == (13, 3, 64, 64)
+        assert runs[0]["policy_latency_ms"] > 0
+
+    def test_demo_seeds_are_refused(self, policy):
+        with pytest.raises(ValueError, match=r"evaluation seeds \[3\]"):
+            evaluate(policy, "PickCube", episodes=2, seed=2, exclude_seeds=[0, 1, 3], progress=False)
