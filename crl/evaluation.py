@@ -37,6 +37,7 @@ def evaluate(
     env_kwargs: dict | None = None,
     progress: bool = True,
     record: int = 0,
+    num_envs: int = 1,
 ) -> dict:
     """Run ``episodes`` episodes on seeds ``seed, seed+1, ...`` and report success.
 
@@ -48,6 +49,8 @@ def evaluate(
         env: an env to reuse (built with ``ignore_terminations=not stop_on_success``); else one is made.
         record: keep the camera frames of the first ``record`` episodes (``frames`` in the result:
             one ``{camera: uint8 (T+1, 3, H, W)}`` per episode).
+        num_envs: simulator processes (spawned; one simulator each). Each takes a contiguous block
+            of the seeds, so the results equal a single-process run's.
 
     Returns:
         ``success_rate`` (success once), ``success_at_end``, ``episodes``, ``mean_episode_length``,
@@ -57,6 +60,9 @@ def evaluate(
     overlap = sorted(set(seeds) & set(exclude_seeds))
     if overlap:
         raise ValueError(f"evaluation seeds {overlap[:5]}... are demo seeds: evaluate on seeds the demos did not use")
+    if num_envs > 1 and episodes > 1:
+        return _evaluate_in_processes(policy, task, seeds, num_envs, record=record, replan_interval=replan_interval,
+                                      stop_on_success=stop_on_success, env_kwargs=env_kwargs)
     own_env = env is None
     if own_env:
         size = policy.config.vision.image_size
@@ -99,4 +105,40 @@ def evaluate(
         "seeds": seeds,
         "success_per_episode": success_once,
         "frames": recorded,
+    }
+
+
+def _worker(job: dict) -> dict:
+    import warnings
+
+    warnings.filterwarnings("ignore")
+    torch.set_num_threads(1)
+    policy = CompressorVLAPolicy.from_pretrained(job.pop("checkpoint"))
+    return evaluate(policy, progress=False, **job)
+
+
+def _evaluate_in_processes(policy, task, seeds, num_envs, *, record, **kwargs) -> dict:
+    import multiprocessing as mp
+    import tempfile
+
+    num_envs = min(num_envs, len(seeds))
+    bounds = [round(i * len(seeds) / num_envs) for i in range(num_envs + 1)]
+    blocks = [seeds[a:b] for a, b in zip(bounds, bounds[1:])]
+    with tempfile.TemporaryDirectory(prefix="crl-eval-") as tmp:
+        checkpoint = policy.save_pretrained(f"{tmp}/policy")
+        jobs = [dict(checkpoint=str(checkpoint), task=task, episodes=len(b), seed=b[0], record=record if i == 0 else 0, **kwargs)
+                for i, b in enumerate(blocks)]
+        with mp.get_context("spawn").Pool(num_envs) as pool:
+            parts = list(tqdm(pool.imap(_worker, jobs), total=len(jobs), desc=f"evaluating on {task} in {num_envs} processes"))
+    n = len(seeds)
+    per_episode = [s for part in parts for s in part["success_per_episode"]]
+    return {
+        "success_rate": sum(per_episode) / n,
+        "success_at_end": sum(p["success_at_end"] * p["episodes"] for p in parts) / n,
+        "episodes": n,
+        "mean_episode_length": sum(p["mean_episode_length"] * p["episodes"] for p in parts) / n,
+        "policy_latency_ms": sum(p["policy_latency_ms"] for p in parts) / len(parts),
+        "seeds": [s for part in parts for s in part["seeds"]],
+        "success_per_episode": per_episode,
+        "frames": parts[0]["frames"],
     }

@@ -16,7 +16,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from crl.envs import TASKS, env_from_config, get_task
+from crl.envs import TASKS, get_task, make_env
 from crl.evaluation import evaluate
 from crl.modules import CompressorVLAPolicy
 from crl.modules.flops import count_macs
@@ -43,16 +43,22 @@ def main(cfg: DictConfig) -> None:
     torch.manual_seed(0)
     policy = CompressorVLAPolicy.from_pretrained(checkpoint).eval()
     task = get_task(cfg.env.id)
-    env_cfg = {**OmegaConf.to_container(cfg.env, resolve=True), "num_envs": 1, "image_size": policy.config.vision.image_size,
-               "cameras": policy.config.cameras, "ignore_terminations": cfg.full_episodes}
-    env = env_from_config(env_cfg)
+    env_kwargs = {k: v for k, v in OmegaConf.to_container(cfg.env, resolve=True).items()
+                  if k not in ("id", "num_envs", "image_size", "cameras", "ignore_terminations") and v is not None}
+    env = make_env(cfg.env.id, image_size=policy.config.vision.image_size, cameras=policy.config.cameras,
+                   ignore_terminations=cfg.full_episodes, **env_kwargs)
     if env.action_spec.shape[-1] != policy.config.action_dim:
         env.close()
         raise ValueError(f"checkpoint {checkpoint} predicts {policy.config.action_dim}-D actions; "
                          f"env {cfg.env.id} takes {env.action_spec.shape[-1]}-D actions")
+    if cfg.env.num_envs > 1:  # several simulator processes, each with its own env
+        env.close()
+        env = None
     result = evaluate(policy, cfg.env.id, episodes=cfg.episodes, seed=cfg.seed, replan_interval=cfg.replan_interval,
-                      stop_on_success=not cfg.full_episodes, env=env, record=max(cfg.videos, 1))
-    env.close()
+                      stop_on_success=not cfg.full_episodes, env=env, env_kwargs=env_kwargs, record=max(cfg.videos, 1),
+                      num_envs=cfg.env.num_envs)
+    if env is not None:
+        env.close()
     macs = count_macs(policy.config, text_tokens=len(policy.model.instructions([task.instruction])[1][0]))
     chunk = policy.config.chunk_size
     report = {

@@ -25,3 +25,12 @@ class TestEvaluate:
     def test_demo_seeds_are_refused(self, policy):
         with pytest.raises(ValueError, match=r"evaluation seeds \[3\]"):
             evaluate(policy, "PickCube", episodes=2, seed=2, exclude_seeds=[0, 1, 3], progress=False)
+
+    def test_several_processes_give_the_single_process_results(self, policy):
+        kwargs = dict(episodes=3, seed=1000010, record=1, progress=False, env_kwargs=dict(max_episode_steps=6))
+        single = evaluate(policy, "PickCube", **kwargs)
+        multi = evaluate(policy, "PickCube", num_envs=2, **kwargs)
+        assert multi["seeds"] == single["seeds"] == [1000010, 1000011, 1000012]
+        assert multi["success_per_episode"] == single["success_per_episode"]
+        assert multi["mean_episode_length"] == single["mean_episode_length"]
+        assert torch.equal(multi["frames"][0]["base_camera"], single["frames"][0]["base_camera"])

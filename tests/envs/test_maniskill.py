@@ -48,7 +48,8 @@ class TestManiSkillEnv:
             check_env_specs(env, seed=0)
             spec = get_task(task)
             assert tuple(env.observation_spec[keys.IMAGE_KEY].keys()) == spec.cameras
-            assert env.action_spec.shape[-1] == 4 * spec.num_agents  # pd_ee_delta_pos: xyz + gripper per arm
+            per_arm = {"pd_ee_delta_pos": 4, "pd_ee_delta_pose": 7}[spec.control_mode]  # xyz (+ rotation) + gripper
+            assert env.action_spec.shape[-1] == per_arm * spec.num_agents
         finally:
             env.close()
 
