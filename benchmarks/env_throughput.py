@@ -24,6 +24,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from crl.io import write_text_atomic  # noqa: E402
+
 
 def _measure(impl: str, task: str, obs_mode: str, steps: int, image_size: int, queue) -> None:
     import warnings
@@ -123,10 +125,7 @@ def main() -> None:
             f"{r['obs_mode']:>6} {r['raw_steps_per_s']:12.1f} {r['crl_steps_per_s']:12.1f} {r['crl_over_raw']:8.3f} "
             f"{r['wrapper_overhead_pct']:8.1f}% {r['raw_peak_rss_mb']:11.0f} {r['crl_peak_rss_mb']:11.0f}"
         )
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.output.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps({"rows": rows}, indent=2))
-    os.replace(tmp, args.output)
+    write_text_atomic(args.output, json.dumps({"rows": rows}, indent=2))
     print(f"wrote {args.output}")
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import sys
 import time
@@ -22,6 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
+from crl.io import write_text_atomic  # noqa: E402
 from crl.modules.factory import load_config_group, policy_from_config  # noqa: E402
 from crl.modules.flops import count_macs  # noqa: E402
 
@@ -89,10 +89,8 @@ def main() -> None:
     for r in rows:
         print(f"{r['variant']:>8} {r['visual_tokens']:>6} {r['latency_ms']:10.2f} {r['latency_ms_p90']:7.2f} {r['actions_per_s']:9.1f} {r['gmacs_per_chunk']:7.3f} {r['parameters']:9d}")
     print(f"stc_src / none latency: {ratio:.3f}")
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.output.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps({"model": args.model, "threads": args.threads, "rows": rows, "stc_src_over_none_latency": ratio}, indent=2))
-    os.replace(tmp, args.output)
+    write_text_atomic(args.output, json.dumps(
+        {"model": args.model, "threads": args.threads, "rows": rows, "stc_src_over_none_latency": ratio}, indent=2))
     print(f"wrote {args.output}")
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import csv
 import os
 import random
-import shutil
 import tempfile
 import time
 from dataclasses import asdict, dataclass
@@ -23,6 +22,7 @@ from tqdm import tqdm
 from crl import keys
 from crl.data.dataset import DemoDataset
 from crl.evaluation import EVAL_SEED_BASE, evaluate
+from crl.io import replace_directory
 from crl.modules.policy import CompressorVLAPolicy
 from crl.modules.vla import CompressorVLA
 from crl.objectives import ChunkBCLoss
@@ -131,15 +131,7 @@ class BCTrainer:
             },
             staging / TRAINER_STATE,
         )
-        final = self.last_checkpoint
-        if final.exists():
-            old = self.run_dir / f".old-{os.getpid()}"
-            os.replace(final, old)
-            os.replace(staging, final)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(staging, final)
-        return final
+        return replace_directory(staging, self.last_checkpoint)
 
     def maybe_resume(self) -> bool:
         """Load the last checkpoint of this run directory, if any. True when resumed."""

@@ -9,7 +9,6 @@ checkpoint of checkpoint_dir, and ends with the success rate over eval.episodes 
 """
 
 import json
-import os
 import time
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from crl.io import write_text_atomic
 from crl import keys
 from crl.data.dataset import DemoDatasetSpec, build_demo_dataset, load_demo_dataset
 from crl.envs import get_task
@@ -70,9 +70,7 @@ def main(cfg: DictConfig) -> None:
                    "total": time.perf_counter() - started},
         "checkpoint": str(trainer.last_checkpoint / "policy"), "config": OmegaConf.to_container(cfg, resolve=True),
     }
-    tmp = run_dir / "results.json.tmp"
-    tmp.write_text(json.dumps(results, indent=2))
-    os.replace(tmp, run_dir / "results.json")
+    write_text_atomic(run_dir / "results.json", json.dumps(results, indent=2))
     print(f"success rate {final['success_rate']:.1%} over {final['episodes']} episodes "
           f"(seeds {final['seeds'][0]}..{final['seeds'][-1]})")
     print(f"checkpoint: {trainer.last_checkpoint / 'policy'}")

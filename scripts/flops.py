@@ -9,12 +9,12 @@ and writes rows {variant, k, w, tokens, tflops, ratio_to_none, ...}. Units: tera
 """
 
 import json
-import os
 from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig
 
+from crl.io import write_text_atomic
 from crl.modules.factory import load_config_group, policy_config
 from crl.modules.flops import count_macs
 
@@ -102,10 +102,7 @@ def main(cfg: DictConfig) -> None:
         )
     print(f"\nunit: {unit(none)}")
     output = Path(hydra.utils.to_absolute_path(cfg.output))
-    output.parent.mkdir(parents=True, exist_ok=True)
-    tmp = output.with_suffix(output.suffix + ".tmp")
-    tmp.write_text(json.dumps({"unit": unit(none), "text_tokens": cfg.text_tokens, "rows": rows}, indent=2))
-    os.replace(tmp, output)
+    write_text_atomic(output, json.dumps({"unit": unit(none), "text_tokens": cfg.text_tokens, "rows": rows}, indent=2))
     print(f"wrote {output}")
 
 

@@ -9,13 +9,13 @@ attention over camera frames, for the task's instruction and a contrasting one.
 """
 
 import json
-import os
 from pathlib import Path
 
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from crl.io import write_text_atomic
 from crl.envs import TASKS, get_task, make_env
 from crl.evaluation import evaluate
 from crl.modules import CompressorVLAPolicy
@@ -87,9 +87,7 @@ def main(cfg: DictConfig) -> None:
             report["attention_maps"].append(str(attention_figure(
                 policy, frames, [task.instruction, contrast], media / f"attention_step{t}.png",
                 title=f"{cfg.env.id}, seed {result['seeds'][0]}, step {t}")))
-    tmp = output.with_suffix(output.suffix + ".tmp")
-    tmp.write_text(json.dumps(report, indent=2))
-    os.replace(tmp, output)
+    write_text_atomic(output, json.dumps(report, indent=2))
     width = max(len(k) for k in report)
     for key in ("checkpoint", "task", "success_rate", "success_at_end", "episodes", "mean_episode_length",
                 "policy_latency_ms", "actions_per_s", "visual_tokens", "gflops_per_chunk"):

@@ -33,7 +33,7 @@ class TestBCTrainer:
         second = make_trainer(smoke_cache, tmp_path)  # fresh weights, then the checkpoint
         assert second.maybe_resume() and second.step == 6
         a, b = first.optimizer.state_dict(), second.optimizer.state_dict()
-        assert a["param_groups"][0]["lr"] != 0
+        assert a["param_groups"][0]["lr"] == b["param_groups"][0]["lr"] != 0
         resumed = [second.train_step() for _ in range(3)]
         assert resumed == pytest.approx(continued, rel=1e-5)  # same data order, weights and optimizer moments
         assert second.scheduler.last_epoch == first.scheduler.last_epoch

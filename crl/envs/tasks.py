@@ -7,7 +7,7 @@ finish, and which cameras to render.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 __all__ = ["TaskSpec", "TASKS", "get_task"]
 

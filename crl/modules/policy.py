@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import os
 
-import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
@@ -86,7 +85,10 @@ class CompressorVLAEncoder(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch_shape = tensordict.batch_size
         n = batch_shape.numel()
-        images = {key[-1]: _get(tensordict, key, self).reshape(n, *_get(tensordict, key, self).shape[len(batch_shape):]) for key in self.in_keys[:-1]}
+        images = {}
+        for key in self.in_keys[:-1]:
+            image = _get(tensordict, key, self)
+            images[key[-1]] = image.reshape(n, *image.shape[len(batch_shape):])
         tokens, weights = self.model.encode(images, _instructions(tensordict, n, self), need_weights=self.return_attention)
         tensordict.set(keys.VISUAL_TOKENS_KEY, tokens.reshape(*batch_shape, *tokens.shape[1:]))
         if self.return_attention:

@@ -24,6 +24,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from crl.io import replace_directory
 from crl.modules.compressor import MLPProjector, SemanticTaskCompressor, SpatialRefinementCompressor, TokenCompressor
 from crl.modules.config import PolicyConfig
 from crl.modules.heads import L1RegressionActionHead, ProprioProjector
@@ -187,14 +188,7 @@ class CompressorVLA(nn.Module):
         state = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
         save_file(state, str(staging / WEIGHTS_FILE))
         self.tokenizer.save_pretrained(str(staging / TOKENIZER_DIR))
-        if directory.exists():  # replace an older save only once the new one is complete
-            old = directory.with_name(f".{directory.name}.old")
-            os.replace(directory, old)
-            os.replace(staging, directory)
-            _rmtree(old)
-        else:
-            os.replace(staging, directory)
-        return directory
+        return replace_directory(staging, directory)
 
     @classmethod
     def from_pretrained(cls, directory: str | os.PathLike) -> CompressorVLA:
@@ -290,8 +284,3 @@ def _apply_finetune(model: nn.Module, part_cfg, config: PolicyConfig, *, loaded:
     lora = LoraConfig(r=config.lora_rank, lora_alpha=config.lora_alpha, lora_dropout=0.0, target_modules="all-linear")
     return get_peft_model(model, lora)
 
-
-def _rmtree(path: Path) -> None:
-    import shutil
-
-    shutil.rmtree(path, ignore_errors=True)

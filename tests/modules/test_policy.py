@@ -5,8 +5,7 @@ import torch
 from tensordict import TensorDict
 
 from crl import keys
-from crl.modules import VARIANTS, CompressorVLA, CompressorVLAPolicy, PolicyConfig
-from crl.modules.language import build_byte_tokenizer
+from crl.modules import VARIANTS, CompressorVLAPolicy, PolicyConfig
 
 PICK, PUSH = "pick up the red cube and move it to the goal", "push the blue cube to the red and white target"
 
