@@ -67,7 +67,8 @@ def evaluate(
     if own_env:
         size = policy.config.vision.image_size
         env = make_env(task, image_size=size, cameras=policy.config.cameras, ignore_terminations=not stop_on_success, **(env_kwargs or {}))
-    env = with_init_tracker(env) if not hasattr(env, "transform") else env
+    if "is_init" not in env.observation_spec.keys():  # chunked actors need InitTracker's flag
+        env = with_init_tracker(env)
     actor = make_closed_loop_actor(policy, replan_interval)
     latencies: list[float] = []
     timer = policy.register_forward_pre_hook(lambda *a: latencies.append(-time.perf_counter()))
