@@ -27,7 +27,7 @@ optim:
   grad_clip: 1.0
 
 train:
-  steps: 8000
+  steps: 4000
   warmup_steps: 500
   decay_at: 0.667
   decay_factor: 0.1
@@ -42,6 +42,7 @@ eval:
   episodes: 100
   seed: 1000000          # demos use seeds from 0 up
   full_episodes: false   # true: run every episode to its limit (adds success_at_end); false: stop at success
+  num_envs: 2            # simulator processes for evaluation (one per core), also used by train.eval_every
 
 logger:
   backend: wandb         # wandb (offline) + csv, or csv

@@ -57,6 +57,8 @@ def evaluate(
         ``policy_latency_ms`` (per chunk), ``seeds``.
     """
     seeds = list(range(seed, seed + episodes))
+    if policy.config.camera_views is not None:  # render what the policy was trained on
+        env_kwargs = {"camera_views": policy.config.camera_views, **(env_kwargs or {})}
     overlap = sorted(set(seeds) & set(exclude_seeds))
     if overlap:
         raise ValueError(f"evaluation seeds {overlap[:5]}... are demo seeds: evaluate on seeds the demos did not use")

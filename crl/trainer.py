@@ -76,13 +76,10 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | No
     if pad <= 0:
         return images
     batch, _, height, width = images.shape
-    padded = torch.nn.functional.pad(images.float(), (pad,) * 4, mode="replicate")
-    dx = torch.randint(0, 2 * pad + 1, (batch,), generator=generator)
-    dy = torch.randint(0, 2 * pad + 1, (batch,), generator=generator)
-    rows = (torch.arange(height)[None] + dy[:, None])[:, None, :, None]  # (B, 1, H, 1)
-    cols = (torch.arange(width)[None] + dx[:, None])[:, None, None, :]  # (B, 1, 1, W)
-    out = padded[torch.arange(batch)[:, None, None, None], torch.arange(3)[None, :, None, None], rows, cols]
-    return out.to(images.dtype)
+    padded = torch.nn.functional.pad(images.float(), (pad,) * 4, mode="replicate").to(images.dtype)
+    dx = torch.randint(0, 2 * pad + 1, (batch,), generator=generator).tolist()
+    dy = torch.randint(0, 2 * pad + 1, (batch,), generator=generator).tolist()
+    return torch.stack([padded[i, :, y : y + height, x : x + width] for i, (x, y) in enumerate(zip(dx, dy))])
 
 
 class BCTrainer:
@@ -94,8 +91,9 @@ class BCTrainer:
     """
 
     def __init__(self, policy: CompressorVLAPolicy, dataset: DemoDataset, cfg: TrainConfig, *, run_dir, task: str,
-                 seed: int = 0, logger=None):
+                 seed: int = 0, logger=None, env_kwargs: dict | None = None, eval_processes: int = 1):
         self.policy, self.dataset, self.cfg, self.task, self.seed = policy, dataset, cfg, task, seed
+        self.env_kwargs, self.eval_processes = env_kwargs or {}, eval_processes
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.logger = logger
@@ -169,7 +167,8 @@ class BCTrainer:
     def evaluate(self, episodes: int, *, stop_on_success: bool, seed: int = EVAL_SEED_BASE) -> dict:
         return evaluate(
             self.policy, self.task, episodes=episodes, seed=seed, replan_interval=self.cfg.replan_interval,
-            stop_on_success=stop_on_success, exclude_seeds=self.dataset.seeds,
+            stop_on_success=stop_on_success, exclude_seeds=self.dataset.seeds, env_kwargs=self.env_kwargs,
+            num_envs=self.eval_processes,
         )
 
     def log(self, row: dict) -> None:

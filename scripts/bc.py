@@ -38,6 +38,7 @@ def main(cfg: DictConfig) -> None:
     spec = DemoDatasetSpec(
         task=cfg.env.id, num_demos=cfg.data.num_demos, image_size=cfg.env.image_size, frame_stride=cfg.data.frame_stride,
         control_mode=cfg.env.control_mode, cameras=cfg.env.cameras, robot_uids=cfg.env.robot_uids,
+        camera_views=OmegaConf.to_container(cfg.env.camera_views) if cfg.env.camera_views is not None else None,
         demo_path=hydra.utils.to_absolute_path(cfg.data.demo_path) if cfg.data.demo_path else None,
     )
     cache = build_demo_dataset(spec, hydra.utils.to_absolute_path(cfg.data.dir), num_procs=cfg.data.num_procs)
@@ -46,17 +47,20 @@ def main(cfg: DictConfig) -> None:
 
     policy = policy_from_config(
         cfg.model, cfg.compressor, action_dim=dataset.data[keys.ACTION_CHUNK_KEY].shape[-1],
-        proprio_dim=dataset.data[keys.STATE_KEY].shape[-1], cameras=list(spec.cameras),
+        proprio_dim=dataset.data[keys.STATE_KEY].shape[-1], cameras=list(spec.cameras), camera_views=spec.camera_views,
     )
     logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project)
-    trainer = BCTrainer(policy, dataset, train_cfg, run_dir=run_dir, task=cfg.env.id, seed=cfg.seed, logger=logger)
+    # evaluation envs see what the demos saw: the same cameras, views and control mode
+    env_kwargs = {"camera_views": spec.camera_views, "control_mode": spec.control_mode, "robot_uids": spec.robot_uids}
+    trainer = BCTrainer(policy, dataset, train_cfg, run_dir=run_dir, task=cfg.env.id, seed=cfg.seed, logger=logger,
+                        env_kwargs=env_kwargs, eval_processes=cfg.eval.num_envs)
     trainer.maybe_resume()
     trainer.run()
     train_done = time.perf_counter()
 
     final = evaluate(policy, cfg.env.id, episodes=cfg.eval.episodes, seed=cfg.eval.seed,
                      replan_interval=cfg.train.replan_interval, exclude_seeds=dataset.seeds,
-                     stop_on_success=not cfg.eval.full_episodes)
+                     stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
     write_history_csv(trainer.history, run_dir / "history.csv")
     plot_history(trainer.history, run_dir / "training_curve.png")
     results = {

@@ -45,6 +45,8 @@ def main(cfg: DictConfig) -> None:
     task = get_task(cfg.env.id)
     env_kwargs = {k: v for k, v in OmegaConf.to_container(cfg.env, resolve=True).items()
                   if k not in ("id", "num_envs", "image_size", "cameras", "ignore_terminations") and v is not None}
+    if policy.config.camera_views is not None:  # what the policy was trained to see, unless overridden
+        env_kwargs.setdefault("camera_views", policy.config.camera_views)
     env = make_env(cfg.env.id, image_size=policy.config.vision.image_size, cameras=policy.config.cameras,
                    ignore_terminations=cfg.full_episodes, **env_kwargs)
     if env.action_spec.shape[-1] != policy.config.action_dim:

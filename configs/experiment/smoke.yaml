@@ -14,4 +14,5 @@ train:
 optim:
   batch_size: 8
 eval:
+  num_envs: 1
   episodes: 2

@@ -4,7 +4,7 @@
 tools, :mod:`crl.data.demos`) -> rendering of every ``frame_stride``-th step from the recorded
 simulator states (in spawned worker processes, one simulator each) -> a memory-mapped TensorDict.
 The cache directory is named by everything that changes the data (task, number of demos, control
-mode, cameras, resolution, stride, robot, source file); it is assembled under a temporary name and
+mode, cameras and their views, resolution, stride, robot, source file); it is assembled under a temporary name and
 renamed into place only when complete, so an interrupted run leaves nothing a later run mistakes
 for a finished cache.
 
@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from crl import keys
 from crl.data.demos import convert_demos, demo_seeds, plan_demos
-from crl.envs.tasks import get_task
+from crl.envs.tasks import get_task, normalise_camera_views
 
 __all__ = ["DemoDatasetSpec", "DemoDataset", "build_demo_dataset", "load_demo_dataset"]
 
@@ -47,6 +47,7 @@ class DemoDatasetSpec:
     control_mode: str | None = None  # None: the task's
     cameras: tuple[str, ...] | None = None  # None: the task's
     robot_uids: str | tuple[str, ...] | None = None  # None: the task's
+    camera_views: dict | None = None  # None: the task's (crl.envs.tasks.TaskSpec.camera_views)
     demo_path: str | None = None  # your own ManiSkill .h5 trajectories (with env states)
 
     def __post_init__(self):
@@ -55,6 +56,8 @@ class DemoDatasetSpec:
         object.__setattr__(self, "cameras", tuple(self.cameras or task.cameras))
         robot = self.robot_uids or task.robot_uids
         object.__setattr__(self, "robot_uids", tuple(robot) if isinstance(robot, list) else robot)
+        views = task.with_overrides(cameras=self.cameras).camera_views if self.camera_views is None else self.camera_views
+        object.__setattr__(self, "camera_views", normalise_camera_views(views, self.cameras))
         if self.num_demos < 1:
             raise ValueError(f"data.num_demos={self.num_demos} must be >= 1")
         if self.frame_stride < 1:
@@ -95,7 +98,8 @@ def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_p
     work = data_dir / f".partial-{spec.key}-{os.getpid()}"
     work.mkdir()
     timings = {}
-    task = get_task(spec.task, control_mode=spec.control_mode, cameras=spec.cameras, robot_uids=spec.robot_uids)
+    task = get_task(spec.task, control_mode=spec.control_mode, cameras=spec.cameras, robot_uids=spec.robot_uids,
+                    camera_views=spec.camera_views)
 
     if spec.demo_path:
         start = time.perf_counter()
@@ -233,7 +237,8 @@ def _init_worker(spec_fields: dict) -> None:
     from crl.envs import ManiSkillEnv
 
     spec = DemoDatasetSpec(**spec_fields)
-    _ENV = ManiSkillEnv(spec.task, image_size=spec.image_size, cameras=spec.cameras, control_mode=spec.control_mode, robot_uids=spec.robot_uids)
+    _ENV = ManiSkillEnv(spec.task, image_size=spec.image_size, cameras=spec.cameras, control_mode=spec.control_mode,
+                        robot_uids=spec.robot_uids, camera_views=spec.camera_views)
 
 
 def _render_episode(job: tuple[str, str, int]) -> dict:

@@ -266,8 +266,8 @@ class ManiSkillEnv(ManiSkillWrapper):
     Keyword Args:
         obs_mode: ``"rgb"`` (cameras + proprio) or ``"state"`` (ManiSkill's privileged state vector).
         image_size: camera resolution, an int or ``(height, width)``.
-        cameras, control_mode, max_episode_steps, robot_uids, instruction: override the task's
-            registered settings.
+        cameras, control_mode, max_episode_steps, robot_uids, instruction, camera_views: override
+            the task's registered settings (``camera_views``: see :class:`crl.envs.tasks.TaskSpec`).
         reward_mode: ManiSkill reward (``"sparse"``, ``"dense"``, ``"normalized_dense"``);
             ``None`` keeps ManiSkill's default.
         shader: camera shader; ``"minimal"`` is the fastest on the CPU renderer.
@@ -291,6 +291,7 @@ class ManiSkillEnv(ManiSkillWrapper):
         max_episode_steps: int | None = None,
         robot_uids: str | Sequence[str] | None = None,
         instruction: str | None = None,
+        camera_views: dict | None = None,
         reward_mode: str | None = None,
         shader: str = "minimal",
         ignore_terminations: bool = False,
@@ -303,6 +304,7 @@ class ManiSkillEnv(ManiSkillWrapper):
             max_episode_steps=max_episode_steps,
             robot_uids=robot_uids,
             instruction=instruction,
+            camera_views=camera_views,
         )
         overrides = {k: v for k, v in overrides.items() if v is not None}
         spec = task if isinstance(task, TaskSpec) else get_task(task)
@@ -320,7 +322,7 @@ class ManiSkillEnv(ManiSkillWrapper):
             control_mode=self.task.control_mode,
             max_episode_steps=self.task.max_episode_steps,
             robot_uids=self.task.robot_uids,
-            sensor_configs=dict(width=int(width), height=int(height), shader_pack=shader),
+            sensor_configs=dict(width=int(width), height=int(height), shader_pack=shader, **_sensor_views(self.task.camera_views)),
             sim_backend="physx_cpu",
             render_backend="cpu",
             num_envs=1,
@@ -365,6 +367,22 @@ def make_env(task: str | TaskSpec = "PickCube", *, num_envs: int = 1, **kwargs) 
         return ManiSkillEnv(task, **kwargs)
     # The CPU simulator allows one env per process; forked workers hang, spawned ones work.
     return ParallelEnv(num_envs, partial(ManiSkillEnv, task, **kwargs), mp_start_method="spawn")
+
+
+def _sensor_views(views: dict) -> dict:
+    """crl camera views -> ManiSkill per-camera ``sensor_configs`` entries (fov, look-at pose)."""
+    out = {}
+    for camera, view in views.items():
+        entry = {}
+        if "fov" in view:
+            entry["fov"] = view["fov"]
+        if "eye" in view:
+            configure_vulkan()  # before SAPIEN is first imported
+            from mani_skill.utils import sapien_utils
+
+            entry["pose"] = sapien_utils.look_at(view["eye"], view["target"])
+        out[camera] = entry
+    return out
 
 
 def _flatten_leaves(tree) -> torch.Tensor:

@@ -7,9 +7,45 @@ finish, and which cameras to render.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
+from typing import Mapping
 
-__all__ = ["TaskSpec", "TASKS", "get_task"]
+__all__ = ["TaskSpec", "TASKS", "get_task", "normalise_camera_views"]
+
+#: PickCube's base camera aimed at the cube's spawn area with a narrower field of view. ManiSkill's
+#: default view (fov 90 degrees, aimed 10 cm behind the spawn area) shows the 4 cm cube as ~2 px at
+#: 64 px; this one as ~5 px, for no extra rendering or model cost. The gripper, the table and the
+#: whole spawn area stay in view; the goal (not rendered by ManiSkill) is in the proprio state.
+PICK_CUBE_VIEW = {"base_camera": {"fov": 0.9, "eye": [0.3, 0.0, 0.6], "target": [0.0, 0.0, 0.05]}}
+
+
+def normalise_camera_views(views: Mapping[str, Mapping] | None, cameras) -> dict:
+    """``views`` checked and in one canonical form (floats, lists), so equal views compare and
+    hash equal in cache keys. Unknown cameras or fields are errors naming what is expected."""
+    out = {}
+    for camera, view in dict(views or {}).items():
+        if camera not in cameras:
+            raise ValueError(f"camera_views names camera {camera!r}; the task renders {list(cameras)}")
+        view = dict(view)
+        unknown = sorted(set(view) - {"fov", "eye", "target"})
+        if unknown:
+            raise ValueError(f"camera_views[{camera!r}] has unknown field(s) {unknown}; expected fov, eye, target")
+        if ("eye" in view) != ("target" in view):
+            raise ValueError(f"camera_views[{camera!r}] needs both eye and target (the camera looks from eye at target)")
+        clean = {}
+        if view.get("fov") is not None:
+            fov = float(view["fov"])
+            if not 0 < fov < 3.14:
+                raise ValueError(f"camera_views[{camera!r}].fov={fov} must be in (0, pi) radians")
+            clean["fov"] = fov
+        for name in ("eye", "target"):
+            if view.get(name) is not None:
+                point = [float(v) for v in view[name]]
+                if len(point) != 3:
+                    raise ValueError(f"camera_views[{camera!r}].{name}={view[name]} must be 3 numbers [x, y, z]")
+                clean[name] = point
+        out[camera] = clean
+    return out
 
 
 @dataclass(frozen=True)
@@ -29,6 +65,8 @@ class TaskSpec:
         robot_uids: ManiSkill robot(s). ``"panda"`` has no wrist camera; ``"panda_wristcam"``
             adds ``hand_camera`` at ~50 ms per frame on the CPU renderer.
         num_agents: arms in the scene; the bimanual tasks flatten their per-agent action dict.
+        camera_views: per-camera view changes, ``{camera: {"fov": radians, "eye": [x, y, z],
+            "target": [x, y, z]}}`` (eye and target together); empty keeps ManiSkill's cameras.
 
     The two-robot tasks register ``panda_wristcam`` arms only; crl defaults them to ``panda``
     (same kinematics, no wrist cameras to render: ~3x faster on the CPU renderer). Override
@@ -42,6 +80,10 @@ class TaskSpec:
     cameras: tuple[str, ...] = ("base_camera",)
     robot_uids: str | tuple[str, ...] = "panda"
     num_agents: int = 1
+    camera_views: Mapping[str, Mapping] = field(default_factory=dict)
+
+    def __post_init__(self):
+        object.__setattr__(self, "camera_views", normalise_camera_views(self.camera_views, self.cameras))
 
     def with_overrides(self, **overrides) -> TaskSpec:
         """A copy with some fields replaced; unknown field names are an error."""
@@ -51,6 +93,8 @@ class TaskSpec:
             raise ValueError(f"unknown task setting(s) {unknown}; expected some of {sorted(known)}")
         if "cameras" in overrides:
             overrides["cameras"] = tuple(overrides["cameras"])
+            if "camera_views" not in overrides:  # keep the views of the cameras still rendered
+                overrides["camera_views"] = {c: v for c, v in self.camera_views.items() if c in overrides["cameras"]}
         if isinstance(overrides.get("robot_uids"), list):
             overrides["robot_uids"] = tuple(overrides["robot_uids"])
         return replace(self, **overrides)
@@ -61,6 +105,7 @@ TASKS: dict[str, TaskSpec] = {
         env_id="PickCube-v1",
         instruction="pick up the red cube and move it to the goal",
         max_episode_steps=100,
+        camera_views=PICK_CUBE_VIEW,
     ),
     "StackCube": TaskSpec(
         env_id="StackCube-v1",

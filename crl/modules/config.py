@@ -140,6 +140,8 @@ class PolicyConfig:
         cameras: the image entries read, in order; each becomes its own set of tokens.
         lora_rank / lora_alpha: LoRA on pretrained backbones (the paper: rank 32).
         head_hidden: width of the L1 action head's MLP (default: the LLM width).
+        camera_views: the camera views it was trained on (``crl.envs.tasks.TaskSpec.camera_views``),
+            so evaluation renders what training saw; None: the task's registered views.
     """
 
     action_dim: int = 4
@@ -152,6 +154,7 @@ class PolicyConfig:
     lora_rank: int = 32
     lora_alpha: int = 32
     head_hidden: int | None = None
+    camera_views: dict | None = None
 
     def __post_init__(self):
         if isinstance(self.vision, dict):

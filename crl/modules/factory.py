@@ -40,7 +40,7 @@ def load_config_group(group: str, name: str) -> dict:
 
 
 def env_sizes(env) -> dict[str, Any]:
-    """``action_dim``, ``proprio_dim``, ``cameras`` and ``image_size`` read off a crl env's specs."""
+    """``action_dim``, ``proprio_dim``, ``cameras``, ``image_size`` (and camera views) read off a crl env."""
     spec = env.observation_spec
     sizes: dict[str, Any] = {"action_dim": int(env.action_spec.shape[-1])}
     sizes["proprio_dim"] = int(spec[keys.STATE_KEY].shape[-1]) if keys.STATE_KEY in spec.keys(True) else 0
@@ -48,6 +48,9 @@ def env_sizes(env) -> dict[str, Any]:
         images = spec[keys.IMAGE_KEY]
         sizes["cameras"] = list(images.keys())
         sizes["image_size"] = tuple({tuple(images[c].shape[-2:]) for c in images.keys()})
+        task = getattr(env, "task", None)  # a ManiSkillEnv (not a ParallelEnv of them) knows its views
+        if task is not None:
+            sizes["camera_views"] = dict(task.camera_views)
     return sizes
 
 

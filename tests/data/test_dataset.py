@@ -45,6 +45,22 @@ class TestBuildDemoDataset:
             checked_end |= bool(expected_pad.any())
         assert checked_end, "no frame near an episode end was checked"
 
+    def test_demo_frames_are_what_the_env_shows(self, smoke_cache):
+        """Frames rendered from recorded states equal the live env's at the demo's seed (same camera and view)."""
+        from crl.envs import ManiSkillEnv
+
+        ds = load_demo_dataset(smoke_cache, chunk_size=8)
+        env = ManiSkillEnv("PickCube", image_size=64)
+        try:
+            for episode, seed in enumerate(ds.seeds[:2]):
+                first = ds.data[(ds.data["episode"] == episode).nonzero()[0, 0]]
+                env.set_seed(seed)
+                live = env.reset()
+                assert torch.equal(live[(*keys.IMAGE_KEY, "base_camera")], first[(*keys.IMAGE_KEY, "base_camera")])
+                assert torch.allclose(live[keys.STATE_KEY], first[keys.STATE_KEY], atol=1e-5)
+        finally:
+            env.close()
+
     def test_statistics(self, smoke_cache):
         ds = load_demo_dataset(smoke_cache, chunk_size=4)
         assert ds.stats["action_mean"].shape == (4,) and (ds.stats["action_std"] > 0).all()
@@ -57,7 +73,8 @@ class TestBuildDemoDataset:
     def test_cache_key_names_what_changes_the_data(self):
         base = DemoDatasetSpec(**SMOKE_DEMOS)
         for change in (dict(num_demos=5), dict(image_size=128), dict(frame_stride=4), dict(control_mode="pd_ee_delta_pose"),
-                       dict(task="PushCube"), dict(cameras=("base_camera", "hand_camera"), robot_uids="panda_wristcam")):
+                       dict(task="PushCube"), dict(cameras=("base_camera", "hand_camera"), robot_uids="panda_wristcam"),
+                       dict(camera_views={"base_camera": {"fov": 1.2}}), dict(camera_views={})):
             assert DemoDatasetSpec(**{**SMOKE_DEMOS, **change}).key != base.key, change
 
     def test_incomplete_cache_is_not_used(self, smoke_cache, tmp_path):

@@ -128,6 +128,41 @@ class TestManiSkillEnv:
             env.close()
 
 
+def red_pixels(image: torch.Tensor) -> int:
+    r, g, b = image.int()
+    return int(((r > 120) & (g < 60) & (b < 60)).sum())
+
+
+class TestCameraViews:
+    def test_pick_cube_view_shows_the_cube_larger(self):
+        """The registered PickCube view (narrower, aimed at the spawn area) against ManiSkill's own camera."""
+        sizes = {}
+        for name, views in (("crl", None), ("maniskill", {"base_camera": {}})):
+            env = ManiSkillEnv("PickCube", image_size=64, camera_views=views)
+            try:
+                env.set_seed(5)
+                sizes[name] = red_pixels(env.reset()["observation", "image", "base_camera"])
+            finally:
+                env.close()
+        assert sizes["maniskill"] > 0 and sizes["crl"] > 3 * sizes["maniskill"], sizes
+
+    def test_views_are_canonical(self):
+        views = get_task("PickCube", camera_views={"base_camera": {"fov": 1, "eye": [0, 0, 1], "target": (0, 0, 0)}}).camera_views
+        assert views == {"base_camera": {"fov": 1.0, "eye": [0.0, 0.0, 1.0], "target": [0.0, 0.0, 0.0]}}
+        assert get_task("PickCube", cameras=["base_camera"]).camera_views == get_task("PickCube").camera_views
+
+    @pytest.mark.parametrize("views, message", [
+        ({"hand_camera": {"fov": 1.0}}, r"names camera 'hand_camera'; the task renders \['base_camera'\]"),
+        ({"base_camera": {"eye": [0, 0, 1]}}, "needs both eye and target"),
+        ({"base_camera": {"fov": 4.0}}, r"fov=4.0 must be in \(0, pi\)"),
+        ({"base_camera": {"zoom": 2}}, r"unknown field\(s\) \['zoom'\]"),
+        ({"base_camera": {"eye": [0, 1], "target": [0, 0, 0]}}, r"eye=\[0, 1\] must be 3 numbers"),
+    ])
+    def test_bad_views(self, views, message):
+        with pytest.raises(ValueError, match=message):
+            ManiSkillEnv("PickCube", image_size=IMAGE, camera_views=views)
+
+
 class TestBadInput:
     def test_unknown_task_lists_known(self):
         with pytest.raises(ValueError, match=r"unknown task 'PickSphere'.*PegInsertionSide.*PickCube"):

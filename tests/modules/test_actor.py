@@ -7,7 +7,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import BCLoss
 
 from crl import keys
-from crl.envs import make_env
+from crl.envs import get_task, make_env
 from crl.modules import make_closed_loop_actor, with_init_tracker
 from crl.modules.factory import load_config_group, policy_from_config
 
@@ -28,6 +28,8 @@ def policy(env):
 class TestClosedLoopActor:
     def test_policy_is_sized_by_the_env(self, policy):
         assert (policy.config.action_dim, policy.config.proprio_dim, policy.config.cameras) == (4, 29, ["base_camera"])
+        # the camera views it is trained on travel with it, so evaluation renders the same pictures
+        assert policy.config.camera_views == get_task("PickCube").camera_views != {}
 
     @pytest.mark.parametrize("replan", [2, 8])
     def test_executes_chunks_and_replans(self, env, policy, replan):
