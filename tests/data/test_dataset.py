@@ -57,7 +57,10 @@ class TestBuildDemoDataset:
                 env.set_seed(seed)
                 live = env.reset()
                 assert torch.equal(live[(*keys.IMAGE_KEY, "base_camera")], first[(*keys.IMAGE_KEY, "base_camera")])
-                assert torch.allclose(live[keys.STATE_KEY], first[keys.STATE_KEY], atol=1e-5)
+                # all but is_grasped (index 18, after qpos and qvel): contact flags are stale until the first
+                # physics step after a reset, in the replayed demo and the live env alike (noted in #4)
+                keep = torch.arange(29) != 18
+                assert torch.allclose(live[keys.STATE_KEY][keep], first[keys.STATE_KEY][keep], atol=1e-5)
         finally:
             env.close()
 
