@@ -18,10 +18,17 @@ from crl import keys
 from crl.envs import make_env
 from crl.modules.policy import CompressorVLAPolicy, make_closed_loop_actor, with_init_tracker
 
-__all__ = ["evaluate", "EVAL_SEED_BASE"]
+__all__ = ["evaluate", "policy_env_kwargs", "EVAL_SEED_BASE"]
 
 #: evaluation seeds start here; motion-planned demos use seeds from 0 up
 EVAL_SEED_BASE = 1_000_000
+
+
+def policy_env_kwargs(policy: CompressorVLAPolicy, env_kwargs: dict | None = None) -> dict:
+    """``make_env`` arguments for evaluating ``policy``: the camera views it was trained on
+    (``policy.config.camera_views``) unless ``env_kwargs`` names others, plus ``env_kwargs``."""
+    views = policy.config.camera_views
+    return {**({"camera_views": views} if views is not None else {}), **(env_kwargs or {})}
 
 
 def evaluate(
@@ -57,8 +64,7 @@ def evaluate(
         ``policy_latency_ms`` (per chunk), ``seeds``.
     """
     seeds = list(range(seed, seed + episodes))
-    if policy.config.camera_views is not None:  # render what the policy was trained on
-        env_kwargs = {"camera_views": policy.config.camera_views, **(env_kwargs or {})}
+    env_kwargs = policy_env_kwargs(policy, env_kwargs)  # render what the policy was trained on
     overlap = sorted(set(seeds) & set(exclude_seeds))
     if overlap:
         raise ValueError(f"evaluation seeds {overlap[:5]}... are demo seeds: evaluate on seeds the demos did not use")
@@ -68,7 +74,7 @@ def evaluate(
     own_env = env is None
     if own_env:
         size = policy.config.vision.image_size
-        env = make_env(task, image_size=size, cameras=policy.config.cameras, ignore_terminations=not stop_on_success, **(env_kwargs or {}))
+        env = make_env(task, image_size=size, cameras=policy.config.cameras, ignore_terminations=not stop_on_success, **env_kwargs)
     if "is_init" not in env.observation_spec.keys():  # chunked actors need InitTracker's flag
         env = with_init_tracker(env)
     actor = make_closed_loop_actor(policy, replan_interval)

@@ -50,8 +50,9 @@ def main(cfg: DictConfig) -> None:
         proprio_dim=dataset.data[keys.STATE_KEY].shape[-1], cameras=list(spec.cameras), camera_views=spec.camera_views,
     )
     logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project)
-    # evaluation envs see what the demos saw: the same cameras, views and control mode
-    env_kwargs = {"camera_views": spec.camera_views, "control_mode": spec.control_mode, "robot_uids": spec.robot_uids}
+    # evaluation envs see what the demos saw: the same control mode and robot (cameras and their views
+    # come from the policy's config)
+    env_kwargs = {"control_mode": spec.control_mode, "robot_uids": spec.robot_uids}
     trainer = BCTrainer(policy, dataset, train_cfg, run_dir=run_dir, task=cfg.env.id, seed=cfg.seed, logger=logger,
                         env_kwargs=env_kwargs, eval_processes=cfg.eval.num_envs)
     trainer.maybe_resume()

@@ -17,7 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from crl.io import write_text_atomic
 from crl.envs import TASKS, get_task, make_env
-from crl.evaluation import evaluate
+from crl.evaluation import evaluate, policy_env_kwargs
 from crl.modules import CompressorVLAPolicy
 from crl.modules.flops import count_macs
 from crl.modules.vla import CONFIG_FILE
@@ -43,10 +43,9 @@ def main(cfg: DictConfig) -> None:
     torch.manual_seed(0)
     policy = CompressorVLAPolicy.from_pretrained(checkpoint).eval()
     task = get_task(cfg.env.id)
-    env_kwargs = {k: v for k, v in OmegaConf.to_container(cfg.env, resolve=True).items()
-                  if k not in ("id", "num_envs", "image_size", "cameras", "ignore_terminations") and v is not None}
-    if policy.config.camera_views is not None:  # what the policy was trained to see, unless overridden
-        env_kwargs.setdefault("camera_views", policy.config.camera_views)
+    env_kwargs = policy_env_kwargs(policy, {k: v for k, v in OmegaConf.to_container(cfg.env, resolve=True).items()
+                                            if k not in ("id", "num_envs", "image_size", "cameras", "ignore_terminations")
+                                            and v is not None})
     env = make_env(cfg.env.id, image_size=policy.config.vision.image_size, cameras=policy.config.cameras,
                    ignore_terminations=cfg.full_episodes, **env_kwargs)
     if env.action_spec.shape[-1] != policy.config.action_dim:
