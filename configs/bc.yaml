@@ -27,7 +27,7 @@ optim:
   grad_clip: 1.0
 
 train:
-  steps: 4000
+  steps: 10000
   warmup_steps: 500
   decay_at: 0.667
   decay_factor: 0.1

@@ -25,10 +25,11 @@ EVAL_SEED_BASE = 1_000_000
 
 
 def policy_env_kwargs(policy: CompressorVLAPolicy, env_kwargs: dict | None = None) -> dict:
-    """``make_env`` arguments for evaluating ``policy``: the camera views it was trained on
-    (``policy.config.camera_views``) unless ``env_kwargs`` names others, plus ``env_kwargs``."""
-    views = policy.config.camera_views
-    return {**({"camera_views": views} if views is not None else {}), **(env_kwargs or {})}
+    """``make_env`` arguments for evaluating ``policy``: the camera views and proprio entries it was
+    trained on (``policy.config.camera_views`` / ``.proprio``) unless ``env_kwargs`` names others,
+    plus ``env_kwargs``."""
+    trained = {"camera_views": policy.config.camera_views, "proprio": policy.config.proprio}
+    return {**{k: v for k, v in trained.items() if v is not None}, **(env_kwargs or {})}
 
 
 def evaluate(

@@ -42,12 +42,14 @@ def main(cfg: DictConfig) -> None:
         demo_path=hydra.utils.to_absolute_path(cfg.data.demo_path) if cfg.data.demo_path else None,
     )
     cache = build_demo_dataset(spec, hydra.utils.to_absolute_path(cfg.data.dir), num_procs=cfg.data.num_procs)
-    dataset = load_demo_dataset(cache, chunk_size=cfg.model.chunk_size)
+    proprio = list(cfg.env.proprio) if cfg.env.get("proprio") is not None else task.proprio
+    dataset = load_demo_dataset(cache, chunk_size=cfg.model.chunk_size, proprio=proprio)
     data_done = time.perf_counter()
 
     policy = policy_from_config(
         cfg.model, cfg.compressor, action_dim=dataset.data[keys.ACTION_CHUNK_KEY].shape[-1],
         proprio_dim=dataset.data[keys.STATE_KEY].shape[-1], cameras=list(spec.cameras), camera_views=spec.camera_views,
+        proprio=dataset.meta.get("proprio"),
     )
     logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project)
     # evaluation envs see what the demos saw: the same control mode and robot (cameras and their views

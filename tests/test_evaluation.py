@@ -3,14 +3,14 @@
 import pytest
 import torch
 
-from crl.evaluation import evaluate
+from crl.evaluation import evaluate, policy_env_kwargs
 from crl.modules.factory import load_config_group, policy_from_config
 
 
 @pytest.fixture(scope="module")
 def policy():
     torch.manual_seed(0)
-    return policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=4, proprio_dim=29)
+    return policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=4, proprio_dim=20)
 
 
 class TestEvaluate:
@@ -34,3 +34,11 @@ class TestEvaluate:
         assert multi["success_per_episode"] == single["success_per_episode"]
         assert multi["mean_episode_length"] == single["mean_episode_length"]
         assert torch.equal(multi["frames"][0]["base_camera"], single["frames"][0]["base_camera"])
+
+    def test_the_policy_reads_the_proprio_entries_it_was_trained_on(self):
+        torch.manual_seed(0)
+        policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"),
+                                    action_dim=4, proprio_dim=16, proprio=["qpos", "tcp_pose"])
+        assert policy_env_kwargs(policy, {"max_episode_steps": 3}) == {"proprio": ["qpos", "tcp_pose"], "max_episode_steps": 3}
+        result = evaluate(policy, "PickCube", episodes=1, seed=1000003, progress=False, env_kwargs=dict(max_episode_steps=3))
+        assert result["episodes"] == 1  # the env built a 16-entry state: the task's 20-entry one fails the policy's size check

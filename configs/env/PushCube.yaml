@@ -10,6 +10,7 @@ control_mode: null
 max_episode_steps: null
 robot_uids: null
 camera_views: null  # {camera: {fov: radians, eye: [x,y,z], target: [x,y,z]}}; null: the task's (crl/envs/tasks.py)
+proprio: null       # state entries read, e.g. [qpos, tcp_pose, goal_pos]; null: the task's (crl/envs/tasks.py)
 instruction: null
 reward_mode: null
 ignore_terminations: false

@@ -22,6 +22,7 @@ import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import torch
 from tensordict import TensorDict
@@ -119,7 +120,7 @@ def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_p
         raise RuntimeError(f"no demo of {spec.demo_path or spec.task} converted to {spec.control_mode}")
 
     start = time.perf_counter()
-    frames, episodes = _render(converted, chosen, spec, num_procs)
+    frames, episodes, state_layout = _render(converted, chosen, spec, num_procs)
     timings["render_s"] = time.perf_counter() - start
     frames.memmap(work / FRAMES_DIR)
     episodes.memmap(work / EPISODES_DIR)
@@ -129,6 +130,7 @@ def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_p
         "seeds": [seeds[k] for k in chosen],
         "num_frames": frames.shape[0],
         "num_steps": int(episodes["length"].sum()),
+        "state_layout": state_layout,  # the cached state's entries in order: [{"path": "agent/qpos", "size": 9}, ...]
         "timings": timings,
     }
     (work / META_FILE).write_text(json.dumps(meta, indent=2))
@@ -153,8 +155,12 @@ def clear_partial_builds(data_dir: Path, key: str) -> list[Path]:
     return stale
 
 
-def load_demo_dataset(cache: str | os.PathLike, chunk_size: int) -> DemoDataset:
-    """Training rows with ``chunk_size``-step action chunks (TorchRL ``ActionChunkTransform``)."""
+def load_demo_dataset(cache: str | os.PathLike, chunk_size: int, proprio: Sequence[str] | None = None) -> DemoDataset:
+    """Training rows with ``chunk_size``-step action chunks (TorchRL ``ActionChunkTransform``).
+
+    ``proprio`` names the state entries to keep (:class:`crl.envs.tasks.TaskSpec.proprio`; the
+    cache holds all of them); ``None`` keeps all.
+    """
     from torchrl.envs.transforms import ActionChunkTransform
 
     cache = Path(cache)
@@ -163,6 +169,7 @@ def load_demo_dataset(cache: str | os.PathLike, chunk_size: int) -> DemoDataset:
     meta = json.loads((cache / META_FILE).read_text())
     frames = TensorDict.load_memmap(cache / FRAMES_DIR)
     episodes = TensorDict.load_memmap(cache / EPISODES_DIR)
+    columns = _state_columns(meta, proprio, cache)
     chunker = ActionChunkTransform(chunk_size)
     chunks, pads = [], []
     for i in range(episodes.shape[0]):
@@ -175,15 +182,36 @@ def load_demo_dataset(cache: str | os.PathLike, chunk_size: int) -> DemoDataset:
     chunk = torch.stack([chunks[e][t] for e, t in zip(episode.tolist(), step.tolist())])
     is_pad = torch.stack([pads[e][t] for e, t in zip(episode.tolist(), step.tolist())])
     data = frames.clone(recurse=False)
+    if columns is not None:
+        data[keys.STATE_KEY] = frames[keys.STATE_KEY][:, columns]
     data[keys.ACTION_CHUNK_KEY] = chunk
     data[keys.ACTION_IS_PAD_KEY] = is_pad
     all_actions = torch.cat([episodes[keys.ACTION_KEY][i, : int(n)] for i, n in enumerate(episodes["length"])])
-    state = frames[keys.STATE_KEY]
+    state = data[keys.STATE_KEY]
     stats = {
         "state_mean": state.mean(0), "state_std": state.std(0),
         "action_mean": all_actions.mean(0), "action_std": all_actions.std(0),
     }
+    if "state_layout" in meta:  # the entry names the rows hold, for the policy config
+        names = dict.fromkeys(entry["path"].split("/")[-1] for entry in meta["state_layout"])
+        meta = {**meta, "proprio": [n for n in names if proprio is None or n in proprio]}
     return DemoDataset(data=data, instruction=meta["instruction"], stats=stats, seeds=meta["seeds"], meta=meta)
+
+
+def _state_columns(meta: dict, proprio: Sequence[str] | None, cache: Path) -> list[int] | None:
+    """Indices of the cached state's columns that make up the ``proprio`` entries (``None``: all)."""
+    if proprio is None:
+        return None
+    if "state_layout" not in meta:
+        raise ValueError(f"the demo cache {cache} predates per-entry proprio selection (no state_layout in {META_FILE}); "
+                         f"delete it to rebuild, or set proprio=null")
+    from crl.envs.maniskill import select_state_entries
+
+    layout = [tuple(entry["path"].split("/")) for entry in meta["state_layout"]]
+    starts, offset = {}, 0
+    for path, entry in zip(layout, meta["state_layout"]):
+        starts[path], offset = range(offset, offset + entry["size"]), offset + entry["size"]
+    return [i for path in select_state_entries(layout, proprio) for i in starts[path]]
 
 
 def _plan_and_convert(task, spec: DemoDatasetSpec, work: Path, num_procs: int, timings: dict, attempts: int = 3):
@@ -251,9 +279,10 @@ def _render_episode(job: tuple[str, str, int]) -> dict:
         actions = torch.from_numpy(group["actions"][:]).float()  # (T, A)
         steps = list(range(0, actions.shape[0], stride))
         obs = group["obs"]
-        state = torch.cat(
-            [torch.from_numpy(obs["/".join(p)][:]).float().reshape(actions.shape[0] + 1, -1) for p in _ENV.state_layout], dim=-1
-        )[steps]
+        # every observed entry is cached; load_demo_dataset picks the policy's proprio entries
+        entries = [torch.from_numpy(obs["/".join(p)][:]).float().reshape(actions.shape[0] + 1, -1) for p in _ENV.full_state_layout]
+        layout = [{"path": "/".join(p), "size": e.shape[-1]} for p, e in zip(_ENV.full_state_layout, entries)]
+        state = torch.cat(entries, dim=-1)[steps]
         env_states = {kind: {name: torch.from_numpy(v[:]) for name, v in group["env_states"][kind].items()}
                       for kind in group["env_states"]}
     env_states = _match_robot_names(env_states, _ENV)
@@ -262,7 +291,8 @@ def _render_episode(job: tuple[str, str, int]) -> dict:
         frame = _ENV.observe_state({kind: {n: v[t : t + 1] for n, v in d.items()} for kind, d in env_states.items()})
         for c in _ENV.cameras:
             images[c].append(frame["observation", "image", c])
-    return {"actions": actions, "steps": torch.tensor(steps), "state": state, "images": {c: torch.stack(v) for c, v in images.items()}}
+    return {"actions": actions, "steps": torch.tensor(steps), "state": state, "state_layout": layout,
+            "images": {c: torch.stack(v) for c, v in images.items()}}
 
 
 def _match_robot_names(env_states: dict, env) -> dict:
@@ -281,7 +311,7 @@ def _match_robot_names(env_states: dict, env) -> dict:
     return env_states
 
 
-def _render(converted: Path, trajs: list[str], spec: DemoDatasetSpec, num_procs: int) -> tuple[TensorDict, TensorDict]:
+def _render(converted: Path, trajs: list[str], spec: DemoDatasetSpec, num_procs: int) -> tuple[TensorDict, TensorDict, list]:
     jobs = [(str(converted), t, spec.frame_stride) for t in trajs]
     ctx = mp.get_context("spawn")
     results = []
@@ -304,4 +334,4 @@ def _render(converted: Path, trajs: list[str], spec: DemoDatasetSpec, num_procs:
         },
         batch_size=[sum(len(r["steps"]) for r in results)],
     )
-    return frames, episodes
+    return frames, episodes, results[0]["state_layout"]

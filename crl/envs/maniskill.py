@@ -7,7 +7,7 @@ Output layout (batch size ``[]`` for one env, ``[N]`` for ``make_env(num_envs=N)
 
     observation:
         image: {<camera>: uint8 [3, H, W]}    # one entry per configured camera ("rgb" mode only)
-        state: float32 [state_dim]            # qpos, qvel, then the task's extra entries (tcp pose, goal, ...)
+        state: float32 [state_dim]            # the task's proprio entries (TaskSpec.proprio), in ManiSkill's order
     language_instruction: str
     success: bool [1]                         # the task's success condition holds now
     episode_seed: int64 [1]                   # seed of this episode's initial scene
@@ -30,7 +30,7 @@ from crl import keys
 from crl.envs.tasks import TaskSpec, get_task
 from crl.envs.vulkan import configure_vulkan
 
-__all__ = ["ManiSkillWrapper", "ManiSkillEnv", "make_env", "env_from_config", "OBS_MODES"]
+__all__ = ["ManiSkillWrapper", "ManiSkillEnv", "make_env", "env_from_config", "select_state_entries", "OBS_MODES"]
 
 _has_maniskill = importlib.util.find_spec("mani_skill") is not None
 OBS_MODES = ("rgb", "state")
@@ -46,6 +46,10 @@ class ManiSkillWrapper(_EnvWrapper):
         instruction: the language instruction written at ``language_instruction``.
         cameras: cameras exposed under ``("observation", "image")``, in order. ``None``: all the
             env renders. A camera the env does not render is an error naming the ones it does.
+        proprio: names of the ``agent`` / ``extra`` observation entries concatenated into
+            ``("observation", "state")`` (e.g. ``["qpos", "tcp_pose"]``), kept in ManiSkill's order
+            (:attr:`state_layout`); ``None``: all of them. An unknown name is an error naming the
+            observed ones.
         ignore_terminations: never terminate on success (ManiSkill's evaluation protocol for
             policies learnt from demos: run the full episode, report success at any step).
         device: device of the output tensordicts.
@@ -72,11 +76,13 @@ class ManiSkillWrapper(_EnvWrapper):
         *,
         instruction: str = "",
         cameras: Sequence[str] | None = None,
+        proprio: Sequence[str] | None = None,
         ignore_terminations: bool = False,
         **kwargs,
     ):
         self.instruction = instruction
         self.cameras = tuple(cameras) if cameras is not None else None
+        self.proprio = tuple(proprio) if proprio is not None else None
         self.ignore_terminations = ignore_terminations
         self._next_seed: int | None = None
         if env is not None:
@@ -122,7 +128,9 @@ class ManiSkillWrapper(_EnvWrapper):
                 f"unknown camera(s) {unknown} for {base.spec.id if base.spec else type(base).__name__} "
                 f"(obs_mode={self.obs_mode!r}, robot_uids={base.robot_uids!r}); it renders {list(rendered)}"
             )
-        self.state_layout = _leaf_paths(obs) if self.obs_mode == "rgb" else []
+        #: every ``(group, ..., name)`` entry ManiSkill observes; ``state_layout``: those in the state
+        self.full_state_layout = _leaf_paths(obs) if self.obs_mode == "rgb" else []
+        self.state_layout = select_state_entries(self.full_state_layout, self.proprio)
         sample = TensorDict(self._read_obs(obs), batch_size=[])
 
         observation = Composite(state=Unbounded(sample["observation", "state"].shape, dtype=torch.float32), shape=())
@@ -172,8 +180,8 @@ class ManiSkillWrapper(_EnvWrapper):
     def _read_state(self, obs) -> torch.Tensor:
         if self.obs_mode == "state":
             return obs.reshape(-1).to(torch.float32)  # ManiSkill's own flat state vector
-        parts = [_flatten_leaves(obs["agent"]), _flatten_leaves(obs.get("extra", {}))]
-        return torch.cat([p for p in parts if p.numel()], dim=-1)
+        parts = [torch.as_tensor(_leaf(obs, path)).reshape(-1).to(torch.float32) for path in self.state_layout]
+        return torch.cat(parts) if parts else torch.zeros(0)
 
     def _read_obs(self, obs) -> dict:
         """The observation entries as a nested dict: one TensorDict is built per step, by the caller."""
@@ -266,8 +274,8 @@ class ManiSkillEnv(ManiSkillWrapper):
     Keyword Args:
         obs_mode: ``"rgb"`` (cameras + proprio) or ``"state"`` (ManiSkill's privileged state vector).
         image_size: camera resolution, an int or ``(height, width)``.
-        cameras, control_mode, max_episode_steps, robot_uids, instruction, camera_views: override
-            the task's registered settings (``camera_views``: see :class:`crl.envs.tasks.TaskSpec`).
+        cameras, control_mode, max_episode_steps, robot_uids, instruction, camera_views, proprio:
+            override the task's registered settings (see :class:`crl.envs.tasks.TaskSpec`).
         reward_mode: ManiSkill reward (``"sparse"``, ``"dense"``, ``"normalized_dense"``);
             ``None`` keeps ManiSkill's default.
         shader: camera shader; ``"minimal"`` is the fastest on the CPU renderer.
@@ -292,6 +300,7 @@ class ManiSkillEnv(ManiSkillWrapper):
         robot_uids: str | Sequence[str] | None = None,
         instruction: str | None = None,
         camera_views: dict | None = None,
+        proprio: Sequence[str] | None = None,
         reward_mode: str | None = None,
         shader: str = "minimal",
         ignore_terminations: bool = False,
@@ -305,6 +314,7 @@ class ManiSkillEnv(ManiSkillWrapper):
             robot_uids=robot_uids,
             instruction=instruction,
             camera_views=camera_views,
+            proprio=proprio,
         )
         overrides = {k: v for k, v in overrides.items() if v is not None}
         spec = task if isinstance(task, TaskSpec) else get_task(task)
@@ -333,6 +343,7 @@ class ManiSkillEnv(ManiSkillWrapper):
             env=None,
             instruction=self.task.instruction,
             cameras=self.task.cameras if obs_mode == "rgb" else (),
+            proprio=self.task.proprio if obs_mode == "rgb" else None,  # "state": ManiSkill's flat vector
             ignore_terminations=ignore_terminations,
             **kwargs,
         )
@@ -385,15 +396,28 @@ def _sensor_views(views: dict) -> dict:
     return out
 
 
-def _flatten_leaves(tree) -> torch.Tensor:
-    """Concatenate the leaves of a (nested) dict of ``(1, ...)`` tensors in insertion order -> ``(D,)``."""
-    leaves = []
-    for value in tree.values():
-        if isinstance(value, dict):
-            leaves.append(_flatten_leaves(value))
-        else:
-            leaves.append(torch.as_tensor(value).reshape(-1).to(torch.float32))
-    return torch.cat(leaves) if leaves else torch.zeros(0)
+def select_state_entries(layout: Sequence[tuple[str, ...]], names: Sequence[str] | None) -> list[tuple[str, ...]]:
+    """The paths of ``layout`` whose last part is in ``names`` (``None``: all), in layout order.
+
+    A name selects the entry for every arm that has it (``qpos`` of ``panda-0`` and ``panda-1``).
+
+    Example:
+        >>> select_state_entries([("agent", "qpos"), ("agent", "qvel"), ("extra", "tcp_pose")], ["tcp_pose", "qpos"])
+        [('agent', 'qpos'), ('extra', 'tcp_pose')]
+    """
+    if names is None:
+        return list(layout)
+    available = list(dict.fromkeys(path[-1] for path in layout))
+    unknown = [n for n in names if n not in available]
+    if unknown:
+        raise ValueError(f"proprio names unknown state entr(y/ies) {unknown}; this env observes {available}")
+    return [path for path in layout if path[-1] in set(names)]
+
+
+def _leaf(tree, path: tuple[str, ...]):
+    for name in path:
+        tree = tree[name]
+    return tree
 
 
 def _leaf_paths(obs: dict) -> list[tuple[str, ...]]:

@@ -18,6 +18,12 @@ __all__ = ["TaskSpec", "TASKS", "get_task", "normalise_camera_views"]
 #: whole spawn area stay in view; the goal (not rendered by ManiSkill) is in the proprio state.
 PICK_CUBE_VIEW = {"base_camera": {"fov": 0.9, "eye": [0.3, 0.0, 0.6], "target": [0.0, 0.0, 0.05]}}
 
+#: PickCube's proprio without the joint velocities. Motion-planned demos move smoothly, so qvel
+#: predicts the next action without looking at the cube: with it a BC policy learnt the demos'
+#: timing and went where the cube was not (4% held-out); without it, 13% at the same 4000 steps
+#: (README, "Measured"), though its training loss is twice as high.
+NO_VELOCITY = ("qpos", "is_grasped", "tcp_pose", "goal_pos")
+
 
 def normalise_camera_views(views: Mapping[str, Mapping] | None, cameras) -> dict:
     """``views`` checked and in one canonical form (floats, lists), so equal views compare and
@@ -67,6 +73,9 @@ class TaskSpec:
         num_agents: arms in the scene; the bimanual tasks flatten their per-agent action dict.
         camera_views: per-camera view changes, ``{camera: {"fov": radians, "eye": [x, y, z],
             "target": [x, y, z]}}`` (eye and target together); empty keeps ManiSkill's cameras.
+        proprio: names of the ManiSkill observation entries (``agent`` and ``extra`` groups, e.g.
+            ``qpos``, ``qvel``, ``tcp_pose``, ``goal_pos``, ``is_grasped``) concatenated into
+            ``("observation", "state")``, kept in ManiSkill's order; ``None``: all of them.
 
     The two-robot tasks register ``panda_wristcam`` arms only; crl defaults them to ``panda``
     (same kinematics, no wrist cameras to render: ~3x faster on the CPU renderer). Override
@@ -81,9 +90,14 @@ class TaskSpec:
     robot_uids: str | tuple[str, ...] = "panda"
     num_agents: int = 1
     camera_views: Mapping[str, Mapping] = field(default_factory=dict)
+    proprio: tuple[str, ...] | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "camera_views", normalise_camera_views(self.camera_views, self.cameras))
+        if self.proprio is not None:
+            if isinstance(self.proprio, str) or not all(isinstance(n, str) for n in self.proprio):
+                raise ValueError(f"proprio={self.proprio!r} must be a list of state entry names, e.g. ['qpos', 'tcp_pose']")
+            object.__setattr__(self, "proprio", tuple(self.proprio))
 
     def with_overrides(self, **overrides) -> TaskSpec:
         """A copy with some fields replaced; unknown field names are an error."""
@@ -106,6 +120,7 @@ TASKS: dict[str, TaskSpec] = {
         instruction="pick up the red cube and move it to the goal",
         max_episode_steps=100,
         camera_views=PICK_CUBE_VIEW,
+        proprio=NO_VELOCITY,
     ),
     "StackCube": TaskSpec(
         env_id="StackCube-v1",

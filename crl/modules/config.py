@@ -142,6 +142,8 @@ class PolicyConfig:
         head_hidden: width of the L1 action head's MLP (default: the LLM width).
         camera_views: the camera views it was trained on (``crl.envs.tasks.TaskSpec.camera_views``),
             so evaluation renders what training saw; None: the task's registered views.
+        proprio: the state entries it reads (``crl.envs.tasks.TaskSpec.proprio``), so evaluation
+            builds the same state vector; None: the task's registered entries.
     """
 
     action_dim: int = 4
@@ -155,6 +157,7 @@ class PolicyConfig:
     lora_alpha: int = 32
     head_hidden: int | None = None
     camera_views: dict | None = None
+    proprio: list[str] | None = None
 
     def __post_init__(self):
         if isinstance(self.vision, dict):
@@ -164,6 +167,7 @@ class PolicyConfig:
         if isinstance(self.llm, dict):
             self.llm = LLMConfig(**self.llm)
         self.cameras = list(self.cameras)
+        self.proprio = list(self.proprio) if self.proprio is not None else None
         if self.action_dim < 1 or self.chunk_size < 1:
             raise ValueError(f"action_dim={self.action_dim} and chunk_size={self.chunk_size} must be >= 1")
         if self.proprio_dim < 0:

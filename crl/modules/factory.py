@@ -40,7 +40,8 @@ def load_config_group(group: str, name: str) -> dict:
 
 
 def env_sizes(env) -> dict[str, Any]:
-    """``action_dim``, ``proprio_dim``, ``cameras``, ``image_size`` (and camera views) read off a crl env."""
+    """``action_dim``, ``proprio_dim``, ``cameras``, ``image_size`` (and camera views and proprio
+    entries) read off a crl env."""
     spec = env.observation_spec
     sizes: dict[str, Any] = {"action_dim": int(env.action_spec.shape[-1])}
     sizes["proprio_dim"] = int(spec[keys.STATE_KEY].shape[-1]) if keys.STATE_KEY in spec.keys(True) else 0
@@ -51,6 +52,7 @@ def env_sizes(env) -> dict[str, Any]:
         task = getattr(env, "task", None)  # a ManiSkillEnv (not a ParallelEnv of them) knows its views
         if task is not None:
             sizes["camera_views"] = dict(task.camera_views)
+            sizes["proprio"] = list(task.proprio) if task.proprio is not None else None
     return sizes
 
 

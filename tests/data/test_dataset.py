@@ -49,8 +49,8 @@ class TestBuildDemoDataset:
         """Frames rendered from recorded states equal the live env's at the demo's seed (same camera and view)."""
         from crl.envs import ManiSkillEnv
 
-        ds = load_demo_dataset(smoke_cache, chunk_size=8)
-        env = ManiSkillEnv("PickCube", image_size=64)
+        ds = load_demo_dataset(smoke_cache, chunk_size=8)  # every entry the cache holds
+        env = ManiSkillEnv("PickCube", image_size=64, proprio=["qpos", "qvel", "is_grasped", "tcp_pose", "goal_pos"])
         try:
             for episode, seed in enumerate(ds.seeds[:2]):
                 first = ds.data[(ds.data["episode"] == episode).nonzero()[0, 0]]
@@ -63,6 +63,17 @@ class TestBuildDemoDataset:
                 assert torch.allclose(live[keys.STATE_KEY][keep], first[keys.STATE_KEY][keep], atol=1e-5)
         finally:
             env.close()
+
+    def test_proprio_selects_cached_state_entries(self, smoke_cache):
+        full = load_demo_dataset(smoke_cache, chunk_size=8)
+        part = load_demo_dataset(smoke_cache, chunk_size=8, proprio=["tcp_pose", "qpos"])
+        columns = [*range(9), *range(19, 26)]  # qpos 0:9, qvel 9:18, is_grasped 18, tcp_pose 19:26, goal_pos 26:29
+        assert torch.equal(part.data[keys.STATE_KEY], full.data[keys.STATE_KEY][:, columns])
+        assert torch.allclose(part.stats["state_mean"], full.stats["state_mean"][columns])
+        assert part.meta["proprio"] == ["qpos", "tcp_pose"]
+        assert full.meta["proprio"] == ["qpos", "qvel", "is_grasped", "tcp_pose", "goal_pos"]
+        with pytest.raises(ValueError, match=r"\['qvelo'\]"):
+            load_demo_dataset(smoke_cache, chunk_size=8, proprio=["qvelo"])
 
     def test_statistics(self, smoke_cache):
         ds = load_demo_dataset(smoke_cache, chunk_size=4)

@@ -59,7 +59,7 @@ class TestManiSkillEnv:
         assert image.shape == (6, 3, IMAGE, IMAGE) and image.dtype == torch.uint8
         assert image.float().std() > 1.0  # a real rendered frame, not a blank one
         state = td["next", keys.STATE_KEY]
-        assert state.shape == (6, 29) and torch.isfinite(state).all()  # qpos 9, qvel 9, is_grasped 1, tcp 7, goal 3
+        assert state.shape == (6, 20) and torch.isfinite(state).all()  # qpos 9, is_grasped 1, tcp 7, goal 3 (no qvel)
         assert td[keys.INSTRUCTION_KEY][0] == "pick up the red cube and move it to the goal"
         assert td["next", keys.SUCCESS_KEY].dtype == torch.bool
         assert not td["next", keys.SUCCESS_KEY].any()  # random actions do not pick the cube in 6 steps
@@ -161,6 +161,29 @@ class TestCameraViews:
     def test_bad_views(self, views, message):
         with pytest.raises(ValueError, match=message):
             ManiSkillEnv("PickCube", image_size=IMAGE, camera_views=views)
+
+
+class TestProprio:
+    def test_named_entries_make_the_state(self):
+        env = ManiSkillEnv("PickCube", image_size=IMAGE, proprio=["goal_pos", "qpos"])
+        try:
+            env.set_seed(3)
+            state = env.reset()[keys.STATE_KEY]
+            raw = env._env.unwrapped.get_obs()  # ManiSkill's own observation of the same scene
+            expected = torch.cat([raw["agent"]["qpos"][0], raw["extra"]["goal_pos"][0]])  # ManiSkill's order, not the list's
+            assert env.observation_spec[keys.STATE_KEY].shape == (12,)
+            assert torch.equal(state, expected.float())
+            assert env.state_layout == [("agent", "qpos"), ("extra", "goal_pos")] and len(env.full_state_layout) == 5
+        finally:
+            env.close()
+
+    def test_unknown_entry_names_the_observed_ones(self):
+        with pytest.raises(ValueError, match=r"unknown state entr.*\['qvelo'\].*'qpos', 'qvel', 'is_grasped', 'tcp_pose', 'goal_pos'"):
+            ManiSkillEnv("PickCube", image_size=IMAGE, proprio=["qpos", "qvelo"])
+
+    def test_a_string_is_not_a_list(self):
+        with pytest.raises(ValueError, match="proprio='qpos' must be a list"):
+            get_task("PickCube", proprio="qpos")
 
 
 class TestBadInput:

@@ -27,9 +27,10 @@ def policy(env):
 
 class TestClosedLoopActor:
     def test_policy_is_sized_by_the_env(self, policy):
-        assert (policy.config.action_dim, policy.config.proprio_dim, policy.config.cameras) == (4, 29, ["base_camera"])
+        assert (policy.config.action_dim, policy.config.proprio_dim, policy.config.cameras) == (4, 20, ["base_camera"])
         # the camera views it is trained on travel with it, so evaluation renders the same pictures
         assert policy.config.camera_views == get_task("PickCube").camera_views != {}
+        assert policy.config.proprio == ["qpos", "is_grasped", "tcp_pose", "goal_pos"]  # and so does its state layout
 
     @pytest.mark.parametrize("replan", [2, 8])
     def test_executes_chunks_and_replans(self, env, policy, replan):

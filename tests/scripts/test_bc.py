@@ -24,7 +24,8 @@ class TestBCScript:
         assert result.returncode == 0, result.stderr[-3000:]
         assert "success rate" in result.stdout and f"checkpoint: {run}/last/policy" in result.stdout
         policy = CompressorVLAPolicy.from_pretrained(run / "last" / "policy")
-        assert policy.config.action_dim == 4 and policy.config.proprio_dim == 29
+        assert policy.config.action_dim == 4 and policy.config.proprio_dim == 20
+        assert policy.config.proprio == ["qpos", "is_grasped", "tcp_pose", "goal_pos"]  # PickCube's: no qvel
         results = json.loads((run / "results.json").read_text())
         assert results["steps"] == 20 and results["episodes"] == 2 and 0 <= results["success_rate"] <= 1
         assert (run / "training_curve.png").stat().st_size > 1000 and (run / "history.csv").is_file()

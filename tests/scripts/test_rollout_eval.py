@@ -20,7 +20,7 @@ FIELDS = {"success_rate", "success_at_end", "episodes", "mean_episode_length", "
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     torch.manual_seed(0)
-    policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=4, proprio_dim=29)
+    policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=4, proprio_dim=20)
     return policy.save_pretrained(tmp_path_factory.mktemp("ckpt") / "policy")
 
 
