@@ -34,7 +34,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--action-dim", type=int, default=4)
-    parser.add_argument("--proprio-dim", type=int, default=29)
+    parser.add_argument("--proprio-dim", type=int, default=20)
     parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/policy_latency.json"))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

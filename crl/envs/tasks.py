@@ -21,7 +21,7 @@ PICK_CUBE_VIEW = {"base_camera": {"fov": 0.9, "eye": [0.3, 0.0, 0.6], "target": 
 #: PickCube's proprio without the joint velocities. Motion-planned demos move smoothly, so qvel
 #: predicts the next action without looking at the cube: with it a BC policy learnt the demos'
 #: timing and went where the cube was not (4% held-out); without it, 13% at the same 4000 steps
-#: (README, "Measured"), though its training loss is twice as high.
+#: and 96% at 10,000 (README, "Measured"), though its training loss is twice as high.
 NO_VELOCITY = ("qpos", "is_grasped", "tcp_pose", "goal_pos")
 
 

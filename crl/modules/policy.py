@@ -129,7 +129,7 @@ class CompressorVLAPolicy(TensorDictSequential):
 
     Example:
         >>> from crl.modules import CompressorVLAPolicy, PolicyConfig
-        >>> policy = CompressorVLAPolicy(PolicyConfig(action_dim=4, proprio_dim=29))
+        >>> policy = CompressorVLAPolicy(PolicyConfig(action_dim=4, proprio_dim=20))
         >>> policy.in_keys[:2], policy.out_keys[-1]
         ([('observation', 'image', 'base_camera'), 'language_instruction'], 'action')
     """

@@ -40,12 +40,12 @@ class CompressorVLA(nn.Module):
     """The policy network. Build with ``CompressorVLA(PolicyConfig(...))``.
 
     Example:
-        >>> model = CompressorVLA(PolicyConfig(action_dim=4, proprio_dim=29))
+        >>> model = CompressorVLA(PolicyConfig(action_dim=4, proprio_dim=20))
         >>> images = {"base_camera": torch.zeros(2, 3, 64, 64, dtype=torch.uint8)}
         >>> tokens, _ = model.encode(images, ["pick up the cube"] * 2)
         >>> tokens.shape  # 16 STC + (8/2)^2 SRC tokens
         torch.Size([2, 32, 128])
-        >>> model.decode(tokens, torch.zeros(2, 29), ["pick up the cube"] * 2).shape
+        >>> model.decode(tokens, torch.zeros(2, 20), ["pick up the cube"] * 2).shape
         torch.Size([2, 8, 4])
     """
 
