@@ -203,15 +203,15 @@ def _state_columns(meta: dict, proprio: Sequence[str] | None, cache: Path) -> li
     if proprio is None:
         return None
     if "state_layout" not in meta:
-        raise ValueError(f"the demo cache {cache} predates per-entry proprio selection (no state_layout in {META_FILE}); "
-                         f"delete it to rebuild, or set proprio=null")
+        raise ValueError(f"the demo cache {cache} predates per-entry proprio selection (no state_layout in its "
+                         f"{META_FILE}); delete it and the next run rebuilds it")
     from crl.envs.maniskill import select_state_entries
 
     layout = [tuple(entry["path"].split("/")) for entry in meta["state_layout"]]
-    starts, offset = {}, 0
+    columns_of, offset = {}, 0
     for path, entry in zip(layout, meta["state_layout"]):
-        starts[path], offset = range(offset, offset + entry["size"]), offset + entry["size"]
-    return [i for path in select_state_entries(layout, proprio) for i in starts[path]]
+        columns_of[path], offset = range(offset, offset + entry["size"]), offset + entry["size"]
+    return [i for path in select_state_entries(layout, proprio) for i in columns_of[path]]
 
 
 def _plan_and_convert(task, spec: DemoDatasetSpec, work: Path, num_procs: int, timings: dict, attempts: int = 3):
