@@ -75,6 +75,18 @@ class TestBuildDemoDataset:
         with pytest.raises(ValueError, match=r"\['qvelo'\]"):
             load_demo_dataset(smoke_cache, chunk_size=8, proprio=["qvelo"])
 
+    def test_cache_without_a_state_layout_refuses_a_selection(self, smoke_cache, tmp_path):
+        import shutil
+
+        old = tmp_path / smoke_cache.name
+        shutil.copytree(smoke_cache, old)
+        meta = json.loads((old / META_FILE).read_text())
+        del meta["state_layout"]  # as caches written before per-entry selection
+        (old / META_FILE).write_text(json.dumps(meta))
+        assert load_demo_dataset(old, chunk_size=8).data[keys.STATE_KEY].shape[-1] == 29  # everything still loads
+        with pytest.raises(ValueError, match="predates per-entry proprio selection"):
+            load_demo_dataset(old, chunk_size=8, proprio=["qpos"])
+
     def test_statistics(self, smoke_cache):
         ds = load_demo_dataset(smoke_cache, chunk_size=4)
         assert ds.stats["action_mean"].shape == (4,) and (ds.stats["action_std"] > 0).all()
