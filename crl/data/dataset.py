@@ -169,7 +169,7 @@ def load_demo_dataset(cache: str | os.PathLike, chunk_size: int, proprio: Sequen
     meta = json.loads((cache / META_FILE).read_text())
     frames = TensorDict.load_memmap(cache / FRAMES_DIR)
     episodes = TensorDict.load_memmap(cache / EPISODES_DIR)
-    columns = _state_columns(meta, proprio, cache)
+    kept, columns = _state_columns(meta, proprio, cache)
     chunker = ActionChunkTransform(chunk_size)
     chunks, pads = [], []
     for i in range(episodes.shape[0]):
@@ -192,26 +192,27 @@ def load_demo_dataset(cache: str | os.PathLike, chunk_size: int, proprio: Sequen
         "state_mean": state.mean(0), "state_std": state.std(0),
         "action_mean": all_actions.mean(0), "action_std": all_actions.std(0),
     }
-    if "state_layout" in meta:  # the entry names the rows hold, for the policy config
-        names = dict.fromkeys(entry["path"].split("/")[-1] for entry in meta["state_layout"])
-        meta = {**meta, "proprio": [n for n in names if proprio is None or n in proprio]}
+    if kept is not None:  # the entry names the rows hold, for the policy config
+        meta = {**meta, "proprio": list(dict.fromkeys(path[-1] for path in kept))}
     return DemoDataset(data=data, instruction=meta["instruction"], stats=stats, seeds=meta["seeds"], meta=meta)
 
 
-def _state_columns(meta: dict, proprio: Sequence[str] | None, cache: Path) -> list[int] | None:
-    """Indices of the cached state's columns that make up the ``proprio`` entries (``None``: all)."""
-    if proprio is None:
-        return None
+def _state_columns(meta: dict, proprio: Sequence[str] | None, cache: Path) -> tuple[list | None, list[int] | None]:
+    """The cached state entries the ``proprio`` names select (``None`` for a cache without a
+    layout) and their column indices (``None``: all columns)."""
     if "state_layout" not in meta:
-        raise ValueError(f"the demo cache {cache} predates per-entry proprio selection (no state_layout in its "
-                         f"{META_FILE}); delete it and the next run rebuilds it")
+        if proprio is not None:
+            raise ValueError(f"the demo cache {cache} predates per-entry proprio selection (no state_layout in its "
+                             f"{META_FILE}); delete it and the next run rebuilds it")
+        return None, None
     from crl.envs.maniskill import select_state_entries
 
     layout = [tuple(entry["path"].split("/")) for entry in meta["state_layout"]]
     columns_of, offset = {}, 0
     for path, entry in zip(layout, meta["state_layout"]):
         columns_of[path], offset = range(offset, offset + entry["size"]), offset + entry["size"]
-    return [i for path in select_state_entries(layout, proprio) for i in columns_of[path]]
+    kept = select_state_entries(layout, proprio)
+    return kept, (None if proprio is None else [i for path in kept for i in columns_of[path]])
 
 
 def _plan_and_convert(task, spec: DemoDatasetSpec, work: Path, num_procs: int, timings: dict, attempts: int = 3):
