@@ -43,6 +43,8 @@ test-all: setup
 
 bench: setup
 	$(PY) benchmarks/env_throughput.py
+	$(PY) benchmarks/policy_latency.py
+	$(PY) benchmarks/bc_budget.py
 
 clean-setup:
 	rm -rf $(VENV) .vulkan

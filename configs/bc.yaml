@@ -14,7 +14,7 @@ env:
   image_size: ${model.vision.image_size}  # the env renders what the vision tower reads
 
 data:
-  num_demos: 1000        # ~100 do not generalise to new cube/goal positions (shared/MANISKILL_CPU.md)
+  num_demos: 400         # data costs ~2.3 s per demo here (plan + convert + render); see README, time budget
   frame_stride: 4        # render every 4th demo step: frames are the cost of RGB demos on a CPU
   demo_path: null        # your own ManiSkill .h5 trajectories (with env states) instead of planning
   dir: data              # the demo cache
@@ -27,7 +27,7 @@ optim:
   grad_clip: 1.0
 
 train:
-  steps: 10000
+  steps: 6000
   warmup_steps: 500
   decay_at: 0.667
   decay_factor: 0.1

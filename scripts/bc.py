@@ -43,7 +43,7 @@ def main(cfg: DictConfig) -> None:
     )
     cache = build_demo_dataset(spec, hydra.utils.to_absolute_path(cfg.data.dir), num_procs=cfg.data.num_procs)
     proprio = list(cfg.env.proprio) if cfg.env.get("proprio") is not None else task.proprio
-    dataset = load_demo_dataset(cache, chunk_size=cfg.model.chunk_size, proprio=proprio)
+    dataset = load_demo_dataset(cache, chunk_size=cfg.model.chunk_size, proprio=proprio, num_demos=spec.num_demos)
     data_done = time.perf_counter()
 
     policy = policy_from_config(

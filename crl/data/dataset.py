@@ -32,7 +32,7 @@ from crl import keys
 from crl.data.demos import convert_demos, demo_seeds, plan_demos
 from crl.envs.tasks import get_task, normalise_camera_views
 
-__all__ = ["DemoDatasetSpec", "DemoDataset", "build_demo_dataset", "load_demo_dataset"]
+__all__ = ["DemoDatasetSpec", "DemoDataset", "build_demo_dataset", "find_larger_cache", "load_demo_dataset"]
 
 META_FILE, FRAMES_DIR, EPISODES_DIR, TRAJECTORIES = "meta.json", "frames", "episodes", "trajectories.h5"
 
@@ -94,6 +94,10 @@ def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_p
     if (final / META_FILE).is_file():
         print(f"[crl.data] reusing demo cache {final}", flush=True)
         return final
+    larger = find_larger_cache(spec, data_dir)
+    if larger is not None:  # load_demo_dataset(..., num_demos=spec.num_demos) takes its first demos
+        print(f"[crl.data] reusing the first {spec.num_demos} demos of the demo cache {larger}", flush=True)
+        return larger
     data_dir.mkdir(parents=True, exist_ok=True)
     clear_partial_builds(data_dir, spec.key)
     work = data_dir / f".partial-{spec.key}-{os.getpid()}"
@@ -147,6 +151,28 @@ def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_p
     return final
 
 
+def find_larger_cache(spec: DemoDatasetSpec, data_dir: str | os.PathLike) -> Path | None:
+    """The smallest complete cache under ``data_dir`` that differs from ``spec`` only by holding
+    more planned demos (its first ``spec.num_demos`` are a ``spec.num_demos``-demo dataset), or ``None``.
+    Caches of your own ``demo_path`` files are never substituted."""
+    if spec.demo_path:
+        return None
+
+    def comparable(fields: dict) -> dict:  # as JSON has it (tuples become lists), num_demos aside
+        return json.loads(json.dumps({**fields, "num_demos": None}))
+
+    wanted, found = comparable(asdict(spec)), []
+    for meta_file in Path(data_dir).glob(f"{spec.task}-*demos-{spec.image_size}px-s{spec.frame_stride}-*/{META_FILE}"):
+        cached = json.loads(meta_file.read_text())["spec"]
+        if cached.get("demo_path"):
+            continue
+        # the spec as it would be today: a cache from before a field existed gets that field's default
+        cached = asdict(DemoDatasetSpec(**{k: v for k, v in cached.items() if k in wanted}))
+        if cached["num_demos"] > spec.num_demos and comparable(cached) == wanted:
+            found.append((cached["num_demos"], str(meta_file.parent)))
+    return Path(min(found)[1]) if found else None
+
+
 def clear_partial_builds(data_dir: Path, key: str) -> list[Path]:
     """Remove what interrupted builds of ``key`` left in ``data_dir``; returns what was removed."""
     stale = sorted(Path(data_dir).glob(f".partial-{key}-*"))
@@ -155,11 +181,13 @@ def clear_partial_builds(data_dir: Path, key: str) -> list[Path]:
     return stale
 
 
-def load_demo_dataset(cache: str | os.PathLike, chunk_size: int, proprio: Sequence[str] | None = None) -> DemoDataset:
+def load_demo_dataset(cache: str | os.PathLike, chunk_size: int, proprio: Sequence[str] | None = None,
+                      num_demos: int | None = None) -> DemoDataset:
     """Training rows with ``chunk_size``-step action chunks (TorchRL ``ActionChunkTransform``).
 
     ``proprio`` names the state entries to keep (:class:`crl.envs.tasks.TaskSpec.proprio`; the
-    cache holds all of them); ``None`` keeps all.
+    cache holds all of them); ``None`` keeps all. ``num_demos`` keeps at most the cache's first
+    demos (``None``: all), so a larger cache serves a smaller request (:func:`find_larger_cache`).
     """
     from torchrl.envs.transforms import ActionChunkTransform
 
@@ -169,6 +197,12 @@ def load_demo_dataset(cache: str | os.PathLike, chunk_size: int, proprio: Sequen
     meta = json.loads((cache / META_FILE).read_text())
     frames = TensorDict.load_memmap(cache / FRAMES_DIR)
     episodes = TensorDict.load_memmap(cache / EPISODES_DIR)
+    if num_demos is not None and num_demos < 1:
+        raise ValueError(f"num_demos={num_demos} must be >= 1 (or None for every demo of {cache})")
+    if num_demos is not None and num_demos < episodes.shape[0]:
+        episodes, frames = episodes[:num_demos], frames[frames["episode"] < num_demos]
+        meta = {**meta, "seeds": meta["seeds"][:num_demos], "num_frames": frames.shape[0],
+                "num_steps": int(episodes["length"].sum())}
     kept, columns = _state_columns(meta, proprio, cache)
     chunker = ActionChunkTransform(chunk_size)
     chunks, pads = [], []

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from crl import keys
-from crl.data.dataset import META_FILE, DemoDatasetSpec, build_demo_dataset, load_demo_dataset
+from crl.data.dataset import META_FILE, DemoDatasetSpec, build_demo_dataset, find_larger_cache, load_demo_dataset
 from tests.conftest import SMOKE_DEMOS
 
 
@@ -95,6 +95,22 @@ class TestBuildDemoDataset:
     def test_second_build_reuses_the_cache(self, smoke_cache, demo_root, capsys):
         assert build_demo_dataset(DemoDatasetSpec(**SMOKE_DEMOS), demo_root) == smoke_cache
         assert "reusing demo cache" in capsys.readouterr().out
+
+    def test_a_larger_cache_serves_fewer_demos(self, smoke_cache, demo_root, capsys):
+        fewer = DemoDatasetSpec(**{**SMOKE_DEMOS, "num_demos": 2})
+        assert build_demo_dataset(fewer, demo_root) == smoke_cache  # nothing planned: the 4-demo cache's first 2
+        assert "reusing the first 2 demos" in capsys.readouterr().out
+        full = load_demo_dataset(smoke_cache, chunk_size=8)
+        part = load_demo_dataset(smoke_cache, chunk_size=8, num_demos=2)
+        assert part.seeds == full.seeds[:2] and part.data["episode"].unique().tolist() == [0, 1]
+        kept = full.data["episode"] < 2
+        assert torch.equal(part.data[keys.ACTION_CHUNK_KEY], full.data[keys.ACTION_CHUNK_KEY][kept])
+        assert torch.allclose(part.stats["state_mean"], full.data[keys.STATE_KEY][kept].mean(0))  # the kept demos' statistics
+        assert load_demo_dataset(smoke_cache, chunk_size=8, num_demos=9).seeds == full.seeds  # at most what it holds
+        for other in (dict(num_demos=5), dict(num_demos=2, control_mode="pd_ee_delta_pose"), dict(num_demos=2, frame_stride=4)):
+            assert find_larger_cache(DemoDatasetSpec(**{**SMOKE_DEMOS, **other}), demo_root) is None, other
+        with pytest.raises(ValueError, match="num_demos=0"):
+            load_demo_dataset(smoke_cache, chunk_size=8, num_demos=0)
 
     def test_cache_key_names_what_changes_the_data(self):
         base = DemoDatasetSpec(**SMOKE_DEMOS)
