@@ -27,7 +27,7 @@ import torch  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
 from crl import keys  # noqa: E402
-from crl.data.dataset import DemoDatasetSpec, build_demo_dataset, load_demo_dataset  # noqa: E402
+from crl.data.dataset import META_FILE, DemoDatasetSpec, build_demo_dataset, load_demo_dataset  # noqa: E402
 from crl.envs import get_task  # noqa: E402
 from crl.io import write_text_atomic  # noqa: E402
 from crl.modules.factory import CONFIG_DIR, load_config_group, policy_from_config  # noqa: E402
@@ -56,11 +56,10 @@ def main() -> None:
             spec = DemoDatasetSpec(task=args.task, num_demos=n, image_size=model_cfg["vision"]["image_size"],
                                    frame_stride=bc.data.frame_stride)
             cache = build_demo_dataset(spec, Path(root) / str(n), num_procs=bc.data.num_procs)
-            timings[n] = json.loads((cache / "meta.json").read_text())["timings"]
-        per_demo = {stage.removesuffix("_s"): (timings[large][stage] - timings[small][stage]) / (large - small)
-                    for stage in timings[large]}
-        startup = {stage.removesuffix("_s"): timings[small][stage] - small * per_demo[stage.removesuffix("_s")]
-                   for stage in timings[small]}
+            timings[n] = {stage.removesuffix("_s"): seconds
+                          for stage, seconds in json.loads((cache / META_FILE).read_text())["timings"].items()}
+        per_demo = {stage: (timings[large][stage] - timings[small][stage]) / (large - small) for stage in timings[large]}
+        startup = {stage: timings[small][stage] - small * per_demo[stage] for stage in timings[small]}
         dataset = load_demo_dataset(cache, chunk_size=model_cfg["chunk_size"], proprio=task.proprio)
         steps_per_s = {}
         for variant in args.variants:
