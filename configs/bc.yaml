@@ -14,7 +14,7 @@ env:
   image_size: ${model.vision.image_size}  # the env renders what the vision tower reads
 
 data:
-  num_demos: 400         # data costs ~2.3 s per demo here (plan + convert + render); see README, time budget
+  num_demos: 400         # data costs ~2.0 s per demo here (plan + convert + render); see README, time budget
   frame_stride: 4        # render every 4th demo step: frames are the cost of RGB demos on a CPU
   demo_path: null        # your own ManiSkill .h5 trajectories (with env states) instead of planning
   dir: data              # the demo cache
