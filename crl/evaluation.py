@@ -18,7 +18,7 @@ from crl import keys
 from crl.envs import make_env
 from crl.modules.policy import CompressorVLAPolicy, make_closed_loop_actor, with_init_tracker
 
-__all__ = ["evaluate", "policy_env_kwargs", "EVAL_SEED_BASE"]
+__all__ = ["evaluate", "policy_env_kwargs", "subgoal_rates", "EVAL_SEED_BASE"]
 
 #: evaluation seeds start here; motion-planned demos use seeds from 0 up
 EVAL_SEED_BASE = 1_000_000
@@ -62,7 +62,7 @@ def evaluate(
 
     Returns:
         ``success_rate`` (success once), ``success_at_end``, ``episodes``, ``mean_episode_length``,
-        ``policy_latency_ms`` (per chunk), ``seeds``.
+        ``policy_latency_ms`` (per chunk), ``seeds``, ``subgoal_rates`` (see :func:`subgoal_rates`).
     """
     seeds = list(range(seed, seed + episodes))
     env_kwargs = policy_env_kwargs(policy, env_kwargs)  # render what the policy was trained on
@@ -82,7 +82,7 @@ def evaluate(
     latencies: list[float] = []
     timer = policy.register_forward_pre_hook(lambda *a: latencies.append(-time.perf_counter()))
     timer_end = policy.register_forward_hook(lambda *a: latencies.__setitem__(-1, latencies[-1] + time.perf_counter()))
-    success_once, success_end, lengths, recorded = [], [], [], []
+    success_once, success_end, lengths, recorded, flags = [], [], [], [], []
     was_training = policy.training
     policy.eval()
     try:
@@ -94,6 +94,7 @@ def evaluate(
             success_once.append(bool(success.any()))
             success_end.append(bool(success[-1]))
             lengths.append(int(td.shape[-1]))
+            flags.append(dict(getattr(env.base_env, "episode_flags", {})))
             if len(recorded) < record:
                 recorded.append({
                     c: torch.cat([td[(*keys.IMAGE_KEY, c)][:1], td[("next", *keys.IMAGE_KEY, c)]])
@@ -114,8 +115,19 @@ def evaluate(
         "policy_latency_ms": 1e3 * sum(latencies) / max(len(latencies), 1),
         "seeds": seeds,
         "success_per_episode": success_once,
+        "subgoal_rates": subgoal_rates(flags),
+        "flags_per_episode": flags,
         "frames": recorded,
     }
+
+
+def subgoal_rates(flags_per_episode: Sequence[dict[str, bool]]) -> dict[str, float]:
+    """The fraction of episodes in which each of ManiSkill's boolean ``info`` entries was True at
+    some step (e.g. ``{"is_grasped": 0.9, "is_obj_placed": 0.7, "success": 0.6}`` for PickCube):
+    how far a failing policy gets."""
+    names = sorted({name for flags in flags_per_episode for name in flags})
+    n = max(len(flags_per_episode), 1)
+    return {name: sum(flags.get(name, False) for flags in flags_per_episode) / n for name in names}
 
 
 def _worker(job: dict) -> dict:
@@ -142,6 +154,7 @@ def _evaluate_in_processes(policy, task, seeds, num_envs, *, record, **kwargs) -
             parts = list(tqdm(pool.imap(_worker, jobs), total=len(jobs), desc=f"evaluating on {task} in {num_envs} processes"))
     n = len(seeds)
     per_episode = [s for part in parts for s in part["success_per_episode"]]
+    flags = [f for part in parts for f in part["flags_per_episode"]]
     return {
         "success_rate": sum(per_episode) / n,
         "success_at_end": sum(p["success_at_end"] * p["episodes"] for p in parts) / n,
@@ -150,5 +163,7 @@ def _evaluate_in_processes(policy, task, seeds, num_envs, *, record, **kwargs) -
         "policy_latency_ms": sum(p["policy_latency_ms"] for p in parts) / len(parts),
         "seeds": [s for part in parts for s in part["seeds"]],
         "success_per_episode": per_episode,
+        "subgoal_rates": subgoal_rates(flags),
+        "flags_per_episode": flags,
         "frames": parts[0]["frames"],
     }

@@ -196,8 +196,11 @@ class BCTrainer:
                     losses, tick = [], time.perf_counter()
                 if self.step % self.cfg.eval_every == 0 or self.step == self.cfg.steps:
                     result = self.evaluate(self.cfg.eval_episodes, stop_on_success=True)
-                    self.log({"step": self.step, "eval_success": result["success_rate"]})
-                    bar.write(f"[crl.train] step {self.step}: success {result['success_rate']:.0%} over {result['episodes']} episodes")
+                    self.log({"step": self.step, "eval_success": result["success_rate"],
+                              **{f"eval_{k}": v for k, v in result["subgoal_rates"].items() if k != "success"}})
+                    reached = ", ".join(f"{k} {v:.0%}" for k, v in result["subgoal_rates"].items() if k != "success")
+                    bar.write(f"[crl.train] step {self.step}: success {result['success_rate']:.0%} over {result['episodes']} "
+                              f"episodes" + (f" (reached: {reached})" if reached else ""))
                     tick = time.perf_counter()
                 if self.step % self.cfg.checkpoint_every == 0 or self.step == self.cfg.steps:
                     self.save_checkpoint()

@@ -70,6 +70,7 @@ def main(cfg: DictConfig) -> None:
         "task": cfg.env.id, "instruction": task.instruction, "compressor": cfg.compressor.variant,
         "visual_tokens": policy.config.visual_tokens, "success_rate": final["success_rate"],
         "success_at_end": final["success_at_end"] if cfg.eval.full_episodes else None, "episodes": final["episodes"],
+        "subgoal_rates": final["subgoal_rates"],
         "mean_episode_length": final["mean_episode_length"], "policy_latency_ms": final["policy_latency_ms"],
         "eval_seeds": [final["seeds"][0], final["seeds"][-1]], "num_demos": len(dataset.seeds),
         "train_frames": dataset.data.shape[0], "steps": trainer.step,
@@ -80,6 +81,7 @@ def main(cfg: DictConfig) -> None:
     write_text_atomic(run_dir / "results.json", json.dumps(results, indent=2))
     print(f"success rate {final['success_rate']:.1%} over {final['episodes']} episodes "
           f"(seeds {final['seeds'][0]}..{final['seeds'][-1]})")
+    print("episodes reaching each subgoal: " + ", ".join(f"{k} {v:.0%}" for k, v in final["subgoal_rates"].items()))
     print(f"checkpoint: {trainer.last_checkpoint / 'policy'}")
 
 

@@ -65,6 +65,7 @@ def main(cfg: DictConfig) -> None:
     report = {
         "checkpoint": str(checkpoint), "task": cfg.env.id, "instruction": task.instruction,
         "success_rate": result["success_rate"], "success_at_end": result["success_at_end"] if cfg.full_episodes else None,
+        "subgoal_rates": result["subgoal_rates"],
         "episodes": result["episodes"], "mean_episode_length": result["mean_episode_length"],
         "policy_latency_ms": result["policy_latency_ms"], "actions_per_s": chunk / (result["policy_latency_ms"] / 1e3),
         "visual_tokens": policy.config.visual_tokens, "gmacs_per_chunk": macs["total"] / 1e9,
@@ -95,6 +96,7 @@ def main(cfg: DictConfig) -> None:
         value = report[key]
         print(f"{key:>{width}}  {value:.4g}" if isinstance(value, float) else f"{key:>{width}}  {value}")
     print(f"{'seeds':>{width}}  {report['seeds'][0]}..{report['seeds'][-1]}")
+    print(f"{'subgoals':>{width}}  " + ", ".join(f"{k} {v:.0%}" for k, v in report["subgoal_rates"].items()))
     print(f"wrote {output} and {media}/")
 
 

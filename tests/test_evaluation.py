@@ -33,6 +33,10 @@ class TestEvaluate:
         assert multi["seeds"] == single["seeds"] == [1000010, 1000011, 1000012]
         assert multi["success_per_episode"] == single["success_per_episode"]
         assert multi["mean_episode_length"] == single["mean_episode_length"]
+        assert multi["flags_per_episode"] == single["flags_per_episode"]
+        assert multi["subgoal_rates"] == single["subgoal_rates"]
+        assert {"is_grasped", "is_obj_placed", "success"} <= set(single["subgoal_rates"])
+        assert single["subgoal_rates"]["success"] == single["success_rate"]
         assert torch.equal(multi["frames"][0]["base_camera"], single["frames"][0]["base_camera"])
 
     def test_the_policy_reads_the_proprio_entries_it_was_trained_on(self):

@@ -85,6 +85,9 @@ class ManiSkillWrapper(_EnvWrapper):
         self.proprio = tuple(proprio) if proprio is not None else None
         self.ignore_terminations = ignore_terminations
         self._next_seed: int | None = None
+        #: ManiSkill's boolean step ``info`` entries (e.g. ``is_grasped``, ``success``), each True once
+        #: it has been True after some step of the current episode: which subgoals an episode reached
+        self.episode_flags: dict[str, bool] = {}
         if env is not None:
             kwargs["env"] = env
         super().__init__(**kwargs)
@@ -206,6 +209,7 @@ class ManiSkillWrapper(_EnvWrapper):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         obs, info = self._env.reset(seed=self._next_seed)
         self._next_seed = None
+        self.episode_flags = {}
         out = self._read_obs(obs)
         out[keys.SUCCESS_KEY] = _as_flag(info.get("success", False))
         out = TensorDict(out, batch_size=[], device=self.device)
@@ -216,6 +220,7 @@ class ManiSkillWrapper(_EnvWrapper):
         action = self._check_action(tensordict.get(keys.ACTION_KEY))
         obs, reward, terminated, truncated, info = self._env.step(self._to_maniskill_action(action))
         success = _as_flag(info.get("success", False))
+        self._note_flags(info)
         terminated = torch.zeros(1, dtype=torch.bool) if self.ignore_terminations else _as_flag(terminated)
         truncated = _as_flag(truncated)
         out = self._read_obs(obs)
@@ -225,6 +230,12 @@ class ManiSkillWrapper(_EnvWrapper):
         out[keys.TRUNCATED_KEY] = truncated
         out[keys.DONE_KEY] = terminated | truncated
         return TensorDict(out, batch_size=[], device=self.device)
+
+    def _note_flags(self, info: dict) -> None:
+        for name, value in info.items():
+            if not isinstance(value, torch.Tensor) or value.dtype != torch.bool or value.numel() != 1:
+                continue
+            self.episode_flags[name] = self.episode_flags.get(name, False) or bool(value)
 
     def _check_action(self, action: torch.Tensor | None) -> torch.Tensor:
         expected = tuple(self.action_spec.shape)

@@ -114,6 +114,11 @@ class TestManiSkillEnv:
                 td = td["next"]
             assert any(success), "replaying the motion-planned actions in the crl env did not reach success"
             assert not success[0]
+            # the subgoals the demo passed through, each seen at some step
+            assert {k: env.episode_flags[k] for k in ("is_grasped", "is_obj_placed", "success")} == dict.fromkeys(
+                ("is_grasped", "is_obj_placed", "success"), True)
+            env.reset()
+            assert env.episode_flags == {}
         finally:
             env.close()
 
