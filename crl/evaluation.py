@@ -18,7 +18,7 @@ from crl import keys
 from crl.envs import make_env
 from crl.modules.policy import CompressorVLAPolicy, make_closed_loop_actor, with_init_tracker
 
-__all__ = ["evaluate", "policy_env_kwargs", "subgoal_rates", "EVAL_SEED_BASE"]
+__all__ = ["evaluate", "policy_env_kwargs", "subgoal_rates", "format_rates", "EVAL_SEED_BASE"]
 
 #: evaluation seeds start here; motion-planned demos use seeds from 0 up
 EVAL_SEED_BASE = 1_000_000
@@ -128,6 +128,11 @@ def subgoal_rates(flags_per_episode: Sequence[dict[str, bool]]) -> dict[str, flo
     names = sorted({name for flags in flags_per_episode for name in flags})
     n = max(len(flags_per_episode), 1)
     return {name: sum(flags.get(name, False) for flags in flags_per_episode) / n for name in names}
+
+
+def format_rates(rates: dict[str, float]) -> str:
+    """``{"is_grasped": 0.9, "success": 0.6}`` -> ``"is_grasped 90%, success 60%"``."""
+    return ", ".join(f"{name} {rate:.0%}" for name, rate in rates.items())
 
 
 def _worker(job: dict) -> dict:

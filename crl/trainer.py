@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from crl import keys
 from crl.data.dataset import DemoDataset
-from crl.evaluation import EVAL_SEED_BASE, evaluate
+from crl.evaluation import EVAL_SEED_BASE, evaluate, format_rates
 from crl.io import replace_directory
 from crl.modules.policy import CompressorVLAPolicy
 from crl.modules.vla import CompressorVLA
@@ -196,11 +196,11 @@ class BCTrainer:
                     losses, tick = [], time.perf_counter()
                 if self.step % self.cfg.eval_every == 0 or self.step == self.cfg.steps:
                     result = self.evaluate(self.cfg.eval_episodes, stop_on_success=True)
+                    subgoals = {k: v for k, v in result["subgoal_rates"].items() if k != "success"}
                     self.log({"step": self.step, "eval_success": result["success_rate"],
-                              **{f"eval_{k}": v for k, v in result["subgoal_rates"].items() if k != "success"}})
-                    reached = ", ".join(f"{k} {v:.0%}" for k, v in result["subgoal_rates"].items() if k != "success")
+                              **{f"eval_{k}": v for k, v in subgoals.items()}})
                     bar.write(f"[crl.train] step {self.step}: success {result['success_rate']:.0%} over {result['episodes']} "
-                              f"episodes" + (f" (reached: {reached})" if reached else ""))
+                              f"episodes" + (f" (reached: {format_rates(subgoals)})" if subgoals else ""))
                     tick = time.perf_counter()
                 if self.step % self.cfg.checkpoint_every == 0 or self.step == self.cfg.steps:
                     self.save_checkpoint()

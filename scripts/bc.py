@@ -21,7 +21,7 @@ from crl import keys
 from crl.data.dataset import DemoDatasetSpec, build_demo_dataset, load_demo_dataset
 from crl.envs import get_task
 from crl.modules.factory import policy_from_config
-from crl.evaluation import evaluate
+from crl.evaluation import evaluate, format_rates
 from crl.loggers import make_logger
 from crl.trainer import BCTrainer, TrainConfig, plot_history, write_history_csv
 
@@ -81,7 +81,7 @@ def main(cfg: DictConfig) -> None:
     write_text_atomic(run_dir / "results.json", json.dumps(results, indent=2))
     print(f"success rate {final['success_rate']:.1%} over {final['episodes']} episodes "
           f"(seeds {final['seeds'][0]}..{final['seeds'][-1]})")
-    print("episodes reaching each subgoal: " + ", ".join(f"{k} {v:.0%}" for k, v in final["subgoal_rates"].items()))
+    print(f"episodes reaching each subgoal: {format_rates(final['subgoal_rates'])}")
     print(f"checkpoint: {trainer.last_checkpoint / 'policy'}")
 
 

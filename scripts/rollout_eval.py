@@ -17,7 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from crl.io import write_text_atomic
 from crl.envs import TASKS, get_task, make_env
-from crl.evaluation import evaluate, policy_env_kwargs
+from crl.evaluation import evaluate, format_rates, policy_env_kwargs
 from crl.modules import CompressorVLAPolicy
 from crl.modules.flops import count_macs
 from crl.modules.vla import CONFIG_FILE
@@ -96,7 +96,7 @@ def main(cfg: DictConfig) -> None:
         value = report[key]
         print(f"{key:>{width}}  {value:.4g}" if isinstance(value, float) else f"{key:>{width}}  {value}")
     print(f"{'seeds':>{width}}  {report['seeds'][0]}..{report['seeds'][-1]}")
-    print(f"{'subgoals':>{width}}  " + ", ".join(f"{k} {v:.0%}" for k, v in report["subgoal_rates"].items()))
+    print(f"{'subgoals':>{width}}  {format_rates(report['subgoal_rates'])}")
     print(f"wrote {output} and {media}/")
 
 
