@@ -40,6 +40,7 @@ def main(cfg: DictConfig) -> None:
         control_mode=cfg.env.control_mode, cameras=cfg.env.cameras, robot_uids=cfg.env.robot_uids,
         camera_views=OmegaConf.to_container(cfg.env.camera_views) if cfg.env.camera_views is not None else None,
         demo_path=hydra.utils.to_absolute_path(cfg.data.demo_path) if cfg.data.demo_path else None,
+        source=cfg.data.source,
     )
     cache = build_demo_dataset(spec, hydra.utils.to_absolute_path(cfg.data.dir), num_procs=cfg.data.num_procs)
     proprio = list(cfg.env.proprio) if cfg.env.get("proprio") is not None else task.proprio
@@ -72,7 +73,7 @@ def main(cfg: DictConfig) -> None:
         "success_at_end": final["success_at_end"] if cfg.eval.full_episodes else None, "episodes": final["episodes"],
         "subgoal_rates": final["subgoal_rates"],
         "mean_episode_length": final["mean_episode_length"], "policy_latency_ms": final["policy_latency_ms"],
-        "eval_seeds": [final["seeds"][0], final["seeds"][-1]], "num_demos": len(dataset.seeds),
+        "eval_seeds": [final["seeds"][0], final["seeds"][-1]], "num_demos": len(dataset.seeds), "data_source": spec.source,
         "train_frames": dataset.data.shape[0], "steps": trainer.step,
         "wall_s": {"data": data_done - started, "train": train_done - data_done, "eval": time.perf_counter() - train_done,
                    "total": time.perf_counter() - started},

@@ -1,7 +1,8 @@
 """Demonstrations as a TensorDict dataset in TorchRL's VLA layout, built once and cached.
 
 ``build_demo_dataset`` runs: motion planning -> conversion to the control mode (both ManiSkill
-tools, :mod:`crl.data.demos`) -> rendering of every ``frame_stride``-th step from the recorded
+tools, :mod:`crl.data.demos`), or the scripted expert acting in the control mode
+(``source="expert"``, :mod:`crl.experts`) -> rendering of every ``frame_stride``-th step from the recorded
 simulator states (in spawned worker processes, one simulator each) -> a memory-mapped TensorDict.
 The cache directory is named by everything that changes the data (task, number of demos, control
 mode, cameras and their views, resolution, stride, robot, source file); it is assembled under a temporary name and
@@ -29,7 +30,7 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from crl import keys
-from crl.data.demos import convert_demos, demo_seeds, plan_demos
+from crl.data.demos import DEMO_SOURCES, convert_demos, demo_seeds, expert_demos, plan_demos
 from crl.envs.tasks import get_task, normalise_camera_views
 
 __all__ = ["DemoDatasetSpec", "DemoDataset", "build_demo_dataset", "find_larger_cache", "load_demo_dataset"]
@@ -50,6 +51,7 @@ class DemoDatasetSpec:
     robot_uids: str | tuple[str, ...] | None = None  # None: the task's
     camera_views: dict | None = None  # None: the task's (crl.envs.tasks.TaskSpec.camera_views)
     demo_path: str | None = None  # your own ManiSkill .h5 trajectories (with env states)
+    source: str = "planner"  # where demos come from without demo_path: ManiSkill's motion planner or crl's expert
 
     def __post_init__(self):
         task = get_task(self.task)  # an unknown task fails here, listing the known ones
@@ -63,12 +65,25 @@ class DemoDatasetSpec:
             raise ValueError(f"data.num_demos={self.num_demos} must be >= 1")
         if self.frame_stride < 1:
             raise ValueError(f"data.frame_stride={self.frame_stride} must be >= 1")
+        if self.source not in DEMO_SOURCES:
+            raise ValueError(f"data.source={self.source!r} is not a demo source; expected one of {list(DEMO_SOURCES)}")
+        if self.source == "expert":
+            if self.demo_path is not None:
+                raise ValueError("data.source=expert generates its demos: leave data.demo_path unset (or use data.source=planner)")
+            from crl.experts import EXPERT_CONTROL_MODE, EXPERTS
+
+            if task.env_id not in EXPERTS:
+                raise ValueError(f"data.source=expert: no scripted expert for {self.task}; experts exist for {sorted(EXPERTS)}")
+            if self.control_mode != EXPERT_CONTROL_MODE:
+                raise ValueError(f"data.source=expert: the experts act in {EXPERT_CONTROL_MODE}, not control_mode={self.control_mode}")
         if self.demo_path is not None and not Path(self.demo_path).is_file():
             raise FileNotFoundError(f"data.demo_path={self.demo_path} does not exist (expected a ManiSkill .h5 trajectory file)")
 
     @property
     def key(self) -> str:
         fields = asdict(self)
+        if fields["source"] == "planner":  # the key of caches made before sources existed
+            del fields["source"]
         if self.demo_path:  # a different file at the same path is different data
             stat = Path(self.demo_path).stat()
             fields["demo_file"] = [str(Path(self.demo_path).resolve()), stat.st_size, stat.st_mtime_ns]
@@ -117,6 +132,11 @@ def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_p
         converted = convert_demos(source, spec.control_mode, num_procs=num_procs)
         timings["convert_s"] = time.perf_counter() - start
         seeds = _unique_by_seed(demo_seeds(converted))
+    elif spec.source == "expert":  # acts in the control mode: nothing to convert
+        start = time.perf_counter()
+        converted = expert_demos(task, spec.num_demos, work / "expert", num_procs=num_procs)
+        timings["expert_s"] = time.perf_counter() - start
+        seeds = demo_seeds(converted)
     else:
         converted, seeds = _plan_and_convert(task, spec, work, num_procs, timings)
     chosen = sorted(seeds, key=lambda k: int(k.split("_")[1]))[: spec.num_demos]
@@ -141,7 +161,7 @@ def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_p
     # the converted trajectories stay, as the full-rate record (every step's action and state)
     os.replace(converted, work / TRAJECTORIES)
     os.replace(converted.with_suffix(".json"), (work / TRAJECTORIES).with_suffix(".json"))
-    for scratch in ("planned", "source"):
+    for scratch in ("planned", "source", "expert"):
         shutil.rmtree(work / scratch, ignore_errors=True)
     if final.exists():  # a concurrent build finished first
         shutil.rmtree(work, ignore_errors=True)

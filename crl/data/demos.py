@@ -1,7 +1,7 @@
-"""Demonstrations from ManiSkill's own tools: its motion planner and its trajectory converter.
+"""Demonstrations: from ManiSkill's own tools (motion planner + converter) or from crl's scripted experts.
 
-Two steps, both ManiSkill's command-line tools run as subprocesses (with this project's Vulkan
-driver in their environment):
+The motion planner (``data.source=planner``) takes two steps, both ManiSkill's command-line tools
+run as subprocesses (with this project's Vulkan driver in their environment):
 
 1. ``mani_skill.examples.motionplanning.panda.run``: mplib motion-planned solutions, successful
    episodes only, recorded as ``pd_joint_pos`` actions plus the simulator state of every step.
@@ -10,6 +10,11 @@ driver in their environment):
    reads) and the simulator states. No frame is rendered here: rendering every step is the cost
    of RGB demos on a CPU (~3.3 s per demo); :mod:`crl.data.dataset` renders only the frames
    training samples, from the recorded states.
+
+The scripted experts (``data.source=expert``, :mod:`crl.experts`) act directly in the control
+mode, so there is nothing to convert: :func:`expert_demos` runs them in render-free simulators
+(spawned processes, one each) recorded by ManiSkill's ``RecordEpisode`` and merges the parts with
+ManiSkill's ``merge_trajectories``, into the same trajectory format the converter writes.
 """
 
 from __future__ import annotations
@@ -24,10 +29,12 @@ from pathlib import Path
 from crl.envs.tasks import TaskSpec
 from crl.envs.vulkan import configure_vulkan
 
-__all__ = ["MOTION_PLANNED_TASKS", "plan_demos", "convert_demos", "demo_seeds"]
+__all__ = ["MOTION_PLANNED_TASKS", "DEMO_SOURCES", "plan_demos", "convert_demos", "expert_demos", "demo_seeds"]
 
 #: ManiSkill ships motion-planning solutions for these (no two-robot task has one).
 MOTION_PLANNED_TASKS = ("PickCube-v1", "StackCube-v1", "PushCube-v1", "PegInsertionSide-v1")
+#: ``data.source`` values: ManiSkill's motion planner, or crl's scripted expert (:mod:`crl.experts`)
+DEMO_SOURCES = ("planner", "expert")
 
 
 def _run(cmd: list[str], what: str) -> None:
@@ -86,3 +93,78 @@ def demo_seeds(traj_path: Path) -> dict[str, int]:
     """``{"traj_<i>": episode_seed}`` of the successful episodes in a ManiSkill trajectory file."""
     meta = json.loads(Path(traj_path).with_suffix(".json").read_text())
     return {f"traj_{ep['episode_id']}": int(ep["episode_seed"]) for ep in meta["episodes"] if ep.get("success", True)}
+
+
+def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int = 2, first_seed: int = 0) -> Path:
+    """Record ``num_demos`` successful episodes of the task's scripted expert; returns the ``.h5`` path.
+
+    Seeds count up from ``first_seed``; an episode the expert fails is dropped and the next seed
+    tried, so the kept demos are the first ``num_demos`` seeds it solves. The file holds
+    ``state_dict`` observations, the actions in ``task.control_mode`` and every step's simulator
+    state, as ManiSkill's converter writes them (so the renderer reads either).
+    """
+    import multiprocessing as mp
+
+    from mani_skill.trajectory.merge_trajectory import merge_trajectories
+
+    from crl.experts import EXPERT_CONTROL_MODE, has_expert
+
+    if not has_expert(task.env_id):
+        from crl.experts import EXPERTS
+
+        raise ValueError(f"data.source=expert: no scripted expert for {task.env_id}; experts exist for {sorted(EXPERTS)}")
+    if task.control_mode != EXPERT_CONTROL_MODE:
+        raise ValueError(f"data.source=expert: the experts act in {EXPERT_CONTROL_MODE}, not env.control_mode={task.control_mode}")
+    if num_demos < 1:
+        raise ValueError(f"num_demos={num_demos} must be >= 1")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    num_procs = max(1, min(num_procs, num_demos))
+    parts, solved, next_seed = [], [], first_seed
+    with mp.get_context("spawn").Pool(num_procs) as pool:
+        while len(solved) < num_demos:  # a few seeds more than needed; another pass if the expert failed more
+            wanted = num_demos - len(solved)
+            count = wanted + max(2, math.ceil(0.05 * wanted))
+            bounds = [next_seed + round(i * count / num_procs) for i in range(num_procs + 1)]
+            jobs = [(task, list(range(a, b)), str(out_dir), f"part{len(parts) + i}") for i, (a, b) in enumerate(zip(bounds, bounds[1:]))]
+            print(f"[crl.data] expert demos: seeds {next_seed}..{next_seed + count - 1} of {task.env_id} "
+                  f"in {num_procs} processes", flush=True)
+            for path, kept in pool.imap(_record_expert, jobs):  # in seed order
+                parts.append(path)
+                solved += kept
+            next_seed += count
+            if len(solved) < 0.5 * (next_seed - first_seed):
+                raise RuntimeError(f"the {task.env_id} expert solved only {len(solved)} of {next_seed - first_seed} seeds")
+    merged = out_dir / "demos.h5"
+    merge_trajectories(str(merged), [str(p) for p in parts])
+    return merged
+
+
+def _record_expert(job: tuple) -> tuple[Path, list[int]]:
+    """In a spawned worker: the expert on ``seeds``, successful episodes recorded to ``<out_dir>/<name>.h5``."""
+    import warnings
+
+    warnings.filterwarnings("ignore")
+    task, seeds, out_dir, name = job
+    configure_vulkan()
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401  (registers the tasks)
+    from mani_skill.utils.wrappers import RecordEpisode
+
+    from crl.experts import make_expert
+
+    env = gym.make(task.env_id, obs_mode="state_dict", control_mode=task.control_mode, robot_uids=task.robot_uids,
+                   max_episode_steps=task.max_episode_steps, sim_backend="physx_cpu", render_backend="cpu", num_envs=1)
+    env = RecordEpisode(env, out_dir, trajectory_name=name, save_video=False, save_on_reset=False, record_reward=False,
+                        source_type="crl_expert", source_desc=f"crl.experts scripted expert for {task.env_id}")
+    expert, kept = make_expert(task.env_id), []
+    for seed in seeds:
+        env.reset(seed=seed)
+        for _ in range(task.max_episode_steps):
+            _, _, _, _, info = env.step(expert(env))
+            if bool(info["success"].reshape(-1)[0]):
+                kept.append(seed)
+                break
+        env.flush_trajectory(save=bool(kept) and kept[-1] == seed)
+    env.close()
+    return Path(out_dir) / f"{name}.h5", kept

@@ -116,8 +116,17 @@ class TestBuildDemoDataset:
         base = DemoDatasetSpec(**SMOKE_DEMOS)
         for change in (dict(num_demos=5), dict(image_size=128), dict(frame_stride=4), dict(control_mode="pd_ee_delta_pose"),
                        dict(task="PushCube"), dict(cameras=("base_camera", "hand_camera"), robot_uids="panda_wristcam"),
-                       dict(camera_views={"base_camera": {"fov": 1.2}}), dict(camera_views={})):
+                       dict(camera_views={"base_camera": {"fov": 1.2}}), dict(camera_views={}), dict(source="expert")):
             assert DemoDatasetSpec(**{**SMOKE_DEMOS, **change}).key != base.key, change
+
+    def test_planner_cache_keys_predate_sources(self):
+        """Adding data.source kept the name of every motion-planner cache built before it (here: session 5's)."""
+        spec = DemoDatasetSpec(task="PickCube", num_demos=400, image_size=64, frame_stride=4)
+        assert spec.source == "planner" and spec.key == "PickCube-400demos-64px-s4-" + spec.key.rsplit("-", 1)[1]
+        fields = {k: v for k, v in __import__("dataclasses").asdict(spec).items() if k != "source"}
+        import hashlib
+
+        assert spec.key.endswith(hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:10])
 
     def test_incomplete_cache_is_not_used(self, smoke_cache, tmp_path):
         """A directory without meta.json (an interrupted build) is never loaded as a dataset."""
@@ -148,7 +157,55 @@ class TestBuildDemoDataset:
         assert len(json.loads((cache / META_FILE).read_text())["seeds"]) == 2
 
 
+@pytest.fixture(scope="module")
+def expert_cache(demo_root):
+    return build_demo_dataset(DemoDatasetSpec(**{**SMOKE_DEMOS, "source": "expert"}), demo_root)
+
+
+class TestExpertDemos:
+    """``source="expert"``: the scripted expert's episodes, recorded in the control mode (no conversion)."""
+
+    def test_successful_demos_in_the_control_mode_without_conversion(self, expert_cache):
+        meta = json.loads((expert_cache / META_FILE).read_text())
+        assert meta["seeds"] == [0, 1, 2, 3] and meta["spec"]["source"] == "expert"
+        assert set(meta["timings"]) == {"expert_s", "render_s"}  # nothing planned, nothing converted
+        with h5py.File(expert_cache / "trajectories.h5") as f:
+            assert len(f) >= 4 and all(bool(f[k]["success"][-1]) and not f[k]["success"][:-1].any() for k in f)
+            assert f["traj_0"]["actions"].shape[-1] == 4
+
+    def test_recorded_actions_replayed_in_the_crl_env_succeed(self, expert_cache):
+        from crl.envs import ManiSkillEnv
+
+        ds = load_demo_dataset(expert_cache, chunk_size=8)
+        with h5py.File(expert_cache / "trajectories.h5") as f:
+            actions = torch.from_numpy(f["traj_1"]["actions"][:])
+        env = ManiSkillEnv("PickCube", image_size=64)
+        try:
+            env.set_seed(ds.seeds[1])
+            td = env.reset()
+            success = []
+            for action in actions:
+                td = env.step(td.set(keys.ACTION_KEY, action))["next"]
+                success.append(td[keys.SUCCESS_KEY].item())
+        finally:
+            env.close()
+        assert success[-1] and not any(success[:-1])
+        assert ds.data[(*keys.IMAGE_KEY, "base_camera")].float().std() > 5 and ds.data[keys.STATE_KEY].shape[-1] == 29  # every entry
+
+    def test_a_planner_cache_never_serves_an_expert_request(self, smoke_cache, expert_cache, demo_root):
+        assert find_larger_cache(DemoDatasetSpec(**{**SMOKE_DEMOS, "num_demos": 2, "source": "expert"}), demo_root) == expert_cache
+        assert find_larger_cache(DemoDatasetSpec(**{**SMOKE_DEMOS, "num_demos": 2}), demo_root) == smoke_cache
+
+
 class TestBadInput:
+    def test_bad_source(self):
+        with pytest.raises(ValueError, match=r"data.source='teleop' is not a demo source; expected one of \['planner', 'expert'\]"):
+            DemoDatasetSpec(task="PickCube", num_demos=1, image_size=64, source="teleop")
+        with pytest.raises(ValueError, match="data.source=expert: no scripted expert for PegInsertionSide"):
+            DemoDatasetSpec(task="PegInsertionSide", num_demos=1, image_size=64, source="expert")
+        with pytest.raises(ValueError, match="the experts act in pd_ee_delta_pos, not control_mode=pd_joint_delta_pos"):
+            DemoDatasetSpec(task="PickCube", num_demos=1, image_size=64, source="expert", control_mode="pd_joint_delta_pos")
+
     def test_unknown_task(self):
         with pytest.raises(ValueError, match="unknown task 'PickSphere'"):
             DemoDatasetSpec(task="PickSphere", num_demos=1, image_size=64)

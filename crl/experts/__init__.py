@@ -1,0 +1,8 @@
+"""Privileged experts: actions from the simulator's ground truth, from any state (demos and DAgger labels)."""
+
+from crl.experts.labeller import ExpertLabeller
+from crl.experts.panda import EXPERT_CONTROL_MODE, PandaExpert, PickCubeExpert, PushCubeExpert, StackCubeExpert
+from crl.experts.registry import EXPERTS, has_expert, make_expert
+
+__all__ = ["EXPERT_CONTROL_MODE", "ExpertLabeller", "PandaExpert", "PickCubeExpert", "PushCubeExpert", "StackCubeExpert", "EXPERTS",
+           "has_expert", "make_expert"]

@@ -1,0 +1,26 @@
+"""Which expert solves which task."""
+
+from __future__ import annotations
+
+from crl.experts.panda import PandaExpert, PickCubeExpert, PushCubeExpert, StackCubeExpert
+
+__all__ = ["EXPERTS", "make_expert", "has_expert"]
+
+#: ManiSkill task id -> expert class
+EXPERTS: dict[str, type[PandaExpert]] = {env_id: cls for cls in (PickCubeExpert, StackCubeExpert, PushCubeExpert)
+                                         for env_id in cls.env_ids}
+
+
+def has_expert(env_id: str) -> bool:
+    return env_id in EXPERTS
+
+
+def make_expert(env_id: str, **kwargs) -> PandaExpert:
+    """The scripted expert for ManiSkill task ``env_id`` (e.g. ``"PickCube-v1"``).
+
+    Example:
+        >>> make_expert("PickCube-v1", gain=0.5)
+    """
+    if env_id not in EXPERTS:
+        raise ValueError(f"no scripted expert for {env_id}; experts exist for {sorted(EXPERTS)}")
+    return EXPERTS[env_id](**kwargs)

@@ -1,0 +1,122 @@
+"""Scripted experts on the real simulator: they solve each task from reset and from where another policy left it,
+and their chunk labels are what they then do."""
+
+import pytest
+import torch
+
+from crl import keys
+from crl.envs import ManiSkillEnv
+from crl.experts import EXPERTS, ExpertLabeller, PickCubeExpert, make_expert
+
+TASKS = ["PickCube", "StackCube", "PushCube"]
+
+
+def run_expert(env, expert, seed, random_steps=0, generator=None):
+    """Steps until success (or the limit) after ``random_steps`` uniform random actions; returns (success, steps)."""
+    env.set_seed(seed)
+    td = env.reset()
+    for t in range(env.task.max_episode_steps):
+        random = t < random_steps
+        action = torch.rand(4, generator=generator) * 2 - 1 if random else expert(env._env)
+        td = env.step(td.set(keys.ACTION_KEY, action))["next"]
+        if not random and td[keys.SUCCESS_KEY].item():
+            return True, t + 1
+    return False, env.task.max_episode_steps
+
+
+@pytest.fixture(scope="module", params=TASKS)
+def task_env(request):
+    env = ManiSkillEnv(request.param, obs_mode="state")
+    yield request.param, env
+    env.close()
+
+
+class TestPandaExperts:
+    def test_solves_held_out_seeds_from_reset(self, task_env):
+        task, env = task_env
+        expert = make_expert(env.task.env_id)
+        results = [run_expert(env, expert, seed) for seed in (1_000_000, 1_000_001, 1_000_002)]
+        assert all(ok for ok, _ in results), f"{task} expert failed from reset: {results}"
+        assert max(steps for _, steps in results) < env.task.max_episode_steps // 2  # with room to spare
+
+    def test_takes_over_after_random_actions(self, task_env):
+        task, env = task_env
+        expert, generator = make_expert(env.task.env_id), torch.Generator().manual_seed(0)
+        results = [run_expert(env, expert, seed, random_steps=20, generator=generator) for seed in (1_000_003, 1_000_004)]
+        assert all(ok for ok, _ in results), f"{task} expert failed to take over after 20 random steps: {results}"
+
+    def test_random_actions_alone_do_not_succeed(self, task_env):
+        """The take-over test means something only if the random prefix does not solve the task itself."""
+        task, env = task_env
+        generator = torch.Generator().manual_seed(0)
+        env.set_seed(1_000_003)
+        td = env.reset()
+        for _ in range(20):
+            td = env.step(td.set(keys.ACTION_KEY, torch.rand(4, generator=generator) * 2 - 1))["next"]
+            assert not td[keys.SUCCESS_KEY].item()
+
+    def test_every_single_arm_task_with_a_planner_but_pegs_has_an_expert(self):
+        assert sorted(EXPERTS) == ["PickCube-v1", "PushCube-v1", "StackCube-v1"]
+
+    def test_bad_arguments(self):
+        with pytest.raises(ValueError, match="no scripted expert for PegInsertionSide-v1; experts exist for"):
+            make_expert("PegInsertionSide-v1")
+        with pytest.raises(ValueError, match=r"gain=0 must be in \(0, 2\]"):
+            PickCubeExpert(gain=0)
+        env = ManiSkillEnv("PushCube", obs_mode="state")
+        try:
+            with pytest.raises(ValueError, match=r"PickCubeExpert solves \['PickCube-v1'\], not PushCube-v1"):
+                PickCubeExpert()(env._env)
+        finally:
+            env.close()
+
+
+class TestExpertLabeller:
+    def test_label_is_what_the_expert_then_does_in_the_live_env(self):
+        """A chunk computed on the state-only copy equals the expert's next actions in the (rendering) env itself
+        (seed 1,000,000 grasps at step 17 and succeeds at ~27)."""
+        env = ManiSkillEnv("PickCube", image_size=64)
+        labeller = ExpertLabeller("PickCube", chunk_size=8)
+        expert = make_expert("PickCube-v1")
+        try:
+            env.set_seed(1_000_000)
+            td = env.reset()
+            grippers = []
+            for start in (0, 8, 16):  # reach, descend, grasp (the gripper closing) and carry
+                label = labeller.label(env._env.unwrapped.get_state_dict())
+                executed = []
+                for _ in range(8):
+                    executed.append(expert(env._env))
+                    td = env.step(td.set(keys.ACTION_KEY, executed[-1]))["next"]
+                # the copy's physics drifts by ~1e-4 (solver warm starts are not part of a state): 0.1 mm
+                assert torch.allclose(label[keys.ACTION_CHUNK_KEY], torch.stack(executed), atol=1e-3), f"chunk at step {start}"
+                assert not label[keys.ACTION_IS_PAD_KEY].any()
+                grippers += [float(a[3]) for a in executed]
+        finally:
+            env.close()
+            labeller.close()
+        assert grippers[0] == 1 and grippers[-1] == -1, "the labelled steps span the grasp (gripper open, then closed)"
+
+    def test_steps_after_success_are_padding(self):
+        env = ManiSkillEnv("PushCube", obs_mode="state")
+        labeller = ExpertLabeller("PushCube", chunk_size=8)
+        expert = make_expert("PushCube-v1")
+        try:
+            ok, steps = run_expert(env, expert, 1_000_000)
+            assert ok
+            env.set_seed(1_000_000)
+            td = env.reset()
+            for _ in range(steps - 3):  # three expert steps before success
+                td = env.step(td.set(keys.ACTION_KEY, expert(env._env)))["next"]
+            label = labeller.label(env._env.unwrapped.get_state_dict())
+        finally:
+            env.close()
+            labeller.close()
+        assert label[keys.ACTION_IS_PAD_KEY].tolist() == [False] * 3 + [True] * 5
+        assert label["expert_success"].item()
+        chunk = label[keys.ACTION_CHUNK_KEY]
+        assert torch.equal(chunk[3:], chunk[2:3].expand(5, -1))  # pads repeat the last action
+
+    def test_bad_chunk_size(self):
+        with pytest.raises(ValueError, match="chunk_size=0 must be >= 1"):
+            ExpertLabeller("PickCube", chunk_size=0)
