@@ -29,6 +29,15 @@ STC_ATTENTION_KEY = ("vla_observation", "stc_attention")
 SRC_ATTENTION_KEY = ("vla_observation", "src_attention")
 #: float ``[chunk, action_dim]``: the predicted chunk in normalised units (what the BC loss compares).
 ACTION_CHUNK_NORMALIZED_KEY = (VLA_ACTION_KEY, "chunk_normalized")
+#: float ``[chunk, action_dim]``: the privileged expert's chunk from the state this observation was taken in
+#: (env units; :class:`crl.experts.ExpertLabels`), the DAgger label.
+EXPERT_CHUNK_KEY = ("expert", "chunk")
+#: bool ``[chunk]``: steps of the expert's chunk after it reached success (padding, excluded from the loss).
+EXPERT_IS_PAD_KEY = ("expert", "action_is_pad")
+#: bool ``[1]``: the executed action came from the expert's chunk (beta-mixing), not the policy's.
+EXPERT_ACTED_KEY = ("expert", "acted")
+#: bool ``[chunk, 1]``: the same for every step of the chunk being executed (what a chunked actor slices).
+EXPERT_ACTED_CHUNK_KEY = ("expert", "acted_chunk")
 REWARD_KEY = "reward"
 DONE_KEY = "done"
 TERMINATED_KEY = "terminated"
@@ -44,6 +53,10 @@ __all__ = [
     "ACTION_KEY",
     "DONE_KEY",
     "EPISODE_SEED_KEY",
+    "EXPERT_ACTED_CHUNK_KEY",
+    "EXPERT_ACTED_KEY",
+    "EXPERT_CHUNK_KEY",
+    "EXPERT_IS_PAD_KEY",
     "IMAGE_KEY",
     "INSTRUCTION_KEY",
     "OBSERVATION_KEY",

@@ -47,7 +47,7 @@ class TrainConfig:
     random_shift: int = 4  # pixels of random-shift augmentation (DrQ); 0 disables
     log_every: int = 50
     eval_every: int = 2_000
-    eval_episodes: int = 10
+    eval_episodes: int = 10  # 0: no evaluation inside run() (the caller evaluates)
     checkpoint_every: int = 1_000
     replan_interval: int | None = None
 
@@ -88,23 +88,37 @@ class BCTrainer:
     Example:
         >>> trainer = BCTrainer(policy, dataset, TrainConfig(steps=100), run_dir="runs/x", task="PickCube")
         >>> summary = trainer.run()
+
+    Args:
+        buffer: where training rows are sampled from (anything with ``sample()``): by default the
+            demos themselves; the correction phase passes demos plus its growing buffer.
+        normalise: set the policy's normalisation statistics from ``dataset`` (BC); a correction
+            phase keeps those the policy was trained with.
+
+    Attributes:
+        checkpoint_extras: ``None`` or a callable given each checkpoint's staging directory before
+            it is renamed into place, to save more state in the same atomic step (a correction
+            buffer, the round reached).
     """
 
     def __init__(self, policy: CompressorVLAPolicy, dataset: DemoDataset, cfg: TrainConfig, *, run_dir, task: str,
-                 seed: int = 0, logger=None, env_kwargs: dict | None = None, eval_processes: int = 1):
+                 seed: int = 0, logger=None, env_kwargs: dict | None = None, eval_processes: int = 1,
+                 buffer=None, normalise: bool = True):
         self.policy, self.dataset, self.cfg, self.task, self.seed = policy, dataset, cfg, task, seed
         self.env_kwargs, self.eval_processes = env_kwargs or {}, eval_processes
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.logger = logger
-        policy.model.set_normalization(**dataset.stats)
+        if normalise:
+            policy.model.set_normalization(**dataset.stats)
         self.loss = ChunkBCLoss(policy)
         params = [p for p in policy.parameters() if p.requires_grad]
         self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.scheduler = paper_schedule(self.optimizer, cfg)
-        self.buffer = ReplayBuffer(
+        self.buffer = buffer if buffer is not None else ReplayBuffer(
             storage=TensorStorage(dataset.data), sampler=RandomSampler(), batch_size=cfg.batch_size
         )
+        self.checkpoint_extras = None
         self.step = 0
         self.history: list[dict] = []
         self.generator = torch.Generator().manual_seed(seed)
@@ -129,6 +143,8 @@ class BCTrainer:
             },
             staging / TRAINER_STATE,
         )
+        if self.checkpoint_extras is not None:
+            self.checkpoint_extras(staging)
         return replace_directory(staging, self.last_checkpoint)
 
     def maybe_resume(self) -> bool:
@@ -178,8 +194,10 @@ class BCTrainer:
                 if name != "step" and isinstance(value, (int, float)):
                     self.logger.log_scalar(name, value, step=row["step"])
 
-    def run(self) -> dict:
-        """Train to ``cfg.steps`` (from the last checkpoint if there is one); returns a summary."""
+    def run(self, *, save_at_end: bool = True) -> dict:
+        """Train to ``cfg.steps`` (from the last checkpoint if there is one); returns a summary.
+
+        ``save_at_end=False`` leaves the final checkpoint to the caller (who may save more with it)."""
         self.policy.train()
         start_step = self.step
         losses, tick = [], time.perf_counter()
@@ -194,7 +212,7 @@ class BCTrainer:
                     self.log(row)
                     bar.set_postfix(loss=f"{row['loss_bc']:.4f}")
                     losses, tick = [], time.perf_counter()
-                if self.step % self.cfg.eval_every == 0 or self.step == self.cfg.steps:
+                if self.cfg.eval_episodes and (self.step % self.cfg.eval_every == 0 or self.step == self.cfg.steps):
                     result = self.evaluate(self.cfg.eval_episodes, stop_on_success=True)
                     subgoals = {k: v for k, v in result["subgoal_rates"].items() if k != "success"}
                     self.log({"step": self.step, "eval_success": result["success_rate"],
@@ -202,7 +220,7 @@ class BCTrainer:
                     bar.write(f"[crl.train] step {self.step}: success {result['success_rate']:.0%} over {result['episodes']} "
                               f"episodes" + (f" (reached: {format_rates(subgoals)})" if subgoals else ""))
                     tick = time.perf_counter()
-                if self.step % self.cfg.checkpoint_every == 0 or self.step == self.cfg.steps:
+                if self.step % self.cfg.checkpoint_every == 0 or (save_at_end and self.step == self.cfg.steps):
                     self.save_checkpoint()
         return {"start_step": start_step, "steps": self.step, "history": self.history}
 

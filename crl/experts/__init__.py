@@ -3,6 +3,7 @@
 from crl.experts.labeller import ExpertLabeller
 from crl.experts.panda import EXPERT_CONTROL_MODE, PandaExpert, PickCubeExpert, PushCubeExpert, StackCubeExpert
 from crl.experts.registry import EXPERTS, has_expert, make_expert
+from crl.experts.transform import ExpertLabels, ExpertMixer
 
 __all__ = ["EXPERT_CONTROL_MODE", "ExpertLabeller", "PandaExpert", "PickCubeExpert", "PushCubeExpert", "StackCubeExpert", "EXPERTS",
-           "has_expert", "make_expert"]
+           "has_expert", "make_expert", "ExpertLabels", "ExpertMixer"]

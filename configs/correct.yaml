@@ -1,0 +1,26 @@
+# python scripts/correct.py env=StackCube [init=runs/bc/<run>] [correct.rounds=4] [buffer.capacity=N]
+# Every BC setting (env, model, compressor, data, optim, train, eval, logger) is configs/bc.yaml's: the
+# demos are the same cache, and without init= the BC run is made first with them.
+defaults:
+  - bc
+  - _self_
+
+init: null              # a BC run directory or policy directory; null: train one first (scripts/bc.py's run, in bc_dir)
+bc_dir: runs/bc/${env.id}-${compressor.variant}-seed${seed}
+checkpoint_dir: runs/correct/${env.id}-${compressor.variant}-seed${seed}
+replay: images          # what the buffer stores and the loss trains: images (the whole policy)
+
+correct:
+  rounds: 4
+  frames_per_round: 1000  # env steps collected and labelled by the expert each round (~10 steps/s here)
+  steps_per_round: 1000   # training steps on demos + corrections after each collection
+  beta: 0.5               # probability that a chunk is the expert's in round 0, x beta_decay per round
+  beta_decay: 0.5
+  eval_episodes: 20       # held-out episodes after each round (seeds from eval.seed)
+  lr: 1e-4                # constant during correction
+buffer:
+  capacity: 100000        # rows kept, demos included (the demos are never evicted; the oldest corrections are)
+
+hydra:
+  run:
+    dir: ${checkpoint_dir}/hydra

@@ -1,0 +1,281 @@
+"""Closed-loop correction (DAgger): the policy acts, the expert labels the states it reaches, the policy
+trains on demos plus those labels.
+
+One round:
+
+1. a TorchRL ``Collector`` runs the current policy in the task's env, beta-mixed with the expert
+   (:class:`~crl.experts.ExpertMixer`: with probability beta a chunk is the expert's), and the
+   env's :class:`~crl.experts.ExpertLabels` transform writes the expert's chunk for every visited
+   state, whoever acted;
+2. those states, with the expert's chunks as targets, join a replay buffer beside the demos
+   (:class:`DemoAndCorrectionReplay`: uniform over both; the corrections evict their oldest rows
+   at capacity, the demos stay);
+3. the policy trains ``steps_per_round`` steps (:class:`~crl.trainer.BCTrainer`, same loss and
+   checkpoints as behaviour cloning), then is evaluated on held-out seeds.
+
+Every round ends in one atomic checkpoint (policy, optimizer, scheduler, RNG, the correction
+buffer and the round reached), so an interrupted run resumes at the last completed round with
+every row collected in completed rounds (a round cut short is collected and trained again).
+
+The loss is the trainer's (``ChunkBCLoss``), the collector and the buffer are TorchRL's: a later
+phase can swap the loss (e.g. ``ClipPPOLoss`` over a stochastic head) without touching them.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer, TensorStorage
+from torchrl.envs import Compose, InitTracker, TransformedEnv
+from tqdm import tqdm
+
+from crl import keys
+from crl.data.dataset import DemoDataset
+from crl.envs import ManiSkillEnv
+from crl.evaluation import format_rates, policy_env_kwargs
+from crl.experts import ExpertLabels, ExpertMixer
+from crl.trainer import BCTrainer, TrainConfig
+
+__all__ = ["CorrectionConfig", "DemoAndCorrectionReplay", "correction_rows", "make_correction_env", "DAgger"]
+
+ROUND_FILE, BUFFER_DIR = "correction.json", "corrections"
+
+
+@dataclass
+class CorrectionConfig:
+    """``correct.*`` in ``configs/correct.yaml``."""
+
+    rounds: int = 4
+    frames_per_round: int = 1000  # env steps collected (and labelled) per round
+    steps_per_round: int = 1000  # training steps after each collection
+    beta: float = 0.5  # probability that the expert acts in round 0 ...
+    beta_decay: float = 0.5  # ... times this per round: beta_r = beta * beta_decay**r
+    capacity: int = 100_000  # correction rows kept (oldest evicted first); the demos are always kept
+    eval_episodes: int = 20
+    lr: float = 1e-4  # constant: a fine-tuning rate, a tenth of BC's peak... ten times its final
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("rounds", "frames_per_round", "steps_per_round", "capacity"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"correct.{name}={getattr(self, name)} must be >= 1")
+        if self.eval_episodes < 0:
+            raise ValueError(f"correct.eval_episodes={self.eval_episodes} must be >= 0")
+        if not 0.0 <= self.beta <= 1.0 or not 0.0 <= self.beta_decay <= 1.0:
+            raise ValueError(f"correct.beta={self.beta} and correct.beta_decay={self.beta_decay} must be in [0, 1]")
+        if self.lr <= 0:
+            raise ValueError(f"correct.lr={self.lr} must be positive")
+
+    def beta_at(self, round_: int) -> float:
+        return self.beta * self.beta_decay**round_
+
+
+class DemoAndCorrectionReplay:
+    """Samples uniformly over the demo rows and the correction rows, as one buffer over both would;
+    two TorchRL buffers underneath so that capacity evicts corrections only.
+
+    Args:
+        demos: the demo rows (a :class:`~crl.data.dataset.DemoDataset`'s ``data``).
+        capacity: correction rows kept; older ones are overwritten first (TorchRL's round-robin writer).
+        batch_size: rows per :meth:`sample`.
+    """
+
+    def __init__(self, demos: TensorDictBase, capacity: int, batch_size: int, *, seed: int = 0):
+        self.keys = [k for k in demos.keys(True, True) if k not in ("episode", "step")]
+        self.demos = ReplayBuffer(storage=TensorStorage(demos.select(*self.keys)), sampler=RandomSampler())
+        self.corrections = ReplayBuffer(storage=LazyTensorStorage(capacity), sampler=RandomSampler())
+        self.batch_size = batch_size
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __len__(self) -> int:
+        return len(self.demos) + len(self.corrections)
+
+    def extend(self, rows: TensorDictBase) -> None:
+        missing = [k for k in self.keys if k not in rows.keys(True, True)]
+        if missing:
+            raise KeyError(f"correction rows lack {missing}; they need the demo rows' keys {self.keys}")
+        self.corrections.extend(rows.select(*self.keys))
+
+    def sample(self) -> TensorDictBase:
+        n_corr = len(self.corrections)
+        from_corrections = int(torch.binomial(torch.tensor(float(self.batch_size)),
+                                              torch.tensor(n_corr / len(self)), generator=self.generator)) if n_corr else 0
+        parts = [self.demos.sample(self.batch_size - from_corrections)] if from_corrections < self.batch_size else []
+        if from_corrections:
+            parts.append(self.corrections.sample(from_corrections))
+        return torch.cat(parts) if len(parts) > 1 else parts[0]
+
+    def dumps(self, path: Path) -> None:
+        self.corrections.dumps(path)
+
+    def loads(self, path: Path) -> None:
+        self.corrections.loads(path)
+
+
+def correction_rows(batch: TensorDictBase, cameras) -> TensorDictBase:
+    """Collected steps as training rows in the demo layout: the observation, and the expert's chunk
+    for that observation as the target (``("vla_action", "chunk")``, ``action_is_pad``)."""
+    batch = batch.reshape(-1)
+    rows = {(*keys.IMAGE_KEY, c): batch.get((*keys.IMAGE_KEY, c)) for c in cameras}
+    rows[keys.STATE_KEY] = batch.get(keys.STATE_KEY)
+    rows[keys.ACTION_CHUNK_KEY] = batch.get(keys.EXPERT_CHUNK_KEY)
+    rows[keys.ACTION_IS_PAD_KEY] = batch.get(keys.EXPERT_IS_PAD_KEY)
+    return TensorDict(rows, batch_size=batch.batch_size)
+
+
+def make_correction_env(task: str, policy, env_kwargs: dict | None = None) -> TransformedEnv:
+    """The task's env as the policy sees it (cameras, views, proprio), with ``InitTracker`` and the
+    expert's labels on every observation."""
+    env = ManiSkillEnv(task, image_size=policy.config.vision.image_size, cameras=policy.config.cameras,
+                       **policy_env_kwargs(policy, env_kwargs))
+    return TransformedEnv(env, Compose(InitTracker(), ExpertLabels(policy.config.chunk_size)))
+
+
+class DAgger:
+    """DAgger rounds on top of a behaviour-cloned ``policy``; see the module docstring.
+
+    Args:
+        policy: the policy to correct (its normalisation statistics are kept).
+        dataset: the demos (they stay in the buffer).
+        cfg: the rounds' settings.
+        train_cfg: optimisation settings (batch, weight decay, clip, augmentation); its ``lr`` and
+            schedule are replaced by ``cfg.lr``, constant.
+        run_dir: checkpoints, the buffer, ``rounds.csv`` and ``correction_curve.png``.
+        evaluate: ``evaluate(policy, episodes) -> dict`` (``success_rate``, ``subgoal_rates``): on held-out seeds.
+
+    Example:
+        >>> dagger = DAgger(policy, dataset, CorrectionConfig(rounds=2), TrainConfig(), run_dir="runs/c",
+        ...                 task="PickCube", evaluate=lambda p, n: evaluate(p, "PickCube", episodes=n))
+        >>> history = dagger.run()
+    """
+
+    def __init__(self, policy, dataset: DemoDataset, cfg: CorrectionConfig, train_cfg: TrainConfig, *, run_dir, task: str,
+                 evaluate, logger=None, env_kwargs: dict | None = None):
+        self.policy, self.cfg, self.task, self.evaluate_fn = policy, cfg, task, evaluate
+        self.run_dir = Path(run_dir)
+        self.env_kwargs = env_kwargs or {}
+        self.replay = DemoAndCorrectionReplay(dataset.data, cfg.capacity, train_cfg.batch_size, seed=cfg.seed)
+        steps = cfg.rounds * cfg.steps_per_round
+        train_cfg = TrainConfig(**{**asdict(train_cfg), "steps": steps, "lr": cfg.lr, "warmup_steps": 0, "decay_at": 1.0,
+                                   "eval_every": steps + 1, "eval_episodes": 0,
+                                   "checkpoint_every": steps + 1})  # evaluation and checkpoints: per round, here
+        self.trainer = BCTrainer(policy, dataset, train_cfg, run_dir=self.run_dir, task=task, seed=cfg.seed, logger=logger,
+                                 buffer=self.replay, normalise=False)
+        self.trainer.checkpoint_extras = self._save_round
+        self.round = 0
+        self.rounds: list[dict] = []
+        self.started = time.perf_counter()  # wall time counts across resumes: see maybe_resume
+
+    # -- checkpoints: the trainer's, plus the buffer and the round -------------------------------
+
+    def _save_round(self, staging: Path) -> None:
+        self.replay.dumps(staging / BUFFER_DIR)
+        (staging / ROUND_FILE).write_text(json.dumps({"round": self.round, "rounds": self.rounds}, indent=2))
+
+    def maybe_resume(self) -> bool:
+        if not self.trainer.maybe_resume():
+            return False
+        last = self.trainer.last_checkpoint
+        if not (last / ROUND_FILE).is_file():
+            raise FileNotFoundError(f"{last} is a checkpoint without {ROUND_FILE}: not a correction run's (use another checkpoint_dir)")
+        state = json.loads((last / ROUND_FILE).read_text())
+        self.round, self.rounds = state["round"], state["rounds"]
+        self.replay.loads(last / BUFFER_DIR)
+        if self.rounds:
+            self.started -= self.rounds[-1]["wall_s"]
+        print(f"[crl.correct] resumed after round {self.round} with {len(self.replay.corrections)} correction rows", flush=True)
+        return True
+
+    # -- the rounds --------------------------------------------------------------------------------
+
+    def run(self) -> list[dict]:
+        if self.round == 0 and not self.rounds and self.cfg.eval_episodes:  # the starting point, for the curve
+            self._record(-1, collected=0, expert_share=0.0, collect_s=0.0, train_s=0.0)
+        if self.round >= self.cfg.rounds:
+            return self.rounds
+        mixer = ExpertMixer(seed=self.cfg.seed + self.round)
+        actor = ExpertMixer.chunked_actor(self.policy, mixer, self.trainer.cfg.replan_interval)
+        env = make_correction_env(self.task, self.policy, self.env_kwargs)
+        env.set_seed(self.cfg.seed + 1000 * self.round)  # correction seeds: from 0 up, far below the evaluation's
+        collector = Collector(env, actor, frames_per_batch=self.cfg.frames_per_round,
+                              total_frames=self.cfg.frames_per_round * (self.cfg.rounds - self.round))
+        try:
+            batches = iter(collector)
+            while self.round < self.cfg.rounds:
+                mixer.beta = self.cfg.beta_at(self.round)
+                self.policy.eval()
+                start = time.perf_counter()
+                batch = next(batches)
+                rows = correction_rows(batch, self.policy.config.cameras)
+                self.replay.extend(rows)
+                collect_s = time.perf_counter() - start
+                expert_share = float(batch.get(keys.EXPERT_ACTED_KEY).float().mean())
+                self.round += 1
+                start = time.perf_counter()
+                self.trainer.cfg.steps = self.round * self.cfg.steps_per_round
+                self.trainer.run(save_at_end=False)
+                self._record(self.round - 1, collected=rows.shape[0], expert_share=expert_share, collect_s=collect_s,
+                             train_s=time.perf_counter() - start)
+                self.trainer.save_checkpoint()  # the round, atomically: policy, optimizer, RNG, buffer, records
+        finally:
+            collector.shutdown()
+        return self.rounds
+
+    def _record(self, round_: int, **info) -> None:
+        start = time.perf_counter()
+        result = self.evaluate_fn(self.policy, self.cfg.eval_episodes) if self.cfg.eval_episodes else None
+        row = {"round": round_ + 1, "beta": self.cfg.beta_at(round_) if round_ >= 0 else None,
+               "buffer_corrections": len(self.replay.corrections), "buffer_demos": len(self.replay.demos),
+               "step": self.trainer.step, **info, "eval_s": time.perf_counter() - start,
+               "wall_s": time.perf_counter() - self.started}
+        if result is not None:
+            row.update(success_rate=result["success_rate"], subgoal_rates=result["subgoal_rates"])
+        self.rounds.append(row)
+        if self.trainer.logger is not None:
+            for name in ("success_rate", "buffer_corrections", "expert_share", "collect_s", "train_s"):
+                if isinstance(row.get(name), (int, float)):
+                    self.trainer.logger.log_scalar(f"correct/{name}", row[name], step=row["round"])
+        tqdm.write(f"[crl.correct] round {row['round']}: "
+                   + (f"success {row['success_rate']:.0%} ({format_rates(row['subgoal_rates'])}), " if result else "")
+                   + f"{row['buffer_corrections']} correction rows, expert acted {info['expert_share']:.0%}, "
+                   f"collect {info['collect_s']:.0f} s, train {info['train_s']:.0f} s")
+
+
+def write_rounds_csv(rounds: list[dict], path: Path) -> None:
+    """One row per round (subgoal rates as columns)."""
+    from crl.trainer import write_history_csv
+
+    flat = [{**{k: v for k, v in r.items() if k != "subgoal_rates"},
+             **{f"eval_{k}": v for k, v in r.get("subgoal_rates", {}).items()}} for r in rounds]
+    write_history_csv(flat, path)
+
+
+def plot_rounds(rounds: list[dict], path: Path) -> None:
+    """Success against round and against wall time, as a PNG."""
+    import os
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    evals = [r for r in rounds if "success_rate" in r]
+    fig, (by_round, by_time) = plt.subplots(1, 2, figsize=(9, 3.5), sharey=True)
+    by_round.plot([r["round"] for r in evals], [r["success_rate"] for r in evals], "o-", color="tab:green")
+    by_round.set_xlabel("correction round (0: the starting policy)")
+    by_round.set_ylabel("held-out success")
+    by_round.set_ylim(-0.02, 1.02)
+    by_time.plot([r["wall_s"] / 60 for r in evals], [r["success_rate"] for r in evals], "o-", color="tab:green")
+    by_time.set_xlabel("wall time of the correction phase (min)")
+    fig.suptitle("DAgger")
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)

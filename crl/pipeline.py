@@ -1,0 +1,119 @@
+"""The steps ``scripts/bc.py`` and ``scripts/correct.py`` share, from a Hydra config (``configs/bc.yaml``).
+
+- :func:`load_demos`: the demo cache the config names (built if missing) and its training rows;
+- :func:`behaviour_cloning`: demos -> policy -> checkpoints -> held-out evaluation -> ``results.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from crl import keys
+from crl.data.dataset import DemoDataset, DemoDatasetSpec, build_demo_dataset, load_demo_dataset
+from crl.envs import get_task
+from crl.evaluation import evaluate
+from crl.io import write_text_atomic
+from crl.loggers import make_logger
+from crl.modules.factory import policy_from_config
+from crl.trainer import BCTrainer, TrainConfig, plot_history, write_history_csv
+
+__all__ = ["train_config", "demo_spec", "load_demos", "eval_env_kwargs", "behaviour_cloning", "resolve_policy_dir"]
+
+
+def resolve_policy_dir(path: str | Path) -> Path:
+    """A policy directory (``save_pretrained``), given it or a run directory (its ``last/policy``, said so).
+
+    Example:
+        >>> resolve_policy_dir("runs/bc/PickCube-stc_src-seed0")  # -> runs/bc/PickCube-stc_src-seed0/last/policy
+    """
+    from crl.modules.vla import CONFIG_FILE
+
+    path = Path(path)
+    if (path / CONFIG_FILE).is_file():
+        return path
+    if (path / "last" / "policy" / CONFIG_FILE).is_file():
+        print(f"[crl] {path} is a run directory: using its last policy, {path / 'last' / 'policy'}", flush=True)
+        return path / "last" / "policy"
+    raise FileNotFoundError(f"{path} holds no policy: expected a policy directory (with {CONFIG_FILE}) "
+                            f"or a run directory (with last/policy/{CONFIG_FILE})")
+
+
+def train_config(cfg: DictConfig) -> TrainConfig:
+    return TrainConfig(**OmegaConf.to_container(cfg.train), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay,
+                       batch_size=cfg.optim.batch_size, grad_clip=cfg.optim.grad_clip)
+
+
+def demo_spec(cfg: DictConfig) -> DemoDatasetSpec:
+    return DemoDatasetSpec(
+        task=cfg.env.id, num_demos=cfg.data.num_demos, image_size=cfg.env.image_size, frame_stride=cfg.data.frame_stride,
+        control_mode=cfg.env.control_mode, cameras=cfg.env.cameras, robot_uids=cfg.env.robot_uids,
+        camera_views=OmegaConf.to_container(cfg.env.camera_views) if cfg.env.camera_views is not None else None,
+        demo_path=hydra.utils.to_absolute_path(cfg.data.demo_path) if cfg.data.demo_path else None,
+        source=cfg.data.source,
+    )
+
+
+def load_demos(cfg: DictConfig) -> tuple[DemoDatasetSpec, DemoDataset]:
+    """The config's demo rows (the cache is built on first use), with the task's proprio entries."""
+    spec = demo_spec(cfg)
+    cache = build_demo_dataset(spec, hydra.utils.to_absolute_path(cfg.data.dir), num_procs=cfg.data.num_procs)
+    proprio = list(cfg.env.proprio) if cfg.env.get("proprio") is not None else get_task(cfg.env.id).proprio
+    return spec, load_demo_dataset(cache, chunk_size=cfg.model.chunk_size, proprio=proprio, num_demos=spec.num_demos)
+
+
+def eval_env_kwargs(spec: DemoDatasetSpec) -> dict:
+    """Evaluation envs see what the demos saw: the same control mode and robot (cameras and their
+    views come from the policy's config)."""
+    return {"control_mode": spec.control_mode, "robot_uids": spec.robot_uids}
+
+
+def behaviour_cloning(cfg: DictConfig, run_dir: Path) -> dict:
+    """Demos -> trained policy in ``run_dir`` (resuming its last checkpoint) -> held-out success.
+
+    Writes ``results.json``, ``history.csv`` and ``training_curve.png`` in ``run_dir``; returns the results.
+    """
+    started = time.perf_counter()
+    task = get_task(cfg.env.id)  # an unknown env fails here, naming the known ones
+    train_cfg = train_config(cfg)
+    torch.manual_seed(cfg.seed)
+    spec, dataset = load_demos(cfg)
+    data_done = time.perf_counter()
+
+    policy = policy_from_config(
+        cfg.model, cfg.compressor, action_dim=dataset.data[keys.ACTION_CHUNK_KEY].shape[-1],
+        proprio_dim=dataset.data[keys.STATE_KEY].shape[-1], cameras=list(spec.cameras), camera_views=spec.camera_views,
+        proprio=dataset.meta.get("proprio"),
+    )
+    logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project)
+    env_kwargs = eval_env_kwargs(spec)
+    trainer = BCTrainer(policy, dataset, train_cfg, run_dir=run_dir, task=cfg.env.id, seed=cfg.seed, logger=logger,
+                        env_kwargs=env_kwargs, eval_processes=cfg.eval.num_envs)
+    trainer.maybe_resume()
+    trainer.run()
+    train_done = time.perf_counter()
+
+    final = evaluate(policy, cfg.env.id, episodes=cfg.eval.episodes, seed=cfg.eval.seed,
+                     replan_interval=cfg.train.replan_interval, exclude_seeds=dataset.seeds,
+                     stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
+    write_history_csv(trainer.history, run_dir / "history.csv")
+    plot_history(trainer.history, run_dir / "training_curve.png")
+    results = {
+        "task": cfg.env.id, "instruction": task.instruction, "compressor": cfg.compressor.variant,
+        "visual_tokens": policy.config.visual_tokens, "success_rate": final["success_rate"],
+        "success_at_end": final["success_at_end"] if cfg.eval.full_episodes else None, "episodes": final["episodes"],
+        "subgoal_rates": final["subgoal_rates"],
+        "mean_episode_length": final["mean_episode_length"], "policy_latency_ms": final["policy_latency_ms"],
+        "eval_seeds": [final["seeds"][0], final["seeds"][-1]], "num_demos": len(dataset.seeds), "data_source": spec.source,
+        "train_frames": dataset.data.shape[0], "steps": trainer.step,
+        "wall_s": {"data": data_done - started, "train": train_done - data_done, "eval": time.perf_counter() - train_done,
+                   "total": time.perf_counter() - started},
+        "checkpoint": str(trainer.last_checkpoint / "policy"), "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+    write_text_atomic(run_dir / "results.json", json.dumps(results, indent=2))
+    return results

@@ -1,0 +1,97 @@
+"""Closed-loop correction (DAgger) of a behaviour-cloned policy, through a TorchRL collector.
+
+    python scripts/correct.py env=StackCube [init=runs/bc/<run>] [correct.rounds=4] [buffer.capacity=N]
+
+Without init= it first runs the BC defaults (scripts/bc.py's run, in bc_dir). Each round collects
+with the policy beta-mixed with the privileged expert, labels every visited state with the
+expert's chunk, trains on demos + labels, evaluates on held-out seeds, and checkpoints (policy,
+optimizer, buffer, round) atomically: rerunning resumes after the last completed round. Ends with
+eval.episodes held-out episodes; writes results.json, rounds.csv and correction_curve.png.
+"""
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from crl import keys
+from crl.correction import CorrectionConfig, DAgger, plot_rounds, write_rounds_csv
+from crl.envs import get_task
+from crl.evaluation import evaluate, format_rates
+from crl.io import write_text_atomic
+from crl.loggers import make_logger
+from crl.modules import CompressorVLAPolicy
+from crl.pipeline import behaviour_cloning, eval_env_kwargs, load_demos, resolve_policy_dir, train_config
+
+REPLAY_MODES = ("images",)
+
+
+@hydra.main(config_path="../configs", config_name="correct", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    started = time.perf_counter()
+    run_dir = Path(hydra.utils.to_absolute_path(cfg.checkpoint_dir))
+    task = get_task(cfg.env.id)
+    if cfg.replay not in REPLAY_MODES:
+        raise ValueError(f"replay={cfg.replay!r}; expected one of {list(REPLAY_MODES)} (a token replay buffer is not built yet)")
+    # checked now, before any demo or training; the corrections' share of the capacity is known once the demos are
+    correct_cfg = CorrectionConfig(**OmegaConf.to_container(cfg.correct), capacity=cfg.buffer.capacity, seed=cfg.seed)
+    train_cfg = train_config(cfg)
+
+    if cfg.init:
+        init = resolve_policy_dir(hydra.utils.to_absolute_path(cfg.init))
+    else:
+        print(f"[crl.correct] no init=: behaviour cloning first, in {cfg.bc_dir}", flush=True)
+        init = Path(behaviour_cloning(cfg, Path(hydra.utils.to_absolute_path(cfg.bc_dir)))["checkpoint"])
+    bc_done = time.perf_counter()
+    spec, dataset = load_demos(cfg)
+    policy = CompressorVLAPolicy.from_pretrained(init)
+    action_dim, proprio_dim = dataset.data[keys.ACTION_CHUNK_KEY].shape[-1], dataset.data[keys.STATE_KEY].shape[-1]
+    if (policy.config.action_dim, policy.config.proprio_dim) != (action_dim, proprio_dim) or list(policy.config.cameras) != list(spec.cameras):
+        raise ValueError(f"init={init} is a policy for {policy.config.action_dim}-D actions, {policy.config.proprio_dim}-D state "
+                         f"and cameras {list(policy.config.cameras)}; {cfg.env.id} has {action_dim}-D actions, "
+                         f"{proprio_dim}-D state and cameras {list(spec.cameras)}: was it trained on another task?")
+    if cfg.buffer.capacity <= len(dataset.data):
+        raise ValueError(f"buffer.capacity={cfg.buffer.capacity} must exceed the {len(dataset.data)} demo rows it keeps")
+    correct_cfg = replace(correct_cfg, capacity=cfg.buffer.capacity - len(dataset.data))
+
+    env_kwargs = eval_env_kwargs(spec)
+
+    def held_out(p, episodes):
+        return evaluate(p, cfg.env.id, episodes=episodes, seed=cfg.eval.seed, replan_interval=cfg.train.replan_interval,
+                        exclude_seeds=dataset.seeds, stop_on_success=True, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
+
+    logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project)
+    dagger = DAgger(policy, dataset, correct_cfg, train_cfg, run_dir=run_dir, task=cfg.env.id, evaluate=held_out,
+                    logger=logger, env_kwargs=env_kwargs)
+    dagger.maybe_resume()
+    rounds = dagger.run()
+    correct_done = time.perf_counter()
+    write_rounds_csv(rounds, run_dir / "rounds.csv")
+    plot_rounds(rounds, run_dir / "correction_curve.png")
+
+    final = evaluate(policy, cfg.env.id, episodes=cfg.eval.episodes, seed=cfg.eval.seed,
+                     replan_interval=cfg.train.replan_interval, exclude_seeds=dataset.seeds,
+                     stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
+    results = {
+        "task": cfg.env.id, "instruction": task.instruction, "compressor": cfg.compressor.variant, "init": str(init),
+        "replay": cfg.replay, "success_rate": final["success_rate"], "success": "once (at any step of the episode)",
+        "success_at_end": final["success_at_end"] if cfg.eval.full_episodes else None, "episodes": final["episodes"],
+        "subgoal_rates": final["subgoal_rates"], "mean_episode_length": final["mean_episode_length"],
+        "eval_seeds": [final["seeds"][0], final["seeds"][-1]], "rounds": rounds,
+        "correction_rows": len(dagger.replay.corrections), "demo_rows": len(dagger.replay.demos),
+        "wall_s": {"bc": bc_done - started, "correct": correct_done - bc_done, "eval": time.perf_counter() - correct_done,
+                   "total": time.perf_counter() - started},
+        "checkpoint": str(dagger.trainer.last_checkpoint / "policy"), "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+    write_text_atomic(run_dir / "results.json", json.dumps(results, indent=2))
+    print(f"success rate {final['success_rate']:.1%} over {final['episodes']} episodes "
+          f"(seeds {final['seeds'][0]}..{final['seeds'][-1]})")
+    print(f"episodes reaching each subgoal: {format_rates(final['subgoal_rates'])}")
+    print(f"checkpoint: {dagger.trainer.last_checkpoint / 'policy'}")
+
+
+if __name__ == "__main__":
+    main()
