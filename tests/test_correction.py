@@ -1,0 +1,144 @@
+"""DAgger on the real simulator: expert labels through a TorchRL collector, beta-mixing, the demo +
+correction buffer, rounds that resume with their buffer, and the script's refusals."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+
+from crl import keys
+from crl.correction import CorrectionConfig, DAgger, DemoAndCorrectionReplay, correction_rows, make_correction_env
+from crl.data.dataset import load_demo_dataset
+from crl.envs import get_task
+from crl.experts import ExpertMixer
+from crl.modules.factory import load_config_group, policy_from_config
+from crl.trainer import TrainConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def smoke_policy(dataset):
+    torch.manual_seed(0)
+    policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=4,
+                                proprio_dim=dataset.data[keys.STATE_KEY].shape[-1], proprio=dataset.meta["proprio"],
+                                camera_views=get_task("PickCube").camera_views)
+    policy.model.set_normalization(**dataset.stats)
+    return policy
+
+
+@pytest.fixture(scope="module")
+def dataset(smoke_cache):
+    return load_demo_dataset(smoke_cache, chunk_size=8, proprio=get_task("PickCube").proprio)
+
+
+class TestExpertMixer:
+    def chunks(self):
+        td = TensorDict({keys.ACTION_CHUNK_KEY: torch.zeros(64, 8, 4), keys.EXPERT_CHUNK_KEY: torch.ones(64, 8, 4)}, [64])
+        return td
+
+    def test_beta_is_the_share_of_expert_chunks(self):
+        for beta, low, high in ((0.0, 0, 0), (1.0, 64, 64), (0.5, 20, 44)):
+            out = ExpertMixer(beta)(self.chunks())
+            acted = out[keys.EXPERT_ACTED_CHUNK_KEY][:, 0, 0]
+            assert low <= int(acted.sum()) <= high, beta
+            assert torch.equal(out[keys.ACTION_CHUNK_KEY][:, 0, 0], acted.float())  # the picked chunk is the executed one
+            assert torch.equal(out[keys.ACTION_KEY], out[keys.ACTION_CHUNK_KEY][:, 0])
+
+    def test_bad_input(self):
+        with pytest.raises(ValueError, match=r"beta=1.5 must be in \[0, 1\]"):
+            ExpertMixer(1.5)
+        with pytest.raises(KeyError, match="add ExpertLabels to the env's transforms"):
+            ExpertMixer(0.5)(TensorDict({keys.ACTION_CHUNK_KEY: torch.zeros(2, 8, 4)}, [2]))
+
+
+class TestCollectedLabels:
+    def test_every_collected_state_carries_the_experts_chunk(self, dataset):
+        """With beta=1 the expert drives: each executed action is the label of the state it was taken in, and the
+        last states before success carry padded labels."""
+        policy = smoke_policy(dataset)
+        env = make_correction_env("PickCube", policy)
+        collector = Collector(env, ExpertMixer.chunked_actor(policy, ExpertMixer(1.0)), frames_per_batch=60, total_frames=60)
+        try:
+            batch = next(iter(collector))
+        finally:
+            collector.shutdown()
+        chunk, is_pad = batch[keys.EXPERT_CHUNK_KEY], batch[keys.EXPERT_IS_PAD_KEY]
+        assert chunk.shape == (60, 8, 4) and is_pad.shape == (60, 8) and batch[keys.EXPERT_ACTED_KEY].all()
+        # the executed action was planned up to 7 steps earlier, on the copy: its physics drifts by < 1 mm
+        torch.testing.assert_close(batch[keys.ACTION_KEY], chunk[:, 0], atol=1e-2, rtol=0)
+        success = batch["next", keys.SUCCESS_KEY].reshape(-1)
+        assert success.any(), "the expert solves PickCube within 60 steps"
+        end = int(success.nonzero()[0])
+        assert is_pad[end].tolist() == [False] + [True] * 7  # one step to success, then padding
+        assert not is_pad[: end - 7].any()
+        rows = correction_rows(batch, policy.config.cameras)
+        assert torch.equal(rows[keys.ACTION_CHUNK_KEY], chunk) and rows[(*keys.IMAGE_KEY, "base_camera")].dtype == torch.uint8
+
+
+class TestDemoAndCorrectionReplay:
+    def rows(self, n, value):
+        return TensorDict({keys.STATE_KEY: torch.full((n, 2), float(value)), keys.ACTION_CHUNK_KEY: torch.zeros(n, 8, 4)}, [n])
+
+    def test_capacity_evicts_the_oldest_corrections_and_keeps_the_demos(self):
+        replay = DemoAndCorrectionReplay(self.rows(10, 0), capacity=6, batch_size=400)
+        replay.extend(self.rows(4, 1))
+        replay.extend(self.rows(4, 2))  # 8 rows into 6: two of the first batch go
+        stored = replay.corrections.storage[:][keys.STATE_KEY][:, 0]
+        assert sorted(stored.tolist()) == [1, 1, 2, 2, 2, 2] and len(replay.demos) == 10 and len(replay) == 16
+        sample = replay.sample()[keys.STATE_KEY][:, 0]
+        assert 0.55 < float((sample == 0).float().mean()) < 0.70  # uniform over the 16 rows: the 10 demos are 62.5%
+        assert set(sample.tolist()) == {0.0, 1.0, 2.0}
+
+    def test_rows_need_the_demo_keys(self):
+        replay = DemoAndCorrectionReplay(self.rows(4, 0), capacity=4, batch_size=2)
+        with pytest.raises(KeyError, match="correction rows lack"):
+            replay.extend(TensorDict({keys.STATE_KEY: torch.zeros(2, 2)}, [2]))
+
+
+class TestDAgger:
+    def test_rounds_run_and_resume_with_their_buffer(self, dataset, tmp_path):
+        cfg = CorrectionConfig(rounds=2, frames_per_round=12, steps_per_round=2, eval_episodes=0, capacity=100)
+        train = TrainConfig(batch_size=4, log_every=1)
+        first = DAgger(smoke_policy(dataset), dataset, cfg, train, run_dir=tmp_path, task="PickCube", evaluate=None)
+        rounds = first.run()
+        assert [r["round"] for r in rounds] == [1, 2] and rounds[0]["beta"] == 0.5 and rounds[1]["beta"] == 0.25
+        assert len(first.replay.corrections) == 24 and first.trainer.step == 4
+        stored = first.replay.corrections.storage[:24].clone()
+
+        cfg3 = CorrectionConfig(rounds=3, frames_per_round=12, steps_per_round=2, eval_episodes=0, capacity=100)
+        again = DAgger(smoke_policy(dataset), dataset, cfg3, train, run_dir=tmp_path, task="PickCube", evaluate=None)
+        assert again.maybe_resume() and again.round == 2 and again.trainer.step == 4
+        assert (again.replay.corrections.storage[:24] == stored).all()  # the same rows, in the same slots
+        again.run()
+        assert again.round == 3 and len(again.replay.corrections) == 36 and again.trainer.step == 6
+
+    def test_config_errors(self):
+        with pytest.raises(ValueError, match="correct.rounds=0 must be >= 1"):
+            CorrectionConfig(rounds=0)
+        with pytest.raises(ValueError, match=r"correct.beta=2.0 and correct.beta_decay=0.5 must be in \[0, 1\]"):
+            CorrectionConfig(beta=2.0)
+
+
+def correct(*overrides, timeout=300):
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "correct.py"), "+experiment=smoke", "logger.backend=csv",
+                           *overrides], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+
+
+class TestCorrectScript:
+    def test_refusals_before_any_collection(self, dataset, smoke_cache, demo_root, tmp_path):
+        other = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"),
+                                   action_dim=8, proprio_dim=20)
+        other.save_pretrained(tmp_path / "two_arms")
+        common = [f"data.dir={demo_root}", f"checkpoint_dir={tmp_path / 'run'}"]
+        result = correct(*common, f"init={tmp_path / 'two_arms'}")
+        assert result.returncode != 0 and "is a policy for 8-D actions" in result.stderr and "was it trained on another task?" in result.stderr
+        result = correct(*common, "replay=frames", f"init={tmp_path / 'two_arms'}")
+        assert result.returncode != 0 and "replay='frames'; expected one of ['images']" in result.stderr
+        smoke_policy(dataset).save_pretrained(tmp_path / "pick")
+        result = correct(*common, "buffer.capacity=5", f"init={tmp_path / 'pick'}")
+        assert result.returncode != 0 and f"buffer.capacity=5 must exceed the {len(dataset.data)} demo rows" in result.stderr
+        assert not (tmp_path / "run" / "last").exists()
