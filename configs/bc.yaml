@@ -16,7 +16,8 @@ env:
 data:
   num_demos: 400         # data costs ~2.0 s per demo here (plan + convert + render); see README, time budget
   frame_stride: 4        # render every 4th demo step: frames are the cost of RGB demos on a CPU
-  source: planner        # planner: ManiSkill's motion planner + conversion; expert: crl's scripted expert (crl/experts)
+  source: null           # planner: ManiSkill's motion planner + conversion; expert: crl's scripted expert (crl/experts);
+                         # null: the task's (crl/envs/tasks.py: expert for PickCube, where it was measured better)
   demo_path: null        # your own ManiSkill .h5 trajectories (with env states) instead of planning
   dir: data              # the demo cache
   num_procs: 2

@@ -8,7 +8,8 @@ defaults:
 init: null              # a BC run directory or policy directory; null: train one first (scripts/bc.py's run, in bc_dir)
 bc_dir: runs/bc/${env.id}-${compressor.variant}-seed${seed}
 checkpoint_dir: runs/correct/${env.id}-${compressor.variant}-seed${seed}
-replay: images          # what the buffer stores and the loss trains: images (the whole policy)
+replay: images          # what the buffer stores and what trains: images (frames; the whole policy) or
+                        # tokens (the frozen encoder's compressed visual tokens, on disk; the decoder only)
 
 correct:
   rounds: 4

@@ -3,7 +3,7 @@ defaults:
   - env: PickCube
   - _self_
 
-checkpoint: null        # a policy directory (save_pretrained); null: the newest that scripts/bc.py wrote under runs/
+checkpoint: null        # a policy directory (save_pretrained) or a run directory (its last policy); null: the newest under runs/
 runs_dir: runs
 episodes: 100
 seed: 1000000

@@ -17,8 +17,17 @@ Every round ends in one atomic checkpoint (policy, optimizer, scheduler, RNG, th
 buffer and the round reached), so an interrupted run resumes at the last completed round with
 every row collected in completed rounds (a round cut short is collected and trained again).
 
-The loss is the trainer's (``ChunkBCLoss``), the collector and the buffer are TorchRL's: a later
-phase can swap the loss (e.g. ``ClipPPOLoss`` over a stochastic head) without touching them.
+What the buffer holds (``replay``):
+
+- ``"images"``: frames, state and targets; the whole policy trains (with random-shift augmentation).
+- ``"tokens"``: the encoder (vision tower, compressor, projector, instruction embeddings) is frozen
+  and each row holds its compressed visual tokens (``("vla_observation", "visual_tokens")``) instead
+  of frames, in a TorchRL ``LazyMemmapStorage`` on disk under the run directory; the decoder (LLM,
+  proprio projector, action queries and head) trains from them without running the vision tower.
+
+The loss is the trainer's (``ChunkBCLoss``, on the decoder alone for tokens), the collector and the
+buffer are TorchRL's: a later phase can swap the loss (e.g. ``ClipPPOLoss`` over a stochastic head
+on the decoder) without touching them.
 """
 
 from __future__ import annotations
@@ -31,7 +40,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer, TensorStorage
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, ReplayBuffer, TensorStorage
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 from tqdm import tqdm
 
@@ -40,11 +49,14 @@ from crl.data.dataset import DemoDataset
 from crl.envs import ManiSkillEnv
 from crl.evaluation import format_rates, policy_env_kwargs
 from crl.experts import ExpertLabels, ExpertMixer
+from crl.objectives import ChunkBCLoss
 from crl.trainer import BCTrainer, TrainConfig
 
-__all__ = ["CorrectionConfig", "DemoAndCorrectionReplay", "correction_rows", "make_correction_env", "DAgger"]
+__all__ = ["CorrectionConfig", "DemoAndCorrectionReplay", "correction_rows", "encode_rows", "make_correction_env", "DAgger",
+           "REPLAY_MODES"]
 
-ROUND_FILE, BUFFER_DIR = "correction.json", "corrections"
+ROUND_FILE, BUFFER_DIR, TOKEN_DIR = "correction.json", "corrections", "token_buffer"
+REPLAY_MODES = ("images", "tokens")
 
 
 @dataclass
@@ -86,10 +98,11 @@ class DemoAndCorrectionReplay:
         batch_size: rows per :meth:`sample`.
     """
 
-    def __init__(self, demos: TensorDictBase, capacity: int, batch_size: int, *, seed: int = 0):
+    def __init__(self, demos: TensorDictBase, capacity: int, batch_size: int, *, seed: int = 0, storage=None):
         self.keys = [k for k in demos.keys(True, True) if k not in ("episode", "step")]
         self.demos = ReplayBuffer(storage=TensorStorage(demos.select(*self.keys)), sampler=RandomSampler())
-        self.corrections = ReplayBuffer(storage=LazyTensorStorage(capacity), sampler=RandomSampler())
+        self.corrections = ReplayBuffer(storage=storage if storage is not None else LazyTensorStorage(capacity),
+                                        sampler=RandomSampler())
         self.batch_size = batch_size
         self.generator = torch.Generator().manual_seed(seed)
 
@@ -129,6 +142,29 @@ def correction_rows(batch: TensorDictBase, cameras) -> TensorDictBase:
     return TensorDict(rows, batch_size=batch.batch_size)
 
 
+def encode_rows(policy, rows: TensorDictBase, instruction: str, *, batch_size: int = 256) -> TensorDictBase:
+    """``rows`` with their frames replaced by the encoder's compressed visual tokens (no gradient,
+    eval mode): what a token replay buffer stores. Every other entry is kept."""
+    image_keys = [(*keys.IMAGE_KEY, c) for c in policy.config.cameras]
+    encoder, was_training = policy.encoder, policy.encoder.training
+    encoder.eval()
+    parts = []
+    try:
+        with torch.no_grad():
+            for start in range(0, rows.shape[0], batch_size):
+                part = rows[start : start + batch_size].copy()
+                part.set_non_tensor(keys.INSTRUCTION_KEY, instruction)
+                parts.append(encoder(part).exclude(*image_keys, keys.INSTRUCTION_KEY))
+    finally:
+        encoder.train(was_training)
+    return torch.cat(parts)
+
+
+def row_bytes(rows: TensorDictBase) -> int:
+    """Bytes one row of ``rows`` occupies in a buffer (every tensor entry)."""
+    return sum(t[0].numel() * t.element_size() for t in rows.values(True, True))
+
+
 def make_correction_env(task: str, policy, env_kwargs: dict | None = None) -> TransformedEnv:
     """The task's env as the policy sees it (cameras, views, proprio), with ``InitTracker`` and the
     expert's labels on every observation."""
@@ -148,6 +184,7 @@ class DAgger:
             schedule are replaced by ``cfg.lr``, constant.
         run_dir: checkpoints, the buffer, ``rounds.csv`` and ``correction_curve.png``.
         evaluate: ``evaluate(policy, episodes) -> dict`` (``success_rate``, ``subgoal_rates``): on held-out seeds.
+        replay: ``"images"`` or ``"tokens"`` (see the module docstring).
 
     Example:
         >>> dagger = DAgger(policy, dataset, CorrectionConfig(rounds=2), TrainConfig(), run_dir="runs/c",
@@ -156,17 +193,28 @@ class DAgger:
     """
 
     def __init__(self, policy, dataset: DemoDataset, cfg: CorrectionConfig, train_cfg: TrainConfig, *, run_dir, task: str,
-                 evaluate, logger=None, env_kwargs: dict | None = None):
-        self.policy, self.cfg, self.task, self.evaluate_fn = policy, cfg, task, evaluate
+                 evaluate, logger=None, env_kwargs: dict | None = None, replay: str = "images"):
+        if replay not in REPLAY_MODES:
+            raise ValueError(f"replay={replay!r}; expected one of {list(REPLAY_MODES)}")
+        self.policy, self.cfg, self.task, self.evaluate_fn, self.mode = policy, cfg, task, evaluate, replay
+        self.instruction = dataset.instruction
         self.run_dir = Path(run_dir)
         self.env_kwargs = env_kwargs or {}
-        self.replay = DemoAndCorrectionReplay(dataset.data, cfg.capacity, train_cfg.batch_size, seed=cfg.seed)
+        if replay == "tokens":  # the encoder is frozen (below): the tokens of a row never go stale
+            demos = encode_rows(policy, dataset.data, dataset.instruction)
+            storage = LazyMemmapStorage(cfg.capacity, scratch_dir=self.run_dir / TOKEN_DIR)
+        else:
+            demos, storage = dataset.data, None
+        self.replay = DemoAndCorrectionReplay(demos, cfg.capacity, train_cfg.batch_size, seed=cfg.seed, storage=storage)
+        self.bytes_per_row = row_bytes(self.replay.demos.storage._storage[:1])
         steps = cfg.rounds * cfg.steps_per_round
         train_cfg = TrainConfig(**{**asdict(train_cfg), "steps": steps, "lr": cfg.lr, "warmup_steps": 0, "decay_at": 1.0,
                                    "eval_every": steps + 1, "eval_episodes": 0,
                                    "checkpoint_every": steps + 1})  # evaluation and checkpoints: per round, here
+        tokens = replay == "tokens"
         self.trainer = BCTrainer(policy, dataset, train_cfg, run_dir=self.run_dir, task=task, seed=cfg.seed, logger=logger,
-                                 buffer=self.replay, normalise=False)
+                                 buffer=self.replay, normalise=False, loss=ChunkBCLoss(policy.decoder) if tokens else None,
+                                 frozen=policy.encoder if tokens else None)
         self.trainer.checkpoint_extras = self._save_round
         self.round = 0
         self.rounds: list[dict] = []
@@ -176,15 +224,20 @@ class DAgger:
 
     def _save_round(self, staging: Path) -> None:
         self.replay.dumps(staging / BUFFER_DIR)
-        (staging / ROUND_FILE).write_text(json.dumps({"round": self.round, "rounds": self.rounds}, indent=2))
+        (staging / ROUND_FILE).write_text(json.dumps({"round": self.round, "replay": self.mode, "rounds": self.rounds}, indent=2))
 
     def maybe_resume(self) -> bool:
-        if not self.trainer.maybe_resume():
-            return False
         last = self.trainer.last_checkpoint
+        if not last.exists():
+            return False
         if not (last / ROUND_FILE).is_file():
             raise FileNotFoundError(f"{last} is a checkpoint without {ROUND_FILE}: not a correction run's (use another checkpoint_dir)")
         state = json.loads((last / ROUND_FILE).read_text())
+        if state.get("replay", "images") != self.mode:  # checked first: the optimizers of the two differ too
+            raise ValueError(f"{last} holds a replay={state.get('replay', 'images')} buffer; this run asks for replay={self.mode} "
+                             "(use another checkpoint_dir, or the same replay)")
+        if not self.trainer.maybe_resume():
+            return False
         self.round, self.rounds = state["round"], state["rounds"]
         self.replay.loads(last / BUFFER_DIR)
         if self.rounds:
@@ -213,6 +266,8 @@ class DAgger:
                 start = time.perf_counter()
                 batch = next(batches)
                 rows = correction_rows(batch, self.policy.config.cameras)
+                if self.mode == "tokens":
+                    rows = encode_rows(self.policy, rows, self.instruction)
                 self.replay.extend(rows)
                 collect_s = time.perf_counter() - start
                 expert_share = float(batch.get(keys.EXPERT_ACTED_KEY).float().mean())

@@ -94,6 +94,10 @@ class BCTrainer:
             demos themselves; the correction phase passes demos plus its growing buffer.
         normalise: set the policy's normalisation statistics from ``dataset`` (BC); a correction
             phase keeps those the policy was trained with.
+        loss: a TorchRL loss module; the step minimises the sum of its ``loss_*`` entries (TorchRL's
+            convention). Default: :class:`~crl.objectives.ChunkBCLoss` on the whole policy.
+        frozen: a part of the policy that does not train (no gradient, eval mode, out of the
+            optimizer): the encoder, when rows hold its tokens instead of frames.
 
     Attributes:
         checkpoint_extras: ``None`` or a callable given each checkpoint's staging directory before
@@ -103,7 +107,7 @@ class BCTrainer:
 
     def __init__(self, policy: CompressorVLAPolicy, dataset: DemoDataset, cfg: TrainConfig, *, run_dir, task: str,
                  seed: int = 0, logger=None, env_kwargs: dict | None = None, eval_processes: int = 1,
-                 buffer=None, normalise: bool = True):
+                 buffer=None, normalise: bool = True, loss=None, frozen: torch.nn.Module | None = None):
         self.policy, self.dataset, self.cfg, self.task, self.seed = policy, dataset, cfg, task, seed
         self.env_kwargs, self.eval_processes = env_kwargs or {}, eval_processes
         self.run_dir = Path(run_dir)
@@ -111,7 +115,10 @@ class BCTrainer:
         self.logger = logger
         if normalise:
             policy.model.set_normalization(**dataset.stats)
-        self.loss = ChunkBCLoss(policy)
+        self.frozen = frozen
+        if frozen is not None:
+            frozen.requires_grad_(False)
+        self.loss = loss if loss is not None else ChunkBCLoss(policy)
         params = [p for p in policy.parameters() if p.requires_grad]
         self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.scheduler = paper_schedule(self.optimizer, cfg)
@@ -169,9 +176,11 @@ class BCTrainer:
         batch = self.buffer.sample()
         for camera in self.policy.config.cameras:
             key = (*keys.IMAGE_KEY, camera)
-            batch.set(key, random_shift(batch.get(key), self.cfg.random_shift, self.generator))
+            if key in batch.keys(True):  # rows of visual tokens have no frames to shift
+                batch.set(key, random_shift(batch.get(key), self.cfg.random_shift, self.generator))
         batch.set_non_tensor(keys.INSTRUCTION_KEY, self.dataset.instruction)
-        loss = self.loss(batch)["loss_bc"]
+        losses = self.loss(batch)
+        loss = sum(value for name, value in losses.items() if name.startswith("loss_"))
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.optimizer.param_groups[0]["params"], self.cfg.grad_clip)
@@ -199,6 +208,8 @@ class BCTrainer:
 
         ``save_at_end=False`` leaves the final checkpoint to the caller (who may save more with it)."""
         self.policy.train()
+        if self.frozen is not None:
+            self.frozen.eval()
         start_step = self.step
         losses, tick = [], time.perf_counter()
         with tqdm(total=self.cfg.steps, initial=self.step, desc="behaviour cloning") as bar:

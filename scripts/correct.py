@@ -18,15 +18,13 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from crl import keys
-from crl.correction import CorrectionConfig, DAgger, plot_rounds, write_rounds_csv
+from crl.correction import REPLAY_MODES, CorrectionConfig, DAgger, plot_rounds, write_rounds_csv
 from crl.envs import get_task
 from crl.evaluation import evaluate, format_rates
 from crl.io import write_text_atomic
 from crl.loggers import make_logger
 from crl.modules import CompressorVLAPolicy
 from crl.pipeline import behaviour_cloning, eval_env_kwargs, load_demos, resolve_policy_dir, train_config
-
-REPLAY_MODES = ("images",)
 
 
 @hydra.main(config_path="../configs", config_name="correct", version_base="1.3")
@@ -35,7 +33,7 @@ def main(cfg: DictConfig) -> None:
     run_dir = Path(hydra.utils.to_absolute_path(cfg.checkpoint_dir))
     task = get_task(cfg.env.id)
     if cfg.replay not in REPLAY_MODES:
-        raise ValueError(f"replay={cfg.replay!r}; expected one of {list(REPLAY_MODES)} (a token replay buffer is not built yet)")
+        raise ValueError(f"replay={cfg.replay!r}; expected one of {list(REPLAY_MODES)}")
     # checked now, before any demo or training; the corrections' share of the capacity is known once the demos are
     correct_cfg = CorrectionConfig(**OmegaConf.to_container(cfg.correct), capacity=cfg.buffer.capacity, seed=cfg.seed)
     train_cfg = train_config(cfg)
@@ -65,7 +63,7 @@ def main(cfg: DictConfig) -> None:
 
     logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project)
     dagger = DAgger(policy, dataset, correct_cfg, train_cfg, run_dir=run_dir, task=cfg.env.id, evaluate=held_out,
-                    logger=logger, env_kwargs=env_kwargs)
+                    logger=logger, env_kwargs=env_kwargs, replay=cfg.replay)
     dagger.maybe_resume()
     rounds = dagger.run()
     correct_done = time.perf_counter()
@@ -82,6 +80,7 @@ def main(cfg: DictConfig) -> None:
         "subgoal_rates": final["subgoal_rates"], "mean_episode_length": final["mean_episode_length"],
         "eval_seeds": [final["seeds"][0], final["seeds"][-1]], "rounds": rounds,
         "correction_rows": len(dagger.replay.corrections), "demo_rows": len(dagger.replay.demos),
+        "bytes_per_row": dagger.bytes_per_row,
         "wall_s": {"bc": bc_done - started, "correct": correct_done - bc_done, "eval": time.perf_counter() - correct_done,
                    "total": time.perf_counter() - started},
         "checkpoint": str(dagger.trainer.last_checkpoint / "policy"), "config": OmegaConf.to_container(cfg, resolve=True),

@@ -21,6 +21,7 @@ from crl.evaluation import evaluate, format_rates, policy_env_kwargs
 from crl.modules import CompressorVLAPolicy
 from crl.modules.flops import count_macs
 from crl.modules.vla import CONFIG_FILE
+from crl.pipeline import resolve_policy_dir
 from crl.visualize import attention_figure, write_video
 
 
@@ -33,10 +34,8 @@ def newest_checkpoint(runs_dir: Path) -> Path:
 
 @hydra.main(config_path="../configs", config_name="rollout_eval", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    if cfg.checkpoint:
-        checkpoint = Path(hydra.utils.to_absolute_path(cfg.checkpoint))
-        if not (checkpoint / CONFIG_FILE).is_file():
-            raise FileNotFoundError(f"checkpoint={checkpoint} does not exist or holds no policy ({CONFIG_FILE})")
+    if cfg.checkpoint:  # a policy directory, or a run directory (its last policy)
+        checkpoint = resolve_policy_dir(hydra.utils.to_absolute_path(cfg.checkpoint))
     else:
         checkpoint = newest_checkpoint(Path(hydra.utils.to_absolute_path(cfg.runs_dir)))
         print(f"[rollout_eval] newest checkpoint: {checkpoint}")

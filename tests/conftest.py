@@ -8,12 +8,12 @@ warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
 
 import pytest
 
-SMOKE_DEMOS = dict(task="PickCube", num_demos=4, image_size=64, frame_stride=8)  # = configs/experiment/smoke.yaml
+SMOKE_DEMOS = dict(task="PickCube", num_demos=4, image_size=64, frame_stride=8)  # = configs/experiment/smoke.yaml (expert demos)
 
 
 @pytest.fixture(scope="session")
 def demo_root(tmp_path_factory):
-    """A demo cache root shared by the whole session (motion planning + rendering run once)."""
+    """A demo cache root shared by the whole session (each cache is made once)."""
     return tmp_path_factory.mktemp("demos")
 
 

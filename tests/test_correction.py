@@ -9,6 +9,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
+from torchrl.data import LazyMemmapStorage
 
 from crl import keys
 from crl.correction import CorrectionConfig, DAgger, DemoAndCorrectionReplay, correction_rows, make_correction_env
@@ -116,6 +117,34 @@ class TestDAgger:
         again.run()
         assert again.round == 3 and len(again.replay.corrections) == 36 and again.trainer.step == 6
 
+    def test_token_replay_stores_tokens_on_disk_and_trains_the_decoder_only(self, dataset, tmp_path):
+        cfg = CorrectionConfig(rounds=1, frames_per_round=12, steps_per_round=3, eval_episodes=0, capacity=100)
+        policy = smoke_policy(dataset)
+        before = {n: p.detach().clone() for n, p in policy.model.named_parameters()}
+        dagger = DAgger(policy, dataset, cfg, TrainConfig(batch_size=4, log_every=1), run_dir=tmp_path, task="PickCube",
+                        evaluate=None, replay="tokens")
+        dagger.run()
+        for buffer, rows in ((dagger.replay.demos, len(dataset.data)), (dagger.replay.corrections, 12)):
+            stored = buffer.storage[:]
+            assert keys.IMAGE_KEY not in stored.keys(True) and len(stored) == rows
+            assert stored[keys.VISUAL_TOKENS_KEY].shape[1:] == (32, 128) and stored[keys.VISUAL_TOKENS_KEY].dtype == torch.float32
+        assert isinstance(dagger.replay.corrections.storage, LazyMemmapStorage)
+        assert list((tmp_path / "token_buffer").rglob("*.memmap"))  # on disk, under the run directory
+        assert dagger.bytes_per_row == 32 * 128 * 4 + 8 * 4 * 4 + 8 + dataset.data[keys.STATE_KEY].shape[-1] * 4
+        changed = {n for n, p in policy.model.named_parameters() if not torch.equal(p, before[n])}
+        decoder = {n for n, p in policy.model.named_parameters() if any(p is q for q in policy.decoder.parameters())}
+        encoder_only = {n for n, p in policy.model.named_parameters() if not any(p is q for q in policy.decoder.parameters())}
+        embeddings = {n for n in decoder if "embed_tokens" in n}
+        assert changed and changed <= decoder - embeddings and not changed & encoder_only
+        assert "action_head.net.1.weight" in changed
+
+        images = DAgger(smoke_policy(dataset), dataset, cfg, TrainConfig(batch_size=4), run_dir=tmp_path, task="PickCube",
+                        evaluate=None)
+        with pytest.raises(ValueError, match="holds a replay=tokens buffer; this run asks for replay=images"):
+            images.maybe_resume()
+        with pytest.raises(ValueError, match=r"replay='pixels'; expected one of \['images', 'tokens'\]"):
+            DAgger(policy, dataset, cfg, TrainConfig(), run_dir=tmp_path, task="PickCube", evaluate=None, replay="pixels")
+
     def test_config_errors(self):
         with pytest.raises(ValueError, match="correct.rounds=0 must be >= 1"):
             CorrectionConfig(rounds=0)
@@ -137,7 +166,7 @@ class TestCorrectScript:
         result = correct(*common, f"init={tmp_path / 'two_arms'}")
         assert result.returncode != 0 and "is a policy for 8-D actions" in result.stderr and "was it trained on another task?" in result.stderr
         result = correct(*common, "replay=frames", f"init={tmp_path / 'two_arms'}")
-        assert result.returncode != 0 and "replay='frames'; expected one of ['images']" in result.stderr
+        assert result.returncode != 0 and "replay='frames'; expected one of ['images', 'tokens']" in result.stderr
         smoke_policy(dataset).save_pretrained(tmp_path / "pick")
         result = correct(*common, "buffer.capacity=5", f"init={tmp_path / 'pick'}")
         assert result.returncode != 0 and f"buffer.capacity=5 must exceed the {len(dataset.data)} demo rows" in result.stderr

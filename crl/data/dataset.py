@@ -51,7 +51,7 @@ class DemoDatasetSpec:
     robot_uids: str | tuple[str, ...] | None = None  # None: the task's
     camera_views: dict | None = None  # None: the task's (crl.envs.tasks.TaskSpec.camera_views)
     demo_path: str | None = None  # your own ManiSkill .h5 trajectories (with env states)
-    source: str = "planner"  # where demos come from without demo_path: ManiSkill's motion planner or crl's expert
+    source: str | None = None  # without demo_path: "planner" (ManiSkill's) or "expert" (crl's); None: the task's
 
     def __post_init__(self):
         task = get_task(self.task)  # an unknown task fails here, listing the known ones
@@ -65,6 +65,8 @@ class DemoDatasetSpec:
             raise ValueError(f"data.num_demos={self.num_demos} must be >= 1")
         if self.frame_stride < 1:
             raise ValueError(f"data.frame_stride={self.frame_stride} must be >= 1")
+        if self.source is None:
+            object.__setattr__(self, "source", self._default_source(task))
         if self.source not in DEMO_SOURCES:
             raise ValueError(f"data.source={self.source!r} is not a demo source; expected one of {list(DEMO_SOURCES)}")
         if self.source == "expert":
@@ -78,6 +80,16 @@ class DemoDatasetSpec:
                 raise ValueError(f"data.source=expert: the experts act in {EXPERT_CONTROL_MODE}, not control_mode={self.control_mode}")
         if self.demo_path is not None and not Path(self.demo_path).is_file():
             raise FileNotFoundError(f"data.demo_path={self.demo_path} does not exist (expected a ManiSkill .h5 trajectory file)")
+
+    def _default_source(self, task) -> str:
+        """The task's demo source, or the planner where the expert cannot make these demos: your own
+        file is planner-style data (converted, never re-generated), and the experts act in one
+        control mode only."""
+        from crl.experts import EXPERT_CONTROL_MODE
+
+        if self.demo_path or task.demo_source == "planner" or self.control_mode == EXPERT_CONTROL_MODE:
+            return "planner" if self.demo_path else task.demo_source
+        return "planner"
 
     @property
     def key(self) -> str:

@@ -76,6 +76,9 @@ class TaskSpec:
         proprio: names of the ManiSkill observation entries (``agent`` and ``extra`` groups, e.g.
             ``qpos``, ``qvel``, ``tcp_pose``, ``goal_pos``, ``is_grasped``) concatenated into
             ``("observation", "state")``, kept in ManiSkill's order; ``None``: all of them.
+        demo_source: where ``scripts/bc.py`` takes demos from by default (``data.source``):
+            ``"planner"`` (ManiSkill's motion planner + conversion) or ``"expert"`` (crl's scripted
+            expert, :mod:`crl.experts`), chosen per task by measured BC success.
 
     The two-robot tasks register ``panda_wristcam`` arms only; crl defaults them to ``panda``
     (same kinematics, no wrist cameras to render: ~3x faster on the CPU renderer). Override
@@ -91,6 +94,7 @@ class TaskSpec:
     num_agents: int = 1
     camera_views: Mapping[str, Mapping] = field(default_factory=dict)
     proprio: tuple[str, ...] | None = None
+    demo_source: str = "planner"
 
     def __post_init__(self):
         object.__setattr__(self, "camera_views", normalise_camera_views(self.camera_views, self.cameras))
@@ -121,11 +125,21 @@ TASKS: dict[str, TaskSpec] = {
         max_episode_steps=100,
         camera_views=PICK_CUBE_VIEW,
         proprio=NO_VELOCITY,
+        # 96% held-out against the planner's 83% at 400 demos x 6000 steps, data in 1.9 min against
+        # 13.3 (README, "Expert demos")
+        demo_source="expert",
     ),
     "StackCube": TaskSpec(
         env_id="StackCube-v1",
         instruction="stack the red cube on top of the green cube",
-        max_episode_steps=200,
+        # the expert's demos take 45 steps (benchmarks/expert.py); the planner's ~107 needed 200,
+        # and a failing episode ran all of them (2.3 min per 20-episode evaluation)
+        max_episode_steps=100,
+        # both cubes spawn where PickCube's does: in ManiSkill's view the green cube is 4-7 px at
+        # 64 px, in this one 11-30 px
+        camera_views=PICK_CUBE_VIEW,
+        proprio=("qpos", "tcp_pose"),  # no qvel, as PickCube (StackCube has no is_grasped / goal_pos)
+        demo_source="expert",
     ),
     "PushCube": TaskSpec(
         env_id="PushCube-v1",

@@ -40,6 +40,14 @@ def _get(td: TensorDictBase, key, reader: TensorDictModuleBase):
     return value
 
 
+def _share(half: TensorDictModuleBase, model: CompressorVLA, parts: dict) -> None:
+    """Register only the ``parts`` of ``model`` that ``half`` runs, so that ``half.parameters()`` is
+    what trains when that half trains alone; ``half.model`` still reaches the whole network."""
+    object.__setattr__(half, "model", model)  # not a submodule: its parameters are not all ours
+    for name, part in parts.items():
+        setattr(half, name, part)
+
+
 def _instructions(td: TensorDictBase, n: int, reader: TensorDictModuleBase) -> list[str]:
     """The instruction of each of the ``n`` flattened batch elements, as a list of strings."""
     value = _get(td, keys.INSTRUCTION_KEY, reader)
@@ -74,7 +82,7 @@ class CompressorVLAEncoder(TensorDictModuleBase):
 
     def __init__(self, model: CompressorVLA, *, return_attention: bool = False):
         super().__init__()
-        self.model = model
+        _share(self, model, model.encoder_modules())
         self.return_attention = return_attention
         self.in_keys = [(*keys.IMAGE_KEY, c) for c in model.config.cameras] + [keys.INSTRUCTION_KEY]
         self.out_keys = [keys.VISUAL_TOKENS_KEY]
@@ -103,7 +111,7 @@ class CompressorVLADecoder(TensorDictModuleBase):
 
     def __init__(self, model: CompressorVLA):
         super().__init__()
-        self.model = model
+        _share(self, model, model.decoder_modules())
         self.in_keys = [keys.VISUAL_TOKENS_KEY] + ([keys.STATE_KEY] if model.config.proprio_dim else []) + [keys.INSTRUCTION_KEY]
         self.out_keys = [keys.ACTION_CHUNK_KEY, keys.ACTION_CHUNK_NORMALIZED_KEY, keys.ACTION_KEY]
 

@@ -91,6 +91,24 @@ class CompressorVLA(nn.Module):
 
     # -- the two halves ---------------------------------------------------------------------------
 
+    def encoder_modules(self) -> dict[str, nn.Module]:
+        """What :meth:`encode` runs: vision tower, compressor, projector and the LLM's input
+        embeddings (the instruction's ``L_pooled`` for the compressor). Frozen, these are the
+        encoder of a token replay buffer."""
+        parts = {"vision_tower": self.vision_tower, "multi_modal_projector": self.multi_modal_projector,
+                 "instruction_embeddings": self.language_model.get_input_embeddings()}
+        if self.compressor is not None:
+            parts["compressor"] = self.compressor
+        return parts
+
+    def decoder_modules(self) -> dict[str, nn.Module | nn.Parameter]:
+        """What :meth:`decode` runs: the LLM (its input embeddings are shared with the encoder),
+        the proprio projector, the action queries and the action head."""
+        parts = {"language_model": self.language_model, "action_queries": self.action_queries, "action_head": self.action_head}
+        if self.proprio_projector is not None:
+            parts["proprio_projector"] = self.proprio_projector
+        return parts
+
     def pooled_instruction(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """``L_pooled``: masked mean of the LLM input embeddings, (B, L) -> (B, D)."""
         return masked_mean(self.language_model.get_input_embeddings()(ids), mask)

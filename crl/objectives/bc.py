@@ -41,6 +41,9 @@ class ChunkBCLoss(BCLoss):
         target = tensordict.get(self._target_key, None)
         if target is None:
             raise KeyError(f"ChunkBCLoss needs the demonstrated chunk at {self._target_key!r}")
+        if keys.ACTION_IS_PAD_KEY not in tensordict.keys():
+            raise KeyError(f"ChunkBCLoss needs {keys.ACTION_IS_PAD_KEY!r}, which steps of each chunk run past the episode's end "
+                           "(all False where none do); without it padded steps would be trained as actions")
         tensordict = tensordict.copy()
         tensordict.set(keys.ACTION_CHUNK_NORMALIZED_KEY, self._normalise(target))
         return super().forward(tensordict)

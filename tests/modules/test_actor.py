@@ -1,15 +1,15 @@
 """The policy inside TorchRL's own pipeline: a crl env, MultiStepActorWrapper, a Collector, a replay buffer, BCLoss."""
 
+from pathlib import Path
+
 import pytest
 import torch
-from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, ReplayBuffer
-from torchrl.objectives import BCLoss
 
 from crl import keys
 from crl.envs import get_task, make_env
 from crl.modules import make_closed_loop_actor, with_init_tracker
 from crl.modules.factory import load_config_group, policy_from_config
+from crl.objectives import ChunkBCLoss
 
 
 @pytest.fixture(scope="module")
@@ -58,28 +58,40 @@ class TestClosedLoopActor:
             env.close()
 
 
-class TestTorchRLPipeline:
-    def test_collector_buffer_and_bc_loss(self, env, policy):
-        """The README example: collect with the actor, store compressed tokens, train the decoder on them."""
-        actor = make_closed_loop_actor(policy, replan_interval=4)
-        collector = Collector(env, actor, frames_per_batch=8, total_frames=16)
-        buffer = ReplayBuffer(storage=LazyTensorStorage(100))
-        for batch in collector:
-            with torch.no_grad():  # store compressed tokens instead of frames: 32x128 floats, not 3x64x64 bytes
-                batch = policy.encoder(batch.exclude("next").reshape(-1)).exclude(keys.IMAGE_KEY)
-            buffer.extend(batch)
-        collector.shutdown()
-        assert len(buffer) == 16
-        sample = buffer.sample(4)
-        assert sample[keys.VISUAL_TOKENS_KEY].shape == (4, 32, 128)
-        assert keys.IMAGE_KEY not in sample.keys(True)
+README = Path(__file__).resolve().parents[2] / "README.md"
 
-        sample[keys.ACTION_CHUNK_NORMALIZED_KEY] = torch.zeros(4, 8, 4)  # targets (issue 4 builds real ones)
-        sample["action_is_pad"] = torch.zeros(4, 8, dtype=torch.bool)
-        policy.train()
-        loss = BCLoss(policy.decoder, loss_function="l1")
-        loss.set_keys(action=keys.ACTION_CHUNK_NORMALIZED_KEY, pad_mask="action_is_pad")
-        loss(sample)["loss_bc"].backward()
-        assert policy.model.action_head.net[1].weight.grad is not None
-        assert policy.model.vision_tower.backbones[0].position.grad is None  # decoder-only: vision untouched
-        policy.eval()
+
+def readme_pipeline_example() -> str:
+    """The python block under the README's "In your own TorchRL pipeline" heading, as written."""
+    text = README.read_text()
+    section = text[text.index("### In your own TorchRL pipeline"):]
+    return section[section.index("```python\n") + len("```python\n"): section.index("\n```\n")]
+
+
+class TestTorchRLPipeline:
+    def test_the_readme_example_as_written(self):
+        """Collect with the actor, chunk the executed actions into targets, store compressed tokens, train the
+        decoder on them: the README's code, run against the real simulator."""
+        torch.manual_seed(0)
+        scope: dict = {}
+        exec(compile(readme_pipeline_example(), str(README), "exec"), scope)
+        buffer, policy, env = scope["buffer"], scope["policy"], scope["env"]
+        env.close()
+        assert len(buffer) == 32
+        stored = buffer.storage[:]
+        assert keys.IMAGE_KEY not in stored.keys(True)
+        assert stored[keys.VISUAL_TOKENS_KEY].shape == (32, 32, 128) and stored[keys.VISUAL_TOKENS_KEY].dtype == torch.float32
+        # the targets are the executed actions: chunk t starts with action t, and holds t+1.. where no done falls between
+        torch.testing.assert_close(stored[keys.ACTION_CHUNK_KEY][:, 0], stored[keys.ACTION_KEY])
+        torch.testing.assert_close(stored[keys.ACTION_CHUNK_KEY][:15, 1], stored[keys.ACTION_KEY][1:16])
+        assert not stored[keys.ACTION_IS_PAD_KEY][:8].any() and stored[keys.ACTION_IS_PAD_KEY][15, 1:].all()  # window end
+        decoder = [p for p in policy.decoder.parameters() if p.requires_grad]
+        assert decoder and all(p.grad is not None for p in decoder)
+        assert all(p.grad is None for p in policy.model.vision_tower.parameters())  # decoder-only: vision untouched
+
+    def test_the_loss_refuses_rows_without_a_pad_mask(self, policy):
+        from tensordict import TensorDict
+
+        rows = TensorDict({keys.ACTION_CHUNK_KEY: torch.zeros(2, 8, 4)}, [2])
+        with pytest.raises(KeyError, match="ChunkBCLoss needs 'action_is_pad'"):
+            ChunkBCLoss(policy.decoder)(rows)

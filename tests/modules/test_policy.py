@@ -91,6 +91,27 @@ class TestCompressorVLAPolicy:
         assert not no_grad
         assert all(p.requires_grad for p in named.values())  # random weights: everything trains
 
+    @pytest.mark.parametrize("variant", ["stc_src", "none"])
+    def test_each_half_owns_what_it_runs(self, variant):
+        """The decoder's parameters are what trains from stored tokens: every one gets a gradient from a
+        decoder-only loss, none of the vision tower's or compressor's is among them."""
+        policy = CompressorVLAPolicy(config(variant))
+        model = policy.model
+        encoder, decoder = set(policy.encoder.parameters()), set(policy.decoder.parameters())
+        assert encoder | decoder == set(model.parameters())
+        shared = {id(p) for p in model.language_model.get_input_embeddings().parameters()}
+        assert {id(p) for p in encoder & decoder} == shared  # only the instruction embeddings (L_pooled and the text)
+        vision = set(model.vision_tower.parameters()) | set(model.multi_modal_projector.parameters())
+        vision |= set(model.compressor.parameters()) if model.compressor is not None else set()
+        assert not vision & decoder and vision <= encoder
+
+        with torch.no_grad():
+            tokens = policy.encoder(batch())
+        policy.decoder(tokens)[keys.ACTION_CHUNK_NORMALIZED_KEY].abs().mean().backward()
+        no_grad = [n for n, p in policy.decoder.named_parameters() if p.grad is None]
+        assert not no_grad
+        assert all(p.grad is None for p in vision)
+
     def test_overfits_a_fixed_batch(self):
         torch.manual_seed(0)
         policy = CompressorVLAPolicy(config())

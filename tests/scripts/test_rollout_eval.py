@@ -21,7 +21,7 @@ FIELDS = {"success_rate", "success_at_end", "episodes", "mean_episode_length", "
 def checkpoint(tmp_path_factory):
     torch.manual_seed(0)
     policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=4, proprio_dim=20)
-    return policy.save_pretrained(tmp_path_factory.mktemp("ckpt") / "policy")
+    return policy.save_pretrained(tmp_path_factory.mktemp("run") / "last" / "policy")  # as scripts/bc.py leaves it
 
 
 def rollout_eval(*overrides):
@@ -30,9 +30,10 @@ def rollout_eval(*overrides):
 
 
 class TestRolloutEval:
-    def test_two_episodes_end_to_end(self, checkpoint, tmp_path):
+    def test_two_episodes_end_to_end_from_a_run_directory(self, checkpoint, tmp_path):
         out = tmp_path / "results.json"
-        result = rollout_eval(f"checkpoint={checkpoint}", "env=PickCube", "episodes=2", "seed=1000000", f"output={out}",
+        run_dir = checkpoint.parents[1]  # what bc.py prints and documents; its last policy is evaluated
+        result = rollout_eval(f"checkpoint={run_dir}", "env=PickCube", "episodes=2", "seed=1000000", f"output={out}",
                               "videos=1", "attention_steps=[0,5]", "env.max_episode_steps=20")
         assert result.returncode == 0, result.stderr[-3000:]
         report = json.loads(out.read_text())
@@ -45,10 +46,12 @@ class TestRolloutEval:
             image = Image.open(png)
             assert image.size[0] > 300 and (Image.open(png).convert("L").getextrema()[1] > 0)
         assert "success_rate" in result.stdout
+        assert f"{run_dir} is a run directory: using its last policy" in result.stdout
+        assert report["checkpoint"] == str(checkpoint)
 
     def test_missing_checkpoint(self, tmp_path):
         result = rollout_eval(f"checkpoint={tmp_path}/nope", "episodes=1")
-        assert result.returncode != 0 and f"checkpoint={tmp_path}/nope does not exist" in result.stderr
+        assert result.returncode != 0 and f"{tmp_path}/nope holds no policy: expected a policy directory" in result.stderr
 
     def test_action_size_mismatch_names_both(self, tmp_path):
         policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=8, proprio_dim=29)
