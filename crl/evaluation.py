@@ -32,6 +32,11 @@ def policy_env_kwargs(policy: CompressorVLAPolicy, env_kwargs: dict | None = Non
     return {**{k: v for k, v in trained.items() if v is not None}, **(env_kwargs or {})}
 
 
+#: which success a results file reports, written beside the figures (references differ on it)
+SUCCESS_REPORTED = ("success_rate: once per episode, at any step (ManiSkill's success_once); success_at_end: at the "
+                    "episode's last step, measured only when episodes run to their limit (full_episodes=true)")
+
+
 def evaluate(
     policy: CompressorVLAPolicy,
     task: str,
@@ -69,6 +74,11 @@ def evaluate(
     overlap = sorted(set(seeds) & set(exclude_seeds))
     if overlap:
         raise ValueError(f"evaluation seeds {overlap[:5]}... are demo seeds: evaluate on seeds the demos did not use")
+    if num_envs < 1:
+        raise ValueError(f"num_envs={num_envs} must be >= 1")
+    if env is not None and num_envs > 1:
+        raise ValueError(f"evaluate got an env and num_envs={num_envs}: the env lives in this process and cannot be "
+                         "split over simulator processes; pass one or the other")
     if num_envs > 1 and episodes > 1:
         return _evaluate_in_processes(policy, task, seeds, num_envs, record=record, replan_interval=replan_interval,
                                       stop_on_success=stop_on_success, env_kwargs=env_kwargs)
@@ -153,8 +163,9 @@ def _evaluate_in_processes(policy, task, seeds, num_envs, *, record, **kwargs) -
     blocks = [seeds[a:b] for a, b in zip(bounds, bounds[1:])]
     with tempfile.TemporaryDirectory(prefix="crl-eval-") as tmp:
         checkpoint = policy.save_pretrained(f"{tmp}/policy")
-        jobs = [dict(checkpoint=str(checkpoint), task=task, episodes=len(b), seed=b[0], record=record if i == 0 else 0, **kwargs)
-                for i, b in enumerate(blocks)]
+        # the first `record` episodes, wherever their block runs
+        jobs = [dict(checkpoint=str(checkpoint), task=task, episodes=len(b), seed=b[0],
+                     record=max(0, min(len(b), record - bounds[i])), **kwargs) for i, b in enumerate(blocks)]
         with mp.get_context("spawn").Pool(num_envs) as pool:
             parts = list(tqdm(pool.imap(_worker, jobs), total=len(jobs), desc=f"evaluating on {task} in {num_envs} processes"))
     n = len(seeds)
@@ -170,5 +181,5 @@ def _evaluate_in_processes(policy, task, seeds, num_envs, *, record, **kwargs) -
         "success_per_episode": per_episode,
         "subgoal_rates": subgoal_rates(flags),
         "flags_per_episode": flags,
-        "frames": parts[0]["frames"],
+        "frames": [f for part in parts for f in part["frames"]],
     }

@@ -6,7 +6,7 @@ import os
 import shutil
 from pathlib import Path
 
-__all__ = ["write_text_atomic", "replace_directory"]
+__all__ = ["write_text_atomic", "replace_directory", "recover_directory"]
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
@@ -19,10 +19,20 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     return path
 
 
+def _old_copies(final: Path) -> list[Path]:
+    return sorted(final.parent.glob(f".{final.name}.old-*"), key=lambda p: p.stat().st_mtime)
+
+
 def replace_directory(staging: str | os.PathLike, final: str | os.PathLike) -> Path:
     """Move a complete ``staging`` directory to ``final``, replacing an older one only once the
-    new one is complete (two renames; the old copy is deleted last)."""
+    new one is complete (two renames; the old copy is deleted last).
+
+    A crash between the two renames leaves no ``final`` but the complete old copy beside it
+    (``.<final>.old-<pid>``): :func:`recover_directory` puts it back.
+    """
     staging, final = Path(staging), Path(final)
+    if final.exists() and not final.is_dir():
+        raise NotADirectoryError(f"{final} is a file; expected a directory there (or nothing)")
     if final.exists():
         old = final.with_name(f".{final.name}.old-{os.getpid()}")
         os.replace(final, old)
@@ -30,4 +40,21 @@ def replace_directory(staging: str | os.PathLike, final: str | os.PathLike) -> P
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(staging, final)
+    for leftover in _old_copies(final):  # from runs that crashed after their first rename
+        shutil.rmtree(leftover, ignore_errors=True)
     return final
+
+
+def recover_directory(final: str | os.PathLike) -> bool:
+    """Undo a :func:`replace_directory` cut off between its renames: with ``final`` missing, its
+    newest complete old copy becomes ``final`` again. Older copies are deleted. True if recovered."""
+    final = Path(final)
+    old = _old_copies(final)
+    recovered = False
+    if old and not final.exists():
+        os.replace(old.pop(), final)
+        print(f"[crl.io] {final} was missing after an interrupted replacement: restored its last complete copy", flush=True)
+        recovered = True
+    for leftover in old:
+        shutil.rmtree(leftover, ignore_errors=True)
+    return recovered

@@ -22,6 +22,11 @@ class RunLogger:
         for logger in self.loggers:
             logger.log_hparams(params)
 
+    def close(self) -> None:
+        """Flush and close every logger (wandb prints its sync hint here, not after a run's last lines)."""
+        for logger in self.loggers:
+            logger.close()
+
 
 def make_logger(backend: str, run_dir: str | os.PathLike, exp_name: str, project: str = "crl") -> RunLogger:
     """``backend="wandb"``: wandb offline (set ``WANDB_MODE=online`` to sync) plus CSV; ``"csv"``: CSV only.

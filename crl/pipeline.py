@@ -17,13 +17,13 @@ from omegaconf import DictConfig, OmegaConf
 from crl import keys
 from crl.data.dataset import DemoDataset, DemoDatasetSpec, build_demo_dataset, load_demo_dataset
 from crl.envs import get_task
-from crl.evaluation import evaluate
+from crl.evaluation import SUCCESS_REPORTED, evaluate
 from crl.io import write_text_atomic
 from crl.loggers import make_logger
 from crl.modules.factory import policy_from_config
 from crl.trainer import BCTrainer, TrainConfig, plot_history, write_history_csv
 
-__all__ = ["train_config", "demo_spec", "load_demos", "eval_env_kwargs", "behaviour_cloning", "resolve_policy_dir"]
+__all__ = ["check_config", "train_config", "demo_spec", "load_demos", "eval_env_kwargs", "behaviour_cloning", "resolve_policy_dir"]
 
 
 def resolve_policy_dir(path: str | Path) -> Path:
@@ -42,6 +42,42 @@ def resolve_policy_dir(path: str | Path) -> Path:
         return path / "last" / "policy"
     raise FileNotFoundError(f"{path} holds no policy: expected a policy directory (with {CONFIG_FILE}) "
                             f"or a run directory (with last/policy/{CONFIG_FILE})")
+
+
+def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
+    """Every setting of ``configs/bc.yaml`` (and what ``correct.yaml`` adds to it) checked before any
+    demo is planned or model built: each error names the key, the value and what was expected.
+
+    Cheap by construction: dataclasses validate themselves, nothing is simulated or allocated.
+    """
+    import os
+
+    from crl.modules.factory import policy_config
+
+    task = get_task(cfg.env.id)  # an unknown env, naming the known ones
+    if cfg.device != "cpu":
+        raise ValueError(f"device={cfg.device!r}: only 'cpu' is supported so far (the GPU path is not built yet)")
+    if cfg.env.num_envs != 1:
+        raise ValueError(f"env.num_envs={cfg.env.num_envs}: scripts/{script} trains in one process and does not read it; "
+                         f"set eval.num_envs=N for N evaluation processes")
+    train_config(cfg)  # steps, batch, rates
+    spec = demo_spec(cfg)  # source, counts, demo_path, cameras and views
+    if cfg.data.num_procs < 1:
+        raise ValueError(f"data.num_procs={cfg.data.num_procs} must be >= 1")
+    action_dim = 4 * task.num_agents
+    policy_config(cfg.model, cfg.compressor, action_dim=action_dim, cameras=list(spec.cameras))  # k, w, sizes
+    for key in ("episodes", "num_envs"):
+        if cfg.eval[key] < 1:
+            raise ValueError(f"eval.{key}={cfg.eval[key]} must be >= 1")
+    if cfg.logger.backend not in ("wandb", "csv"):
+        raise ValueError(f"logger.backend={cfg.logger.backend!r}; expected 'wandb' or 'csv'")
+    run_dir = Path(hydra.utils.to_absolute_path(cfg.checkpoint_dir))
+    last = run_dir / "last"
+    if last.exists() and not last.is_dir():
+        raise NotADirectoryError(f"checkpoint_dir={cfg.checkpoint_dir}: {last} is a file, where the run keeps its last "
+                                 "checkpoint (a directory); move it away or choose another checkpoint_dir")
+    if not os.access(run_dir, os.W_OK):
+        raise PermissionError(f"checkpoint_dir={cfg.checkpoint_dir} is not writable")
 
 
 def train_config(cfg: DictConfig) -> TrainConfig:
@@ -105,7 +141,7 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path) -> dict:
     plot_history(trainer.history, run_dir / "training_curve.png")
     results = {
         "task": cfg.env.id, "instruction": task.instruction, "compressor": cfg.compressor.variant,
-        "visual_tokens": policy.config.visual_tokens, "success_rate": final["success_rate"],
+        "visual_tokens": policy.config.visual_tokens, "success_rate": final["success_rate"], "success": SUCCESS_REPORTED,
         "success_at_end": final["success_at_end"] if cfg.eval.full_episodes else None, "episodes": final["episodes"],
         "subgoal_rates": final["subgoal_rates"],
         "mean_episode_length": final["mean_episode_length"], "policy_latency_ms": final["policy_latency_ms"],
@@ -116,4 +152,5 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path) -> dict:
         "checkpoint": str(trainer.last_checkpoint / "policy"), "config": OmegaConf.to_container(cfg, resolve=True),
     }
     write_text_atomic(run_dir / "results.json", json.dumps(results, indent=2))
+    logger.close()
     return results

@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import os
 import random
+import shutil
 import tempfile
 import time
 from dataclasses import asdict, dataclass
@@ -22,7 +23,7 @@ from tqdm import tqdm
 from crl import keys
 from crl.data.dataset import DemoDataset
 from crl.evaluation import EVAL_SEED_BASE, evaluate, format_rates
-from crl.io import replace_directory
+from crl.io import recover_directory, replace_directory
 from crl.modules.policy import CompressorVLAPolicy
 from crl.modules.vla import CompressorVLA
 from crl.objectives import ChunkBCLoss
@@ -80,6 +81,20 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | No
     dx = torch.randint(0, 2 * pad + 1, (batch,), generator=generator).tolist()
     dy = torch.randint(0, 2 * pad + 1, (batch,), generator=generator).tolist()
     return torch.stack([padded[i, :, y : y + height, x : x + width] for i, (x, y) in enumerate(zip(dx, dy))])
+
+
+def load_trainer_state(path: Path) -> dict:
+    """``trainer.pt`` with ``torch.load(weights_only=True)``: tensors and plain containers only, so a
+    checkpoint from someone else cannot run code when it loads."""
+    import pickle
+
+    try:
+        return torch.load(path, weights_only=True)
+    except pickle.UnpicklingError as error:
+        raise ValueError(f"{path} holds objects other than tensors and plain containers; refused (unpickling them "
+                         f"could run code): {str(error).splitlines()[0]}") from None
+    except (RuntimeError, EOFError) as error:
+        raise ValueError(f"{path} is not a readable trainer state (truncated or corrupt?): {error}") from None
 
 
 class BCTrainer:
@@ -146,6 +161,7 @@ class BCTrainer:
                 "scheduler": self.scheduler.state_dict(),
                 "history": self.history,
                 "config": asdict(self.cfg),
+                "task": self.task,
                 "rng": {"torch": torch.get_rng_state(), "python": random.getstate(), "sampler": self.generator.get_state()},
             },
             staging / TRAINER_STATE,
@@ -156,11 +172,22 @@ class BCTrainer:
 
     def maybe_resume(self) -> bool:
         """Load the last checkpoint of this run directory, if any. True when resumed."""
+        recover_directory(self.last_checkpoint)  # a save cut off between its two renames
+        for staging in self.run_dir.glob(".ckpt-*"):  # saves cut off before their rename: incomplete
+            shutil.rmtree(staging, ignore_errors=True)
         if not (self.last_checkpoint / TRAINER_STATE).is_file():
             return False
         loaded = CompressorVLA.from_pretrained(self.last_checkpoint / "policy")
+        differences = self.policy.config.differences(loaded.config)
+        if differences:
+            raise ValueError(f"{self.last_checkpoint} holds a different policy than this run builds ({'; '.join(differences)}): "
+                             "resume with the settings it was trained with, or use another checkpoint_dir")
+        state = load_trainer_state(self.last_checkpoint / TRAINER_STATE)
+        if state.get("task", self.task) != self.task:
+            raise ValueError(f"{self.last_checkpoint} is a checkpoint of task {state['task']}, not {self.task}: use another checkpoint_dir")
         self.policy.model.load_state_dict(loaded.state_dict())
-        state = torch.load(self.last_checkpoint / TRAINER_STATE, weights_only=False)
+        # the vocabulary the weights were trained with, whatever the default tokenizer is today
+        self.policy.model.tokenizer, self.policy.model.instructions = loaded.tokenizer, loaded.instructions
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step, self.history = state["step"], state["history"]

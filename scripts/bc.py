@@ -14,11 +14,12 @@ import hydra
 from omegaconf import DictConfig
 
 from crl.evaluation import format_rates
-from crl.pipeline import behaviour_cloning
+from crl.pipeline import behaviour_cloning, check_config
 
 
 @hydra.main(config_path="../configs", config_name="bc", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    check_config(cfg, script="bc.py")  # before any demo is planned or model built
     run_dir = Path(hydra.utils.to_absolute_path(cfg.checkpoint_dir))
     results = behaviour_cloning(cfg, run_dir)
     first, last = results["eval_seeds"]

@@ -20,11 +20,11 @@ from omegaconf import DictConfig, OmegaConf
 from crl import keys
 from crl.correction import REPLAY_MODES, CorrectionConfig, DAgger, plot_rounds, write_rounds_csv
 from crl.envs import get_task
-from crl.evaluation import evaluate, format_rates
+from crl.evaluation import SUCCESS_REPORTED, evaluate, format_rates
 from crl.io import write_text_atomic
 from crl.loggers import make_logger
 from crl.modules import CompressorVLAPolicy
-from crl.pipeline import behaviour_cloning, eval_env_kwargs, load_demos, resolve_policy_dir, train_config
+from crl.pipeline import behaviour_cloning, check_config, eval_env_kwargs, load_demos, resolve_policy_dir, train_config
 
 
 @hydra.main(config_path="../configs", config_name="correct", version_base="1.3")
@@ -32,6 +32,9 @@ def main(cfg: DictConfig) -> None:
     started = time.perf_counter()
     run_dir = Path(hydra.utils.to_absolute_path(cfg.checkpoint_dir))
     task = get_task(cfg.env.id)
+    check_config(cfg, script="correct.py")
+    if not cfg.init:  # the BC run it makes first
+        check_config(OmegaConf.merge(cfg, {"checkpoint_dir": cfg.bc_dir}), script="correct.py")
     if cfg.replay not in REPLAY_MODES:
         raise ValueError(f"replay={cfg.replay!r}; expected one of {list(REPLAY_MODES)}")
     # checked now, before any demo or training; the corrections' share of the capacity is known once the demos are
@@ -75,7 +78,7 @@ def main(cfg: DictConfig) -> None:
                      stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
     results = {
         "task": cfg.env.id, "instruction": task.instruction, "compressor": cfg.compressor.variant, "init": str(init),
-        "replay": cfg.replay, "success_rate": final["success_rate"], "success": "once (at any step of the episode)",
+        "replay": cfg.replay, "success_rate": final["success_rate"], "success": SUCCESS_REPORTED,
         "success_at_end": final["success_at_end"] if cfg.eval.full_episodes else None, "episodes": final["episodes"],
         "subgoal_rates": final["subgoal_rates"], "mean_episode_length": final["mean_episode_length"],
         "eval_seeds": [final["seeds"][0], final["seeds"][-1]], "rounds": rounds,
@@ -86,6 +89,7 @@ def main(cfg: DictConfig) -> None:
         "checkpoint": str(dagger.trainer.last_checkpoint / "policy"), "config": OmegaConf.to_container(cfg, resolve=True),
     }
     write_text_atomic(run_dir / "results.json", json.dumps(results, indent=2))
+    logger.close()
     print(f"success rate {final['success_rate']:.1%} over {final['episodes']} episodes "
           f"(seeds {final['seeds'][0]}..{final['seeds'][-1]})")
     print(f"episodes reaching each subgoal: {format_rates(final['subgoal_rates'])}")

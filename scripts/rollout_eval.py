@@ -17,7 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from crl.io import write_text_atomic
 from crl.envs import TASKS, get_task, make_env
-from crl.evaluation import evaluate, format_rates, policy_env_kwargs
+from crl.evaluation import SUCCESS_REPORTED, evaluate, format_rates, policy_env_kwargs
 from crl.modules import CompressorVLAPolicy
 from crl.modules.flops import count_macs
 from crl.modules.vla import CONFIG_FILE
@@ -64,6 +64,7 @@ def main(cfg: DictConfig) -> None:
     report = {
         "checkpoint": str(checkpoint), "task": cfg.env.id, "instruction": task.instruction,
         "success_rate": result["success_rate"], "success_at_end": result["success_at_end"] if cfg.full_episodes else None,
+        "success": SUCCESS_REPORTED,
         "subgoal_rates": result["subgoal_rates"],
         "episodes": result["episodes"], "mean_episode_length": result["mean_episode_length"],
         "policy_latency_ms": result["policy_latency_ms"], "actions_per_s": chunk / (result["policy_latency_ms"] / 1e3),

@@ -26,8 +26,12 @@ class TestEvaluate:
         with pytest.raises(ValueError, match=r"evaluation seeds \[3\]"):
             evaluate(policy, "PickCube", episodes=2, seed=2, exclude_seeds=[0, 1, 3], progress=False)
 
+    def test_an_env_and_several_processes_are_refused(self, policy):
+        with pytest.raises(ValueError, match="evaluate got an env and num_envs=2"):
+            evaluate(policy, "PickCube", episodes=2, env=object(), num_envs=2, progress=False)
+
     def test_several_processes_give_the_single_process_results(self, policy):
-        kwargs = dict(episodes=3, seed=1000010, record=1, progress=False, env_kwargs=dict(max_episode_steps=6))
+        kwargs = dict(episodes=3, seed=1000010, record=3, progress=False, env_kwargs=dict(max_episode_steps=6))
         single = evaluate(policy, "PickCube", **kwargs)
         multi = evaluate(policy, "PickCube", num_envs=2, **kwargs)
         assert multi["seeds"] == single["seeds"] == [1000010, 1000011, 1000012]
@@ -37,7 +41,11 @@ class TestEvaluate:
         assert multi["subgoal_rates"] == single["subgoal_rates"]
         assert {"is_grasped", "is_obj_placed", "success"} <= set(single["subgoal_rates"])
         assert single["subgoal_rates"]["success"] == single["success_rate"]
-        assert torch.equal(multi["frames"][0]["base_camera"], single["frames"][0]["base_camera"])
+        # every episode's frames, step by step: a fingerprint of the whole episode, not a constant field
+        assert len(multi["frames"]) == len(single["frames"]) == 3
+        for ours, theirs in zip(multi["frames"], single["frames"]):
+            assert torch.equal(ours["base_camera"], theirs["base_camera"])
+        assert not torch.equal(single["frames"][0]["base_camera"], single["frames"][1]["base_camera"])  # seeds differ
 
     def test_the_policy_reads_the_proprio_entries_it_was_trained_on(self):
         torch.manual_seed(0)

@@ -11,13 +11,13 @@ from crl.modules.factory import load_config_group, policy_from_config
 from crl.trainer import BCTrainer, TrainConfig, paper_schedule, random_shift
 
 
-def make_trainer(cache, run_dir, **cfg):
+def make_trainer(cache, run_dir, *, compressor=None, task="PickCube", **cfg):
     torch.manual_seed(0)
     dataset = load_demo_dataset(cache, chunk_size=8, proprio=get_task("PickCube").proprio)
-    policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=4,
-                                proprio_dim=dataset.data[keys.STATE_KEY].shape[-1], proprio=dataset.meta["proprio"])
+    policy = policy_from_config(load_config_group("model", "cpu"), {**load_config_group("compressor", "stc_src"), **(compressor or {})},
+                                action_dim=4, proprio_dim=dataset.data[keys.STATE_KEY].shape[-1], proprio=dataset.meta["proprio"])
     defaults = dict(steps=40, batch_size=8, warmup_steps=5, eval_every=10_000, checkpoint_every=10_000, log_every=10)
-    return BCTrainer(policy, dataset, TrainConfig(**{**defaults, **cfg}), run_dir=run_dir, task="PickCube")
+    return BCTrainer(policy, dataset, TrainConfig(**{**defaults, **cfg}), run_dir=run_dir, task=task)
 
 
 class TestBCTrainer:
@@ -40,6 +40,67 @@ class TestBCTrainer:
         resumed = [second.train_step() for _ in range(3)]
         assert resumed == pytest.approx(continued, rel=1e-5)  # same data order, weights and optimizer moments
         assert second.scheduler.last_epoch == first.scheduler.last_epoch
+
+    def test_resume_refuses_another_policy_or_task(self, smoke_cache, tmp_path):
+        first = make_trainer(smoke_cache, tmp_path)
+        first.train_step()
+        first.save_checkpoint()
+        with pytest.raises(ValueError, match=r"holds a different policy than this run builds \(compressor.k: 8 != 16\)"):
+            make_trainer(smoke_cache, tmp_path, compressor={"k": 8}).maybe_resume()
+        with pytest.raises(ValueError, match="is a checkpoint of task PickCube, not StackCube"):
+            make_trainer(smoke_cache, tmp_path, task="StackCube").maybe_resume()
+
+    def test_resume_uses_the_checkpoints_tokenizer(self, smoke_cache, tmp_path):
+        """The vocabulary the weights were trained with comes back with them, whatever the default is today."""
+        from crl.modules.language import InstructionTokenizer, build_byte_tokenizer
+
+        first = make_trainer(smoke_cache, tmp_path)
+        first.save_checkpoint()
+        instruction = first.dataset.instruction
+        second = make_trainer(smoke_cache, tmp_path)
+        second.policy.model.tokenizer = build_byte_tokenizer(["zebra crossing"] * 4)  # as if the default had changed
+        second.policy.model.instructions = InstructionTokenizer(second.policy.model.tokenizer)
+        assert second.maybe_resume()
+        assert torch.equal(second.policy.model.instructions([instruction])[0], first.policy.model.instructions([instruction])[0])
+
+    def test_trainer_state_loads_without_unpickling_code(self, smoke_cache, tmp_path):
+        trainer = make_trainer(smoke_cache, tmp_path)
+        trainer.save_checkpoint()
+        state_file = trainer.last_checkpoint / "trainer.pt"
+        state = torch.load(state_file, weights_only=True)  # what the trainer writes loads the safe way
+        state["hook"] = TrainConfig()  # an arbitrary object: unpickling one can run code
+        torch.save(state, state_file)
+        with pytest.raises(ValueError, match=r"trainer.pt holds objects other than tensors and plain containers; refused"):
+            make_trainer(smoke_cache, tmp_path).maybe_resume()
+        state_file.write_bytes(state_file.read_bytes()[:100])
+        with pytest.raises(ValueError, match="trainer.pt is not a readable trainer state"):
+            make_trainer(smoke_cache, tmp_path).maybe_resume()
+
+    def test_a_save_cut_off_between_its_renames_resumes_from_the_old_copy(self, smoke_cache, tmp_path, monkeypatch):
+        import os
+
+        first = make_trainer(smoke_cache, tmp_path)
+        for _ in range(2):
+            first.train_step()
+        first.save_checkpoint()  # step 2, complete
+        first.train_step()
+        real, calls = os.replace, []
+
+        def crash_on_second(src, dst):
+            calls.append(dst)
+            if len(calls) == 2:  # the old checkpoint moved away, the new one not yet in place
+                raise KeyboardInterrupt
+            return real(src, dst)
+
+        monkeypatch.setattr(os, "replace", crash_on_second)
+        with pytest.raises(KeyboardInterrupt):
+            first.save_checkpoint()
+        monkeypatch.undo()
+        assert not (tmp_path / "last").exists() and list(tmp_path.glob(".last.old-*")) and list(tmp_path.glob(".ckpt-*"))
+
+        second = make_trainer(smoke_cache, tmp_path)
+        assert second.maybe_resume() and second.step == 2  # the newest complete checkpoint
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["last"]  # leftovers cleaned up
 
     def test_checkpoint_is_a_loadable_policy(self, smoke_cache, tmp_path):
         trainer = make_trainer(smoke_cache, tmp_path)

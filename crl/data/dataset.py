@@ -78,8 +78,8 @@ class DemoDatasetSpec:
                 raise ValueError(f"data.source=expert: no scripted expert for {self.task}; experts exist for {sorted(EXPERTS)}")
             if self.control_mode != EXPERT_CONTROL_MODE:
                 raise ValueError(f"data.source=expert: the experts act in {EXPERT_CONTROL_MODE}, not control_mode={self.control_mode}")
-        if self.demo_path is not None and not Path(self.demo_path).is_file():
-            raise FileNotFoundError(f"data.demo_path={self.demo_path} does not exist (expected a ManiSkill .h5 trajectory file)")
+        if self.demo_path is not None:
+            _check_trajectory_file(Path(self.demo_path))
 
     def _default_source(self, task) -> str:
         """The task's demo source, or the planner where the expert cannot make these demos: your own
@@ -129,6 +129,14 @@ def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_p
     clear_partial_builds(data_dir, spec.key)
     work = data_dir / f".partial-{spec.key}-{os.getpid()}"
     work.mkdir()
+    try:
+        return _build(spec, work, final, num_procs)
+    except Exception:  # bad input or a failed tool: nothing half-made stays (an interrupt leaves it for inspection)
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+
+
+def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int) -> Path:
     timings = {}
     task = get_task(spec.task, control_mode=spec.control_mode, cameras=spec.cameras, robot_uids=spec.robot_uids,
                     camera_views=spec.camera_views)
@@ -175,9 +183,11 @@ def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_p
     os.replace(converted.with_suffix(".json"), (work / TRAJECTORIES).with_suffix(".json"))
     for scratch in ("planned", "source", "expert"):
         shutil.rmtree(work / scratch, ignore_errors=True)
-    if final.exists():  # a concurrent build finished first
+    if (final / META_FILE).is_file():  # a concurrent build finished first
         shutil.rmtree(work, ignore_errors=True)
     else:
+        if final.exists():  # incomplete: never taken for a cache
+            shutil.rmtree(final, ignore_errors=True)
         os.replace(work, final)
     print(f"[crl.data] demo cache ready: {final} ({meta['num_frames']} frames, {timings})", flush=True)
     return final
@@ -211,6 +221,36 @@ def clear_partial_builds(data_dir: Path, key: str) -> list[Path]:
     for path in stale:
         shutil.rmtree(path, ignore_errors=True)
     return stale
+
+
+def _check_trajectory_file(path: Path) -> None:
+    """A ManiSkill trajectory file and its ``.json`` sidecar, readable: refused here, naming the file,
+    rather than deep inside ManiSkill's conversion."""
+    if not path.is_file():
+        raise FileNotFoundError(f"data.demo_path={path} does not exist (expected a ManiSkill .h5 trajectory file)")
+    sidecar = path.with_suffix(".json")
+    if not sidecar.is_file():
+        raise FileNotFoundError(f"data.demo_path={path} has no {sidecar.name} beside it: ManiSkill writes one with every "
+                                "trajectory file (env settings and episode seeds), and conversion needs it")
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            episodes = [k for k in f if k.startswith("traj_")]
+    except OSError as error:
+        raise ValueError(f"data.demo_path={path} is not a readable HDF5 file (truncated or corrupt?): {error}") from None
+    try:
+        json.loads(sidecar.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ValueError(f"{sidecar} is not valid JSON: {error}") from None
+    if not episodes:
+        raise ValueError(f"data.demo_path={path} holds no episodes (no traj_<n> groups)")
+
+
+def statistics(name: str, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+    """``{name}_mean`` and ``{name}_std`` over the rows of ``rows`` (N, D). One row has no spread:
+    its std is 0 (the policy floors it), not the unbiased estimator's NaN."""
+    return {f"{name}_mean": rows.mean(0), f"{name}_std": rows.std(0, correction=int(len(rows) > 1))}
 
 
 def load_demo_dataset(cache: str | os.PathLike, chunk_size: int, proprio: Sequence[str] | None = None,
@@ -254,10 +294,7 @@ def load_demo_dataset(cache: str | os.PathLike, chunk_size: int, proprio: Sequen
     data[keys.ACTION_IS_PAD_KEY] = is_pad
     all_actions = torch.cat([episodes[keys.ACTION_KEY][i, : int(n)] for i, n in enumerate(episodes["length"])])
     state = data[keys.STATE_KEY]
-    stats = {
-        "state_mean": state.mean(0), "state_std": state.std(0),
-        "action_mean": all_actions.mean(0), "action_std": all_actions.std(0),
-    }
+    stats = {**statistics("state", state), **statistics("action", all_actions)}
     if kept is not None:  # the entry names the rows hold, for the policy config
         meta = {**meta, "proprio": list(dict.fromkeys(path[-1] for path in kept))}
     return DemoDataset(data=data, instruction=meta["instruction"], stats=stats, seeds=meta["seeds"], meta=meta)

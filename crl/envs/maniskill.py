@@ -206,7 +206,13 @@ class ManiSkillWrapper(_EnvWrapper):
         # the sequence that seed starts, so the same seed replays the same episodes.
         self._next_seed = None if seed is None else int(seed)
 
+    def _check_open(self) -> None:
+        if self.is_closed:
+            raise RuntimeError(f"this {type(self).__name__} ({self.task.env_id if hasattr(self, 'task') else 'ManiSkill'}) "
+                               "is closed (a collector's shutdown() or close() closes its env): make a new one")
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self._check_open()
         obs, info = self._env.reset(seed=self._next_seed)
         self._next_seed = None
         self.episode_flags = {}
@@ -217,6 +223,7 @@ class ManiSkillWrapper(_EnvWrapper):
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._check_open()
         action = self._check_action(tensordict.get(keys.ACTION_KEY))
         obs, reward, terminated, truncated, info = self._env.step(self._to_maniskill_action(action))
         success = _as_flag(info.get("success", False))

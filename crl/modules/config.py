@@ -55,7 +55,7 @@ class CompressorConfig:
         if self.variant == "none":
             return height * width
         if self.flags["src"] and (height % self.w or width % self.w):
-            raise ValueError(f"window size w={self.w} must divide the patch grid {height}x{width}")
+            raise ValueError(f"compressor.w={self.w}: the window size must divide the patch grid {height}x{width}")
         return self.k * self.flags["stc"] + self.flags["src"] * (height // self.w) * (width // self.w)
 
 
@@ -185,6 +185,31 @@ class PolicyConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    #: where the weights came from, not what the network is: a saved policy reloads without them
+    PROVENANCE = (("llm", "pretrained"), ("llm", "tokenizer"), ("vision", "pretrained"))
+
+    def differences(self, other: PolicyConfig) -> list[str]:
+        """The settings in which two policies' networks differ, as ``"llm.hidden_size: 128 != 256"``
+        (empty: the same architecture, sizes, cameras and normalisation layout).
+
+        Example:
+            >>> PolicyConfig(action_dim=4).differences(PolicyConfig(action_dim=8))
+            ['action_dim: 4 != 8']
+        """
+
+        def flat(data: dict, prefix: tuple = ()) -> dict:
+            out = {}
+            for key, value in data.items():
+                path = (*prefix, key)
+                if path in self.PROVENANCE:
+                    continue
+                out.update(flat(value, path) if isinstance(value, dict) and path[-1] != "hf_configs" and path[-1] != "hf_config"
+                           else {".".join(path): value})
+            return out
+
+        mine, theirs = flat(self.to_dict()), flat(other.to_dict())
+        return [f"{k}: {mine.get(k)!r} != {theirs.get(k)!r}" for k in sorted(set(mine) | set(theirs)) if mine.get(k) != theirs.get(k)]
 
     @classmethod
     def from_dict(cls, data: dict) -> PolicyConfig:

@@ -13,7 +13,7 @@ from typing import Sequence
 import torch
 from transformers import AutoTokenizer, PreTrainedTokenizerBase, PreTrainedTokenizerFast
 
-__all__ = ["build_byte_tokenizer", "task_instructions", "load_tokenizer", "InstructionTokenizer", "masked_mean"]
+__all__ = ["build_byte_tokenizer", "DEFAULT_CORPUS", "load_tokenizer", "InstructionTokenizer", "masked_mean"]
 
 PAD, BOS, EOS = "<pad>", "<s>", "</s>"
 
@@ -46,18 +46,25 @@ def build_byte_tokenizer(corpus: Sequence[str] = (), vocab_size: int = 512) -> P
     return PreTrainedTokenizerFast(tokenizer_object=tok, pad_token=PAD, bos_token=BOS, eos_token=EOS)
 
 
-def task_instructions() -> list[str]:
-    """The registered tasks' instructions: the default tokenizer's BPE corpus."""
-    from crl.envs.tasks import TASKS
-
-    return [task.instruction for task in TASKS.values()]
+#: The default tokenizer's BPE corpus: the instructions of the first six registered tasks, frozen
+#: here so that registering a task (or changing an instruction) never changes the vocabulary of a
+#: new policy. The policy package does not read the task registry; a saved policy carries its own
+#: tokenizer (``tokenizer/``) and is always reloaded with it.
+DEFAULT_CORPUS = (
+    "pick up the red cube and move it to the goal",
+    "stack the red cube on top of the green cube",
+    "push the blue cube to the red and white target",
+    "pick up the peg and insert its orange end into the hole in the box",
+    "with both arms, bring the red cube to the goal",
+    "with both arms, place the green cube on the target and stack the blue cube on it",
+)
 
 
 def load_tokenizer(path: str | None) -> PreTrainedTokenizerBase:
     """``AutoTokenizer.from_pretrained(path)``, or for ``None`` the offline byte-level BPE with
-    merges learnt from the registered tasks' instructions."""
+    merges learnt from :data:`DEFAULT_CORPUS`."""
     if path is None:
-        return build_byte_tokenizer(task_instructions())
+        return build_byte_tokenizer(DEFAULT_CORPUS)
     tok = AutoTokenizer.from_pretrained(path)
     if tok.pad_token is None:  # LLaMA tokenizers ship without one
         tok.pad_token = tok.eos_token or tok.unk_token

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 
+import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
@@ -46,6 +47,15 @@ def _share(half: TensorDictModuleBase, model: CompressorVLA, parts: dict) -> Non
     object.__setattr__(half, "model", model)  # not a submodule: its parameters are not all ours
     for name, part in parts.items():
         setattr(half, name, part)
+
+
+def _finite(value, key, reader: TensorDictModuleBase):
+    """``value``, refused when it holds NaN or inf (integer frames always pass)."""
+    if value.is_floating_point() and not torch.isfinite(value).all():
+        bad = int((~torch.isfinite(value)).sum())
+        raise ValueError(f"{type(reader).__name__}: {key!r} holds {bad} non-finite value(s) (NaN or inf); "
+                         "the policy would return non-finite actions")
+    return value
 
 
 def _instructions(td: TensorDictBase, n: int, reader: TensorDictModuleBase) -> list[str]:
@@ -95,7 +105,7 @@ class CompressorVLAEncoder(TensorDictModuleBase):
         n = batch_shape.numel()
         images = {}
         for key in self.in_keys[:-1]:
-            image = _get(tensordict, key, self)
+            image = _finite(_get(tensordict, key, self), key, self)
             images[key[-1]] = image.reshape(n, *image.shape[len(batch_shape):])
         tokens, weights = self.model.encode(images, _instructions(tensordict, n, self), need_weights=self.return_attention)
         tensordict.set(keys.VISUAL_TOKENS_KEY, tokens.reshape(*batch_shape, *tokens.shape[1:]))
@@ -122,7 +132,7 @@ class CompressorVLADecoder(TensorDictModuleBase):
         tokens = tokens.reshape(n, *tokens.shape[len(batch_shape):])
         state = None
         if self.model.config.proprio_dim:
-            state = _get(tensordict, keys.STATE_KEY, self)
+            state = _finite(_get(tensordict, keys.STATE_KEY, self), keys.STATE_KEY, self)
             state = state.reshape(n, state.shape[-1]).to(tokens.dtype)
         chunk = self.model.decode(tokens, state, _instructions(tensordict, n, self))  # (n, chunk, A), normalised
         actions = self.model.denormalise_actions(chunk)

@@ -180,6 +180,8 @@ class CompressorVLA(nn.Module):
             value = torch.as_tensor(value, dtype=buffer.dtype).reshape(-1)
             if value.shape != buffer.shape:
                 raise ValueError(f"{name} has shape {tuple(value.shape)}; expected {tuple(buffer.shape)}")
+            if not torch.isfinite(value).all():
+                raise ValueError(f"{name} holds non-finite values ({value.tolist()}): normalisation would make every action NaN")
             buffer.copy_(value.clamp_min(1e-6) if name.endswith("std") else value)
 
     def normalise_state(self, state: torch.Tensor) -> torch.Tensor:
@@ -216,11 +218,25 @@ class CompressorVLA(nn.Module):
         directory = Path(directory)
         if not (directory / CONFIG_FILE).is_file():
             raise FileNotFoundError(f"no Compressor-VLA checkpoint at {directory} (expected {CONFIG_FILE} there)")
-        config = PolicyConfig.from_dict(json.loads((directory / CONFIG_FILE).read_text()))
+        try:
+            config = PolicyConfig.from_dict(json.loads((directory / CONFIG_FILE).read_text()))
+        except (json.JSONDecodeError, UnicodeDecodeError, TypeError, ValueError) as error:
+            raise ValueError(f"{directory / CONFIG_FILE} is not a Compressor-VLA policy config: {error}") from None
+        for needed in (WEIGHTS_FILE, TOKENIZER_DIR):
+            if not (directory / needed).exists():
+                raise FileNotFoundError(f"{directory} is an incomplete policy: {needed} is missing")
         config.llm.tokenizer = str(directory / TOKENIZER_DIR)
         config.llm.pretrained, config.vision.pretrained = None, {}
         model = cls(config, _load_pretrained=False)
-        model.load_state_dict(load_file(str(directory / WEIGHTS_FILE)))
+        try:
+            weights = load_file(str(directory / WEIGHTS_FILE))
+        except Exception as error:  # safetensors raises its own SafetensorError for a bad header
+            raise ValueError(f"{directory / WEIGHTS_FILE} is not a readable safetensors file (truncated or corrupt?): {error}") from None
+        try:
+            model.load_state_dict(weights)
+        except RuntimeError as error:
+            raise ValueError(f"{directory / WEIGHTS_FILE} does not hold the weights {CONFIG_FILE} describes: "
+                             f"{str(error).splitlines()[0]}") from None
         return model
 
 

@@ -230,6 +230,32 @@ class TestBadInput:
         with pytest.raises(FileNotFoundError, match=r"data.demo_path=.*nope.h5 does not exist"):
             DemoDatasetSpec(task="PickCube", num_demos=1, image_size=64, demo_path=str(tmp_path / "nope.h5"))
 
+    def test_damaged_demo_files_are_named_before_any_work(self, planner_cache, tmp_path):
+        import shutil
+
+        h5 = tmp_path / "demos.h5"
+        shutil.copy(planner_cache / "trajectories.h5", h5)
+        with pytest.raises(FileNotFoundError, match=r"demos.h5 has no demos.json beside it"):
+            DemoDatasetSpec(task="PickCube", num_demos=1, image_size=64, demo_path=str(h5))
+        shutil.copy(planner_cache / "trajectories.json", tmp_path / "demos.json")
+        h5.write_bytes(h5.read_bytes()[:4096])  # truncated
+        with pytest.raises(ValueError, match=r"demos.h5 is not a readable HDF5 file \(truncated or corrupt\?\)"):
+            DemoDatasetSpec(task="PickCube", num_demos=1, image_size=64, demo_path=str(h5))
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["demos.h5", "demos.json"]  # nothing written
+
+    def test_a_failed_build_leaves_nothing(self, planner_cache, tmp_path, monkeypatch):
+        import crl.data.dataset as dataset
+
+        def failing(*args, **kwargs):
+            raise RuntimeError("renderer failed")
+
+        monkeypatch.setattr(dataset, "_render", failing)
+        spec = DemoDatasetSpec(task="PickCube", num_demos=2, image_size=64, frame_stride=16,
+                               demo_path=str(planner_cache / "trajectories.h5"))
+        with pytest.raises(RuntimeError, match="renderer failed"):
+            build_demo_dataset(spec, tmp_path)
+        assert list(tmp_path.iterdir()) == []
+
     def test_bad_counts(self):
         with pytest.raises(ValueError, match="num_demos=0"):
             DemoDatasetSpec(task="PickCube", num_demos=0, image_size=64)

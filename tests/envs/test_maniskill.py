@@ -72,6 +72,10 @@ class TestManiSkillEnv:
             assert td[keys.STATE_KEY].shape == (3, 42) and torch.isfinite(td[keys.STATE_KEY]).all()
         finally:
             env.close()
+        with pytest.raises(RuntimeError, match=r"this ManiSkillEnv \(PickCube-v1\) is closed"):
+            env.reset()
+        with pytest.raises(RuntimeError, match="is closed"):
+            env.step(td[0].set(keys.ACTION_KEY, torch.zeros(4)))
 
     def test_episode_limit(self):
         env = ManiSkillEnv("PickCube", obs_mode="state", max_episode_steps=7)
@@ -81,6 +85,24 @@ class TestManiSkillEnv:
             assert td["next", keys.TRUNCATED_KEY][-1].item() and not td["next", keys.DONE_KEY][:-1].any()
         finally:
             env.close()
+
+    def test_ignore_terminations_runs_past_success(self):
+        """ManiSkill's evaluation protocol: success does not end the episode; success_once stays counted."""
+        from crl.experts import make_expert
+
+        env = ManiSkillEnv("PickCube", obs_mode="state", ignore_terminations=True, max_episode_steps=60)
+        try:
+            env.set_seed(1000001)
+            td, expert, success, done = env.reset(), make_expert("PickCube-v1"), [], []
+            for _ in range(60):
+                td = env.step(td.set(keys.ACTION_KEY, expert(env._env)))["next"]
+                success.append(td[keys.SUCCESS_KEY].item())
+                done.append(td[keys.DONE_KEY].item())
+        finally:
+            env.close()
+        first = success.index(True)
+        assert first < 50 and not any(done[:59]) and done[59]  # truncated at the limit only
+        assert env.episode_flags["success"] and env.episode_flags["is_grasped"]
 
     def test_default_limits_are_the_baselines(self):
         assert get_task("PickCube").max_episode_steps == 100  # registered 50 is shorter than the demos
@@ -150,6 +172,24 @@ class TestCameraViews:
             finally:
                 env.close()
         assert sizes["maniskill"] > 0 and sizes["crl"] > 3 * sizes["maniskill"], sizes
+
+    def test_stack_cube_view_shows_both_cubes_larger(self):
+        """StackCube's registered view is PickCube's; its green cube is the small one in ManiSkill's."""
+        def green_pixels(image):
+            r, g, b = image.int().unbind(0)
+            return int(((g > 120) & (r < 80) & (b < 80)).sum())
+
+        sizes = {}
+        for name, views in (("crl", None), ("maniskill", {"base_camera": {}})):
+            env = ManiSkillEnv("StackCube", image_size=64, camera_views=views)
+            try:
+                env.set_seed(1000000)
+                image = env.reset()["observation", "image", "base_camera"]
+                sizes[name] = (red_pixels(image), green_pixels(image))
+                assert env.state_layout == [("agent", "qpos"), ("extra", "tcp_pose")] or name == "maniskill"
+            finally:
+                env.close()
+        assert all(crl > 1.5 * ms > 0 for crl, ms in zip(sizes["crl"], sizes["maniskill"])), sizes
 
     def test_views_are_canonical(self):
         views = get_task("PickCube", camera_views={"base_camera": {"fov": 1, "eye": [0, 0, 1], "target": (0, 0, 0)}}).camera_views

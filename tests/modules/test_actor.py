@@ -45,6 +45,24 @@ class TestClosedLoopActor:
         assert td[keys.ACTION_KEY].shape == (8, 4)
         assert len(calls) == 8 // replan  # the policy runs once per re-plan, not once per step
 
+    def test_actions_are_the_chunk_in_order_and_a_reset_starts_a_new_chunk(self, policy):
+        """Whole chunks (replan 8) in 3-step episodes: steps 0-2 are chunk A's first three actions, the
+        reset at step 3 discards the rest of A, and steps 3-5 are chunk B's first three."""
+        chunks = []
+        handle = policy.decoder.register_forward_hook(lambda module, args, out: chunks.append(out[keys.ACTION_CHUNK_KEY].clone()))
+        env = with_init_tracker(make_env("PickCube", image_size=64, max_episode_steps=3))
+        try:
+            with torch.no_grad():
+                td = env.rollout(6, make_closed_loop_actor(policy), break_when_any_done=False)
+        finally:
+            handle.remove()
+            env.close()
+        assert len(chunks) == 2 and td["next", keys.TRUNCATED_KEY][:, 0].tolist() == [False, False, True] * 2
+        first, second = (c.reshape(8, 4) for c in chunks)
+        torch.testing.assert_close(td[keys.ACTION_KEY][:3], first[:3])
+        torch.testing.assert_close(td[keys.ACTION_KEY][3:], second[:3])
+        assert not torch.allclose(first[3:6], second[:3])  # a fresh chunk, not the rest of the old one
+
     def test_bad_replan_interval(self, policy):
         with pytest.raises(ValueError, match=r"replan_interval=9 must be in \[1, chunk_size=8\]"):
             make_closed_loop_actor(policy, replan_interval=9)

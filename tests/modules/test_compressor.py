@@ -106,5 +106,5 @@ class TestCompressorConfig:
             CompressorConfig(variant="stc")
 
     def test_w_must_divide(self):
-        with pytest.raises(ValueError, match="w=3 must divide the patch grid 16x16"):
+        with pytest.raises(ValueError, match="compressor.w=3: the window size must divide the patch grid 16x16"):
             CompressorConfig(w=3).tokens_per_image((16, 16))

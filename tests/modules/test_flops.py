@@ -27,3 +27,37 @@ class TestCountMacs:
         ratio = after_vision["stc_src"] / after_vision["none"]
         assert abs(ratio / 0.41 - 1) < 0.10, ratio
         assert paper["none"]["vision"] == paper["stc_src"]["vision"] > 0.3e12  # two ViTs on two images
+
+
+def readme_flops_rows() -> list[dict]:
+    """The rows of the README's "FLOPs at paper scale" table: variant, k, w, tokens, TMACs, ratio."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    section = text[text.index("### FLOPs at paper scale"):]
+    rows = []
+    for line in section.splitlines():
+        cells = [c.strip().strip("*") for c in line.strip().strip("|").split("|")]
+        if len(cells) == 9 and cells[1].isdigit():
+            rows.append({"variant": cells[0], "k": int(cells[1]), "w": int(cells[2]), "tokens": int(cells[3]),
+                         "tmacs": float(cells[4]), "ratio": float(cells[6])})
+        elif rows and not line.startswith("|"):
+            break
+    return rows
+
+
+class TestReadmeTable:
+    def test_every_row_is_what_the_counter_gives(self):
+        """The README's table, row by row, against count_macs now (after the vision encoder, as printed)."""
+        rows = readme_flops_rows()
+        assert len(rows) == 10
+        model = load_config_group("model", "openvla_oft_7b")
+        baseline = None
+        for row in rows:
+            config = policy_config(model, {**load_config_group("compressor", row["variant"]), "k": row["k"], "w": row["w"]})
+            macs = count_macs(config)
+            after_vision = (macs["total"] - macs["vision"]) / 1e12
+            baseline = baseline or after_vision  # the first row is `none`
+            assert config.visual_tokens == row["tokens"], row
+            assert round(after_vision, 2) == row["tmacs"], (row, after_vision)
+            assert round(after_vision / baseline, 3) == row["ratio"], (row, after_vision / baseline)

@@ -129,11 +129,27 @@ class TestCompressorVLAPolicy:
 
     def test_normalisation_travels_with_the_model(self, tmp_path):
         policy = CompressorVLAPolicy(config()).eval()
-        policy.model.set_normalization(action_mean=torch.full((4,), 2.0), action_std=torch.full((4,), 3.0))
+        policy.model.set_normalization(action_mean=torch.full((4,), 2.0), action_std=torch.full((4,), 3.0),
+                                       state_mean=torch.full((5,), 1.0), state_std=torch.full((5,), 4.0))
         out = policy(batch())
         torch.testing.assert_close(out[keys.ACTION_CHUNK_KEY], out[keys.ACTION_CHUNK_NORMALIZED_KEY] * 3 + 2)
+        loaded = CompressorVLAPolicy.from_pretrained(policy.save_pretrained(tmp_path / "policy")).eval()
+        torch.testing.assert_close(loaded.model.action_std, torch.full((4,), 3.0))
+        torch.testing.assert_close(loaded.model.state_mean, torch.full((5,), 1.0))
+        torch.testing.assert_close(loaded(batch())[keys.ACTION_CHUNK_KEY], out[keys.ACTION_CHUNK_KEY])
         with pytest.raises(ValueError, match=r"action_std has shape \(3,\); expected \(4,\)"):
             policy.model.set_normalization(action_std=torch.ones(3))
+        with pytest.raises(ValueError, match="state_std holds non-finite values"):
+            policy.model.set_normalization(state_std=torch.full((5,), float("nan")))
+
+    def test_one_row_statistics_are_finite(self):
+        from crl.data.dataset import statistics
+
+        stats = statistics("state", torch.tensor([[1.0, 2.0]]))
+        assert stats["state_std"].tolist() == [0.0, 0.0] and stats["state_mean"].tolist() == [1.0, 2.0]
+        policy = CompressorVLAPolicy(config(proprio_dim=2))
+        policy.model.set_normalization(**stats)  # floored to 1e-6: a finite normalised state
+        assert torch.isfinite(policy.model.normalise_state(torch.tensor([[1.0, 2.5]]))).all()
 
     def test_save_load_round_trip(self, tmp_path):
         policy = trained_film(CompressorVLAPolicy(config(), return_attention=True)).eval()
@@ -155,7 +171,7 @@ class TestBadInput:
             CompressorVLAPolicy(config())(batch(size=32))
 
     def test_bad_window(self):
-        with pytest.raises(ValueError, match="window size w=3 must divide the patch grid 8x8"):
+        with pytest.raises(ValueError, match="w=3: the window size must divide the patch grid 8x8"):
             config(compressor={"variant": "stc_src", "w": 3})
 
     def test_empty_instruction(self):
@@ -169,6 +185,19 @@ class TestBadInput:
         with pytest.raises(KeyError, match=r"CompressorVLADecoder needs \('observation', 'state'\)"):
             policy(td)
 
+    def test_non_finite_state_and_images_are_refused(self):
+        policy = CompressorVLAPolicy(config())
+        td = batch()
+        td["observation", "state"][1, 2] = float("nan")
+        with pytest.raises(ValueError, match=r"CompressorVLADecoder: \('observation', 'state'\) holds 1 non-finite value"):
+            policy(td)
+        td = batch()
+        image = td["observation", "image", "base_camera"].float() / 255
+        image[0, 0, 0, 0] = float("inf")
+        td["observation", "image", "base_camera"] = image
+        with pytest.raises(ValueError, match=r"CompressorVLAEncoder: \('observation', 'image', 'base_camera'\) holds 1 non-finite"):
+            policy(td)
+
     def test_wrong_state_size(self):
         with pytest.raises(ValueError, match="state has size 5; the policy expects proprio_dim=7"):
             CompressorVLAPolicy(config(proprio_dim=7))(batch())
@@ -176,3 +205,40 @@ class TestBadInput:
     def test_missing_checkpoint(self, tmp_path):
         with pytest.raises(FileNotFoundError, match="no Compressor-VLA checkpoint"):
             CompressorVLAPolicy.from_pretrained(tmp_path / "nope")
+
+    def test_damaged_checkpoint_files_are_named(self, tmp_path):
+        saved = CompressorVLAPolicy(config()).save_pretrained(tmp_path / "policy")
+        weights = (saved / "model.safetensors").read_bytes()
+        (saved / "model.safetensors").write_bytes(b"\xff" * 16 + weights[16:64])
+        with pytest.raises(ValueError, match=r"policy/model.safetensors is not a readable safetensors file"):
+            CompressorVLAPolicy.from_pretrained(saved)
+        other = CompressorVLAPolicy(config(proprio_dim=7)).save_pretrained(tmp_path / "other")
+        (saved / "model.safetensors").write_bytes((other / "model.safetensors").read_bytes())
+        with pytest.raises(ValueError, match="does not hold the weights config.json describes"):
+            CompressorVLAPolicy.from_pretrained(saved)
+        (saved / "config.json").write_text("{ not json")
+        with pytest.raises(ValueError, match=r"policy/config.json is not a Compressor-VLA policy config"):
+            CompressorVLAPolicy.from_pretrained(saved)
+        (other / "model.safetensors").unlink()
+        with pytest.raises(FileNotFoundError, match="other is an incomplete policy: model.safetensors is missing"):
+            CompressorVLAPolicy.from_pretrained(other)
+
+
+class TestVocabulary:
+    def test_the_policy_package_does_not_read_the_task_registry(self):
+        """Registering a task must not change a new policy's vocabulary: the modules never import crl.envs."""
+        import subprocess
+        import sys
+
+        code = ("import sys; from crl.modules import CompressorVLAPolicy, PolicyConfig; "
+                "CompressorVLAPolicy(PolicyConfig(action_dim=4)); assert 'crl.envs' not in sys.modules, sorted(sys.modules)")
+        result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+        assert result.returncode == 0, result.stderr[-2000:]
+
+    def test_default_vocabulary_is_fixed(self):
+        """The default BPE's merges, frozen: every policy trained with it tokenises instructions the same way."""
+        from crl.modules.language import load_tokenizer
+
+        ids = load_tokenizer(None)("stack the red cube on top of the green cube", add_special_tokens=False)["input_ids"]
+        # what sessions 1-7's policies were trained with (then learnt from the six registered instructions)
+        assert len(load_tokenizer(None)) == 353 and ids == [308, 261, 278, 265, 283, 338, 336, 261, 305, 265]

@@ -20,14 +20,19 @@ def bc(*overrides, timeout=600):
 class TestBCScript:
     def test_smoke_run_writes_a_loadable_checkpoint_and_resumes(self, smoke_cache, demo_root, tmp_path):
         run = tmp_path / "run"
-        result = bc("env=PickCube", "+experiment=smoke", f"data.dir={demo_root}", f"checkpoint_dir={run}", "logger.backend=csv")
+        result = bc("env=PickCube", "+experiment=smoke", f"data.dir={demo_root}", f"checkpoint_dir={run}")  # wandb, offline
         assert result.returncode == 0, result.stderr[-3000:]
-        assert "success rate" in result.stdout and f"checkpoint: {run}/last/policy" in result.stdout
+        last = result.stdout.strip().splitlines()[-3:]  # the run's end is readable: its figures are the last lines
+        assert last[0].startswith("success rate") and last[1].startswith("episodes reaching each subgoal")
+        assert last[2] == f"checkpoint: {run}/last/policy"
+        assert list((run / "wandb").glob("offline-run-*/run-*.wandb")) and (run / "csv").is_dir()
         policy = CompressorVLAPolicy.from_pretrained(run / "last" / "policy")
         assert policy.config.action_dim == 4 and policy.config.proprio_dim == 20
         assert policy.config.proprio == ["qpos", "is_grasped", "tcp_pose", "goal_pos"]  # PickCube's: no qvel
         results = json.loads((run / "results.json").read_text())
         assert results["steps"] == 20 and results["episodes"] == 2 and 0 <= results["success_rate"] <= 1
+        assert results["success"].startswith("success_rate: once per episode, at any step")
+        assert {"is_grasped", "is_obj_placed", "success"} <= set(results["subgoal_rates"]) and results["data_source"] == "expert"
         assert (run / "training_curve.png").stat().st_size > 1000 and (run / "history.csv").is_file()
 
         again = bc("env=PickCube", "+experiment=smoke", f"data.dir={demo_root}", f"checkpoint_dir={run}", "logger.backend=csv",
@@ -42,9 +47,23 @@ class TestBCScript:
             ("env=PickSphere", "Could not find 'env/PickSphere'"),
             ("train.steps=-5", "steps=-5 must be positive"),
             ("data.demo_path=/nonexistent/demos.h5", "data.demo_path=/nonexistent/demos.h5 does not exist"),
+            ("compressor.k=0", "compressor.k=0 must be >= 1"),
+            ("compressor.w=3", "compressor.w=3: the window size must divide the patch grid 8x8"),
+            ("env.num_envs=0", "env.num_envs=0: scripts/bc.py trains in one process and does not read it"),
+            ("device=cuda", "device='cuda': only 'cpu' is supported so far"),
+            ("eval.episodes=0", "eval.episodes=0 must be >= 1"),
         ],
     )
     def test_bad_config_values(self, override, message, tmp_path):
-        result = bc("+experiment=smoke", override, f"checkpoint_dir={tmp_path}", f"data.dir={tmp_path}", timeout=120)
+        """Refused before any demo is planned: nothing appears in the demo cache."""
+        result = bc("+experiment=smoke", override, f"checkpoint_dir={tmp_path}", f"data.dir={tmp_path / 'data'}", timeout=120)
         assert result.returncode != 0
         assert message in result.stderr + result.stdout
+        assert not (tmp_path / "data").exists()
+
+    def test_a_file_where_the_last_checkpoint_goes(self, tmp_path):
+        (tmp_path / "last").write_text("not a checkpoint")
+        result = bc("+experiment=smoke", f"checkpoint_dir={tmp_path}", f"data.dir={tmp_path / 'data'}", timeout=120)
+        assert result.returncode != 0 and "last is a file, where the run keeps its last checkpoint" in result.stderr
+        assert (tmp_path / "last").read_text() == "not a checkpoint" and not (tmp_path / "data").exists()
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["hydra", "last"]

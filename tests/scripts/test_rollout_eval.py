@@ -13,7 +13,7 @@ from PIL import Image
 from crl.modules.factory import load_config_group, policy_from_config
 
 ROOT = Path(__file__).resolve().parents[2]
-FIELDS = {"success_rate", "success_at_end", "episodes", "mean_episode_length", "policy_latency_ms", "actions_per_s",
+FIELDS = {"success_rate", "success_at_end", "success", "episodes", "mean_episode_length", "policy_latency_ms", "actions_per_s",
           "visual_tokens", "gflops_per_chunk", "seeds", "checkpoint", "videos", "attention_maps"}
 
 
@@ -59,3 +59,21 @@ class TestRolloutEval:
         result = rollout_eval(f"checkpoint={path}", "env=PickCube", "episodes=1")
         assert result.returncode != 0
         assert "predicts 8-D actions" in result.stderr and "PickCube takes 4-D actions" in result.stderr
+
+
+class TestNewestCheckpoint:
+    def test_the_default_is_the_newest_policy_under_runs(self, checkpoint, tmp_path):
+        import importlib.util
+        import os
+        import shutil
+
+        spec = importlib.util.spec_from_file_location("rollout_eval_script", ROOT / "scripts" / "rollout_eval.py")
+        script = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(script)
+        older, newer = tmp_path / "bc" / "a" / "last" / "policy", tmp_path / "correct" / "b" / "last" / "policy"
+        for path, mtime in ((older, 1_000_000), (newer, 2_000_000)):
+            shutil.copytree(checkpoint, path)
+            os.utime(path / "config.json", (mtime, mtime))
+        assert script.newest_checkpoint(tmp_path) == newer
+        with pytest.raises(FileNotFoundError, match="no checkpoint under"):
+            script.newest_checkpoint(tmp_path / "empty")
