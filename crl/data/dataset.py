@@ -208,8 +208,9 @@ def find_larger_cache(spec: DemoDatasetSpec, data_dir: str | os.PathLike) -> Pat
         cached = json.loads(meta_file.read_text())["spec"]
         if cached.get("demo_path"):
             continue
-        # the spec as it would be today: a cache from before a field existed gets that field's default
-        cached = asdict(DemoDatasetSpec(**{k: v for k, v in cached.items() if k in wanted}))
+        # the spec as it would be today: a cache from before a field existed gets that field's default,
+        # and one from before demo sources was planned
+        cached = asdict(DemoDatasetSpec(**{"source": "planner", **{k: v for k, v in cached.items() if k in wanted}}))
         if cached["num_demos"] > spec.num_demos and comparable(cached) == wanted:
             found.append((cached["num_demos"], str(meta_file.parent)))
     return Path(min(found)[1]) if found else None

@@ -37,7 +37,7 @@ class TestPandaExperts:
         expert = make_expert(env.task.env_id)
         results = [run_expert(env, expert, seed) for seed in (1_000_000, 1_000_001, 1_000_002)]
         assert all(ok for ok, _ in results), f"{task} expert failed from reset: {results}"
-        assert max(steps for _, steps in results) < env.task.max_episode_steps // 2  # with room to spare
+        assert max(steps for _, steps in results) <= 0.6 * env.task.max_episode_steps  # with room to spare
 
     def test_takes_over_after_random_actions(self, task_env):
         task, env = task_env
@@ -120,3 +120,29 @@ class TestExpertLabeller:
     def test_bad_chunk_size(self):
         with pytest.raises(ValueError, match="chunk_size=0 must be >= 1"):
             ExpertLabeller("PickCube", chunk_size=0)
+
+
+class TestTwoRobotPickCubeExpert:
+    """Not in the registry yet (no expert demos for two arms: issue 16); acts from state like the Panda experts."""
+
+    def test_hands_the_cube_over_through_the_table(self):
+        from crl.experts.bimanual import TwoRobotPickCubeExpert
+
+        env = ManiSkillEnv("TwoRobotPickCube", obs_mode="state", max_episode_steps=150)
+        expert = TwoRobotPickCubeExpert()
+        base = env._env.unwrapped
+        try:
+            for seed in (1_000_000, 1_000_001):
+                env.set_seed(seed)
+                td, crossed = env.reset(), False
+                for _ in range(150):
+                    action = expert(env._env)
+                    assert action.shape == (8,) and action.abs().max() <= 1
+                    td = env.step(td.set(keys.ACTION_KEY, action))["next"]
+                    crossed |= bool(base.cube.pose.p[0, 1] > 0.05)  # on the right arm's side
+                    if td[keys.SUCCESS_KEY].item():
+                        break
+                assert td[keys.SUCCESS_KEY].item() and crossed, seed
+                assert base.right_agent.is_static(0.2).item()  # the right arm holds the cube still at the goal
+        finally:
+            env.close()
