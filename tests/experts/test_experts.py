@@ -122,8 +122,27 @@ class TestExpertLabeller:
             ExpertLabeller("PickCube", chunk_size=0)
 
 
-class TestTwoRobotPickCubeExpert:
-    """Not in the registry yet (no expert demos for two arms: issue 16); acts from state like the Panda experts."""
+class TestTwoRobotExperts:
+    """Not in the registry yet (no expert demos for two arms: issue 16); they act from state like the Panda experts."""
+
+    def test_stacks_through_a_hand_over(self):
+        from crl.experts.bimanual import TwoRobotStackCubeExpert
+
+        env = ManiSkillEnv("TwoRobotStackCube", obs_mode="state")
+        expert = TwoRobotStackCubeExpert()
+        base = env._env.unwrapped
+        try:
+            env.set_seed(1_000_002)
+            td, b_crossed = env.reset(), False
+            for _ in range(env.task.max_episode_steps):
+                td = env.step(td.set(keys.ACTION_KEY, expert(env._env)))["next"]
+                b_crossed |= bool(base.cubeB.pose.p[0, 1] < -0.03)  # the green cube on the left arm's side
+                if td[keys.SUCCESS_KEY].item():
+                    break
+            assert td[keys.SUCCESS_KEY].item() and b_crossed
+            assert env.episode_flags["is_cubeA_on_cubeB"] and env.episode_flags["cubeB_placed"]
+        finally:
+            env.close()
 
     def test_hands_the_cube_over_through_the_table(self):
         from crl.experts.bimanual import TwoRobotPickCubeExpert
