@@ -1,5 +1,7 @@
 """The BC loop on a real (tiny) motion-planned dataset: the loss falls, checkpoints resume exactly."""
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -86,13 +88,13 @@ class TestBCTrainer:
         first.train_step()
         real, calls = os.replace, []
 
-        def crash_on_second(src, dst):
+        def crash_before_the_new_one_lands(src, dst):
             calls.append(dst)
-            if len(calls) == 2:  # the old checkpoint moved away, the new one not yet in place
+            if Path(dst) == tmp_path / "last" and ".ckpt-" in str(src):  # the old one moved away, the new not yet in place
                 raise KeyboardInterrupt
             return real(src, dst)
 
-        monkeypatch.setattr(os, "replace", crash_on_second)
+        monkeypatch.setattr(os, "replace", crash_before_the_new_one_lands)
         with pytest.raises(KeyboardInterrupt):
             first.save_checkpoint()
         monkeypatch.undo()

@@ -126,7 +126,7 @@ class TestBuildDemoDataset:
         base = DemoDatasetSpec(**PLANNER_DEMOS)
         for change in (dict(num_demos=5), dict(image_size=128), dict(frame_stride=4), dict(control_mode="pd_ee_delta_pose"),
                        dict(task="PushCube"), dict(cameras=("base_camera", "hand_camera"), robot_uids="panda_wristcam"),
-                       dict(camera_views={"base_camera": {"fov": 1.2}}), dict(camera_views={}), dict(source="planner")):
+                       dict(camera_views={"base_camera": {"fov": 1.2}}), dict(camera_views={}), dict(source="expert")):
             assert DemoDatasetSpec(**{**PLANNER_DEMOS, **change}).key != base.key, change
 
     def test_planner_cache_keys_predate_sources(self):

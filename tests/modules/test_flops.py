@@ -38,7 +38,7 @@ def readme_flops_rows() -> list[dict]:
     rows = []
     for line in section.splitlines():
         cells = [c.strip().strip("*") for c in line.strip().strip("|").split("|")]
-        if len(cells) == 9 and cells[1].isdigit():
+        if len(cells) == 8 and cells[1].isdigit():
             rows.append({"variant": cells[0], "k": int(cells[1]), "w": int(cells[2]), "tokens": int(cells[3]),
                          "tmacs": float(cells[4]), "ratio": float(cells[6])})
         elif rows and not line.startswith("|"):
