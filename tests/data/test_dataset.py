@@ -145,6 +145,7 @@ class TestBuildDemoDataset:
         with pytest.raises(FileNotFoundError, match="no complete demo cache"):
             load_demo_dataset(broken, chunk_size=8)
 
+    @pytest.mark.slow  # 2 min (a conversion); test_a_failed_build_leaves_nothing covers the clean-up in the fast tier
     def test_interrupted_build_leaves_no_cache(self, planner_cache, tmp_path, monkeypatch):
         """Interrupt a build half-way: nothing that looks complete is left, and the next build starts clean."""
         import crl.data.dataset as dataset

@@ -266,6 +266,7 @@ class TestBadInput:
 
 
 class TestParallel:
+    @pytest.mark.slow  # 1 min: two spawned simulators; the multi-process evaluation test runs two in the fast tier
     def test_two_workers_step_and_reset(self):
         env = make_env("PickCube", num_envs=2, image_size=IMAGE)
         try:

@@ -45,13 +45,14 @@ class TestBCScript:
         "override,message",
         [
             ("env=PickSphere", "Could not find 'env/PickSphere'"),
-            ("train.steps=-5", "steps=-5 must be positive"),
-            ("data.demo_path=/nonexistent/demos.h5", "data.demo_path=/nonexistent/demos.h5 does not exist"),
-            ("compressor.k=0", "compressor.k=0 must be >= 1"),
+            pytest.param("train.steps=-5", "steps=-5 must be positive", marks=pytest.mark.slow),
+            pytest.param("data.demo_path=/nonexistent/demos.h5", "data.demo_path=/nonexistent/demos.h5 does not exist",
+                         marks=pytest.mark.slow),  # each case is a ~11 s subprocess: three stay in the fast tier
+            pytest.param("compressor.k=0", "compressor.k=0 must be >= 1", marks=pytest.mark.slow),
             ("compressor.w=3", "compressor.w=3: the window size must divide the patch grid 8x8"),
             ("env.num_envs=0", "env.num_envs=0: scripts/bc.py trains in one process and does not read it"),
-            ("device=cuda", "device='cuda': only 'cpu' is supported so far"),
-            ("eval.episodes=0", "eval.episodes=0 must be >= 1"),
+            pytest.param("device=cuda", "device='cuda': only 'cpu' is supported so far", marks=pytest.mark.slow),
+            pytest.param("eval.episodes=0", "eval.episodes=0 must be >= 1", marks=pytest.mark.slow),
         ],
     )
     def test_bad_config_values(self, override, message, tmp_path):
