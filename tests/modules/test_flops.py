@@ -47,6 +47,7 @@ def readme_flops_rows() -> list[dict]:
 
 
 class TestReadmeTable:
+    @pytest.mark.slow  # 50 s: ten 7B models on the meta device; TestCountMacs checks the counter in the fast tier
     def test_every_row_is_what_the_counter_gives(self):
         """The README's table, row by row, against count_macs now (after the vision encoder, as printed)."""
         rows = readme_flops_rows()

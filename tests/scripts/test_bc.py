@@ -50,7 +50,8 @@ class TestBCScript:
                          marks=pytest.mark.slow),  # each case is a ~11 s subprocess: three stay in the fast tier
             pytest.param("compressor.k=0", "compressor.k=0 must be >= 1", marks=pytest.mark.slow),
             ("compressor.w=3", "compressor.w=3: the window size must divide the patch grid 8x8"),
-            ("env.num_envs=0", "env.num_envs=0: scripts/bc.py trains in one process and does not read it"),
+            pytest.param("env.num_envs=0", "env.num_envs=0: scripts/bc.py trains in one process and does not read it",
+                         marks=pytest.mark.slow),
             pytest.param("device=cuda", "device='cuda': only 'cpu' is supported so far", marks=pytest.mark.slow),
             pytest.param("eval.episodes=0", "eval.episodes=0 must be >= 1", marks=pytest.mark.slow),
         ],
