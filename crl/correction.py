@@ -206,7 +206,7 @@ class DAgger:
         else:
             demos, storage = dataset.data, None
         self.replay = DemoAndCorrectionReplay(demos, cfg.capacity, train_cfg.batch_size, seed=cfg.seed, storage=storage)
-        self.bytes_per_row = row_bytes(self.replay.demos.storage._storage[:1])
+        self.bytes_per_row = row_bytes(demos.select(*self.replay.keys)[:1])
         steps = cfg.rounds * cfg.steps_per_round
         train_cfg = TrainConfig(**{**asdict(train_cfg), "steps": steps, "lr": cfg.lr, "warmup_steps": 0, "decay_at": 1.0,
                                    "eval_every": steps + 1, "eval_episodes": 0,

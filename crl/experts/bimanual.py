@@ -63,7 +63,27 @@ class _Arm:
         return torch.tensor([0.0, 0.0, 0.0, gripper])
 
 
-class TwoRobotPickCubeExpert:
+class _TwoArmExpert:
+    """What both two-arm experts share: the gain and tolerance checks and reading the env's base."""
+
+    env_ids: tuple[str, ...] = ()
+
+    def __init__(self, gain: float = 1.0, tolerance: float = 0.01):
+        if not 0 < gain <= 2:
+            raise ValueError(f"gain={gain} must be in (0, 2]: the fraction of the offset to the waypoint moved per step")
+        self.gain, self.tolerance = gain, tolerance
+
+    def __call__(self, env) -> torch.Tensor:
+        base = env.unwrapped
+        if base.spec is not None and base.spec.id not in self.env_ids:
+            raise ValueError(f"{type(self).__name__} solves {list(self.env_ids)}, not {base.spec.id}")
+        return self.act(base)
+
+    def act(self, base) -> torch.Tensor:  # pragma: no cover - every expert defines it
+        raise NotImplementedError
+
+
+class TwoRobotPickCubeExpert(_TwoArmExpert):
     """TwoRobotPickCube: a hand-over through the table (see the module docstring).
 
     Args:
@@ -82,15 +102,8 @@ class TwoRobotPickCubeExpert:
     TABLE_Z = 0.02  # a resting cube's centre (its half-size)
 
     def __init__(self, gain: float = 1.0, tolerance: float = 0.01, handover_y: float = 0.0):
-        if not 0 < gain <= 2:
-            raise ValueError(f"gain={gain} must be in (0, 2]: the fraction of the offset to the waypoint moved per step")
-        self.gain, self.tolerance, self.handover_y = gain, tolerance, handover_y
-
-    def __call__(self, env) -> torch.Tensor:
-        base = env.unwrapped
-        if base.spec is not None and base.spec.id not in self.env_ids:
-            raise ValueError(f"{type(self).__name__} solves {list(self.env_ids)}, not {base.spec.id}")
-        return self.act(base)
+        super().__init__(gain, tolerance)
+        self.handover_y = handover_y
 
     def act(self, base) -> torch.Tensor:
         left, right = _Arm(base.left_agent, self.gain), _Arm(base.right_agent, self.gain)
@@ -145,7 +158,7 @@ def _carry(arm: _Arm, cube: torch.Tensor, target: torch.Tensor, clearance: float
     return arm.move(arm.tcp + (target - cube), CLOSED)
 
 
-class TwoRobotStackCubeExpert:
+class TwoRobotStackCubeExpert(_TwoArmExpert):
     """TwoRobotStackCube: the green cube B onto the target, the blue cube A onto B, both released.
 
     The target lies on the left arm's side (y = -0.1), beyond the right arm's reach at table height
@@ -162,16 +175,6 @@ class TwoRobotStackCubeExpert:
     HANDOVER_Y = 0.0
     PARK_Y = -0.22  # where A waits when it lay on the target: 12 cm from the target's centre line
 
-    def __init__(self, gain: float = 1.0, tolerance: float = 0.01):
-        if not 0 < gain <= 2:
-            raise ValueError(f"gain={gain} must be in (0, 2]: the fraction of the offset to the waypoint moved per step")
-        self.gain, self.tolerance = gain, tolerance
-
-    def __call__(self, env) -> torch.Tensor:
-        base = env.unwrapped
-        if base.spec is not None and base.spec.id not in self.env_ids:
-            raise ValueError(f"{type(self).__name__} solves {list(self.env_ids)}, not {base.spec.id}")
-        return self.act(base)
 
     def act(self, base) -> torch.Tensor:
         left, right = _Arm(base.left_agent, self.gain), _Arm(base.right_agent, self.gain)
