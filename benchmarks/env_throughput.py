@@ -41,7 +41,10 @@ def _measure(impl: str, task: str, obs_mode: str, steps: int, image_size: int, q
     if impl == "raw":
         configure_vulkan()
         import gymnasium as gym
-        import mani_skill.envs  # noqa: F401
+
+        from crl.envs.registered import register_tasks
+
+        register_tasks()
 
         raw = gym.make(
             spec.env_id,

@@ -148,13 +148,19 @@ def _record_expert(job: tuple) -> tuple[Path, list[int]]:
     task, seeds, out_dir, name = job
     configure_vulkan()
     import gymnasium as gym
-    import mani_skill.envs  # noqa: F401  (registers the tasks)
-    from mani_skill.utils.wrappers import RecordEpisode
+    from mani_skill.utils.wrappers import FlattenActionSpaceWrapper, RecordEpisode
 
+    from crl.envs.registered import register_tasks
     from crl.experts import make_expert
+
+    register_tasks()  # ManiSkill's tasks and crl's
 
     env = gym.make(task.env_id, obs_mode="state_dict", control_mode=task.control_mode, robot_uids=task.robot_uids,
                    max_episode_steps=task.max_episode_steps, sim_backend="physx_cpu", render_backend="cpu", num_envs=1)
+    if isinstance(env.unwrapped.single_action_space, gym.spaces.Dict):
+        # two-arm tasks: one flat action in the Dict space's order (crl's action_layout); RecordEpisode
+        # cannot record a Dict action space
+        env = FlattenActionSpaceWrapper(env)
     env = RecordEpisode(env, out_dir, trajectory_name=name, save_video=False, save_on_reset=False, record_reward=False,
                         source_type="crl_expert", source_desc=f"crl.experts scripted expert for {task.env_id}")
     expert, kept = make_expert(task.env_id), []

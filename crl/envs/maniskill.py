@@ -374,8 +374,10 @@ class ManiSkillEnv(ManiSkillWrapper):
             raise ImportError("mani_skill is not installed: run `make setup` (pip install mani-skill)")
         configure_vulkan()
         import gymnasium as gym
-        import mani_skill.envs  # noqa: F401  (registers the tasks)
 
+        from crl.envs.registered import register_tasks
+
+        register_tasks()  # ManiSkill's tasks and crl's
         return gym.make(self.task.env_id, **self._make_kwargs)
 
 

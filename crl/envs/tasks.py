@@ -24,6 +24,21 @@ PICK_CUBE_VIEW = {"base_camera": {"fov": 0.9, "eye": [0.3, 0.0, 0.6], "target": 
 #: and 96% at 10,000 (README, "Measured"), though its training loss is twice as high.
 NO_VELOCITY = ("qpos", "is_grasped", "tcp_pose", "goal_pos")
 
+#: PushCube's base camera in front of the table, looking back at the robot. From above (ManiSkill's
+#: view and PICK_CUBE_VIEW) the gripper hides the blue cube at reset on some seeds (1,000,000 and
+#: 1,000,003) and PICK_CUBE_VIEW cuts off goals beyond x = 0.2; from here the cube is never under the
+#: gripper, and blue pixels at 64 px on seeds 1,000,000-1,000,007 are 35-54 against 12-24 from ManiSkill's
+#: view. The farthest goal centre (x = 0.3, y = +-0.1) projects inside the frame (0.9 of the half-height).
+#: The goal is only in the image: PushCube has no goal_pos in rgb observation mode.
+PUSH_CUBE_VIEW = {"base_camera": {"fov": 0.75, "eye": [0.45, 0.0, 0.45], "target": [0.1, 0.0, 0.0]}}
+
+
+#: TwoRobotPickCube's base camera between the arms' bases, closer than ManiSkill's (1.2 m away,
+#: fov 90 degrees: the 4 cm cube is ~1 px at 64 px; here ~4 px). The cube's spawn area (y -0.2 to
+#: -0.1), the hand-over line (y = 0) and the whole goal volume (y 0.1 to 0.2, up to 32 cm above the
+#: table) project inside the frame (within 0.8 of its half-width and -0.45..0.7 of its half-height).
+TWO_ROBOT_PICK_CUBE_VIEW = {"base_camera": {"fov": 0.9, "eye": [0.6, 0.0, 0.45], "target": [0.0, 0.0, 0.15]}}
+
 
 def normalise_camera_views(views: Mapping[str, Mapping] | None, cameras) -> dict:
     """``views`` checked and in one canonical form (floats, lists), so equal views compare and
@@ -144,7 +159,12 @@ TASKS: dict[str, TaskSpec] = {
     "PushCube": TaskSpec(
         env_id="PushCube-v1",
         instruction="push the blue cube to the red and white target",
-        max_episode_steps=100,
+        # ManiSkill registers 50; the expert's demos take 21.5 steps (benchmarks/expert.py), the
+        # planner's ~60 needed 100, and a failing episode ran all of them
+        max_episode_steps=50,
+        camera_views=PUSH_CUBE_VIEW,
+        proprio=("qpos", "tcp_pose"),  # no qvel, as PickCube; rgb mode has no goal_pos
+        demo_source="expert",
     ),
     "PegInsertionSide": TaskSpec(
         env_id="PegInsertionSide-v1",
@@ -158,18 +178,28 @@ TASKS: dict[str, TaskSpec] = {
         control_mode="pd_ee_delta_pose",
     ),
     "TwoRobotPickCube": TaskSpec(
-        env_id="TwoRobotPickCube-v1",
+        # ManiSkill's TwoRobotPickCube-v1 with the goal observed (crl/envs/registered.py): from pixels
+        # the goal is otherwise unknown (a hidden sphere, observed only in state modes)
+        env_id="TwoRobotPickCubeGoal-v1",
         instruction="with both arms, bring the red cube to the goal",
-        max_episode_steps=100,
+        max_episode_steps=100,  # the expert's demos take ~40 steps
         robot_uids=("panda", "panda"),
         num_agents=2,
+        camera_views=TWO_ROBOT_PICK_CUBE_VIEW,
+        proprio=("qpos", "left_arm_tcp", "right_arm_tcp", "goal_pos"),  # no qvel, as PickCube
+        demo_source="expert",  # ManiSkill has no motion-planning solution for any two-robot task
     ),
     "TwoRobotStackCube": TaskSpec(
         env_id="TwoRobotStackCube-v1",
         instruction="with both arms, place the green cube on the target and stack the blue cube on it",
-        max_episode_steps=100,
+        max_episode_steps=100,  # the expert's demos take 74-82 steps
         robot_uids=("panda", "panda"),
         num_agents=2,
+        # the cubes spawn at y -0.15 and +0.15 and the target lies at y = -0.1, as TwoRobotPickCube's
+        # cube and goal: the same view (ManiSkill's is PickCube's default, aimed behind the scene)
+        camera_views=TWO_ROBOT_PICK_CUBE_VIEW,
+        proprio=("qpos", "left_arm_tcp", "right_arm_tcp"),  # no qvel; the target is in the image
+        demo_source="expert",  # ManiSkill has no motion-planning solution for any two-robot task
     ),
 }
 

@@ -97,7 +97,7 @@ class TwoRobotPickCubeExpert(_TwoArmExpert):
         >>> action = expert(env._env)  # (8,): [left dx dy dz grip | right dx dy dz grip]
     """
 
-    env_ids = ("TwoRobotPickCube-v1",)
+    env_ids = ("TwoRobotPickCube-v1", "TwoRobotPickCubeGoal-v1")
     HOVER = 0.06  # travel height above a cube before descending onto it
     TABLE_Z = 0.02  # a resting cube's centre (its half-size)
 

@@ -60,7 +60,7 @@ class ExpertLabeller:
         while len(actions) < self.chunk_size and not success:
             action = self.expert(self._sim)
             actions.append(action)
-            _, _, _, _, info = self._sim.step(action)
+            _, _, _, _, info = self._sim.step(self._copy._to_maniskill_action(action))  # per agent for two arms
             success = bool(info["success"].reshape(-1)[0])
         taken = len(actions)
         chunk = torch.stack(actions + [actions[-1]] * (self.chunk_size - taken)).float()  # [H, A]

@@ -2,20 +2,26 @@
 
 from __future__ import annotations
 
-from crl.experts.panda import PandaExpert, PickCubeExpert, PushCubeExpert, StackCubeExpert
+from typing import Callable
+
+from crl.experts.bimanual import TwoRobotPickCubeExpert, TwoRobotStackCubeExpert
+from crl.experts.panda import PickCubeExpert, PushCubeExpert, StackCubeExpert
 
 __all__ = ["EXPERTS", "make_expert", "has_expert"]
 
-#: ManiSkill task id -> expert class
-EXPERTS: dict[str, type[PandaExpert]] = {env_id: cls for cls in (PickCubeExpert, StackCubeExpert, PushCubeExpert)
-                                         for env_id in cls.env_ids}
+#: ManiSkill task id -> expert class; an expert maps a ManiSkill env to its next flat action
+EXPERTS: dict[str, Callable[..., Callable]] = {
+    env_id: cls
+    for cls in (PickCubeExpert, StackCubeExpert, PushCubeExpert, TwoRobotPickCubeExpert, TwoRobotStackCubeExpert)
+    for env_id in cls.env_ids
+}
 
 
 def has_expert(env_id: str) -> bool:
     return env_id in EXPERTS
 
 
-def make_expert(env_id: str, **kwargs) -> PandaExpert:
+def make_expert(env_id: str, **kwargs) -> Callable:
     """The scripted expert for ManiSkill task ``env_id`` (e.g. ``"PickCube-v1"``).
 
     Example:

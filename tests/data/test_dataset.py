@@ -5,6 +5,7 @@ import json
 import h5py
 import pytest
 import torch
+from tensordict import TensorDict
 
 from crl import keys
 from crl.data.dataset import META_FILE, DemoDatasetSpec, build_demo_dataset, find_larger_cache, load_demo_dataset
@@ -211,7 +212,7 @@ class TestExpertDemos:
     def test_the_default_source_falls_back_to_the_planner_where_the_expert_cannot_act(self):
         assert DemoDatasetSpec(**SMOKE_DEMOS).source == "expert"
         assert DemoDatasetSpec(**{**SMOKE_DEMOS, "control_mode": "pd_ee_delta_pose"}).source == "planner"
-        assert DemoDatasetSpec(task="PushCube", num_demos=1, image_size=64).source == "planner"
+        assert DemoDatasetSpec(task="PegInsertionSide", num_demos=1, image_size=64).source == "planner"
 
 
 class TestBadInput:
@@ -269,3 +270,36 @@ class TestBadInput:
 
         with pytest.raises(ValueError, match="no motion-planning solution for TwoRobotPickCube-v1"):
             plan_demos(get_task("TwoRobotPickCube"), 1, tmp_path)
+
+
+class TestTwoArmDemos:
+    """Two-robot tasks: the two-arm expert's episodes, recorded per agent by ManiSkill, flattened in the env's layout."""
+
+    @pytest.fixture(scope="class")
+    def two_arm_cache(self, demo_root):
+        spec = DemoDatasetSpec(task="TwoRobotPickCube", num_demos=2, image_size=64, frame_stride=8)
+        assert spec.source == "expert"  # no planner for two robots
+        return build_demo_dataset(spec, demo_root)
+
+    def test_flat_actions_replayed_in_the_crl_env_succeed(self, two_arm_cache):
+        from crl.envs import ManiSkillEnv
+
+        ds = load_demo_dataset(two_arm_cache, chunk_size=8)
+        episodes = TensorDict.load_memmap(two_arm_cache / "episodes")
+        length = int(episodes["length"][1])
+        actions = episodes[keys.ACTION_KEY][1, :length]
+        assert actions.shape[-1] == 8 and ds.data[keys.ACTION_CHUNK_KEY].shape[-2:] == (8, 8)
+        env = ManiSkillEnv("TwoRobotPickCube", image_size=64)
+        try:
+            # both arms act in the recorded demo: each slice of the layout moves
+            assert all(actions[:, sl].abs().sum() > 0 for sl in env.action_layout.values())
+            env.set_seed(ds.seeds[1])
+            td = env.reset()
+            success = []
+            for action in actions:
+                td = env.step(td.set(keys.ACTION_KEY, action))["next"]
+                success.append(td[keys.SUCCESS_KEY].item())
+        finally:
+            env.close()
+        assert success[-1] and not any(success[:-1])
+        assert ds.instruction == "with both arms, bring the red cube to the goal"

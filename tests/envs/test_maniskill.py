@@ -150,7 +150,7 @@ class TestManiSkillEnv:
             assert env.action_layout == {"panda-0": slice(0, 4), "panda-1": slice(4, 8)}
             td = env.rollout(2)
             assert td[keys.ACTION_KEY].shape == (2, 8)
-            assert td[keys.STATE_KEY].shape[-1] == 2 * 18 + 2 * 7
+            assert td[keys.STATE_KEY].shape[-1] == 2 * 9 + 2 * 7 + 3  # qpos per arm, both TCP poses, the goal
         finally:
             env.close()
 
@@ -190,6 +190,39 @@ class TestCameraViews:
             finally:
                 env.close()
         assert all(crl > 1.5 * ms > 0 for crl, ms in zip(sizes["crl"], sizes["maniskill"])), sizes
+
+    def test_push_cube_view_sees_the_cube_the_gripper_hid(self):
+        """PushCube's view from the front: on seed 1,000,000 the gripper hides the blue cube from above."""
+        def blue_pixels(image):
+            r, g, b = image.int().unbind(0)
+            return int(((b > r + 40) & (b > g + 40)).sum())
+
+        sizes = {}
+        for name, views in (("crl", None), ("maniskill", {"base_camera": {}})):
+            env = ManiSkillEnv("PushCube", image_size=64, camera_views=views)
+            try:
+                env.set_seed(1000000)
+                sizes[name] = blue_pixels(env.reset()["observation", "image", "base_camera"])
+                assert env.state_layout == [("agent", "qpos"), ("extra", "tcp_pose")] or name == "maniskill"
+            finally:
+                env.close()
+        assert sizes["crl"] > 2 * sizes["maniskill"] and sizes["crl"] >= 30, sizes
+
+    def test_two_robot_pick_cube_sees_the_cube_and_is_told_the_goal(self):
+        """ManiSkill hides TwoRobotPickCube's goal from cameras and rgb observations; crl's task observes it."""
+        sizes = {}
+        for name, views in (("crl", None), ("maniskill", {"base_camera": {}})):
+            env = ManiSkillEnv("TwoRobotPickCube", image_size=64, camera_views=views)
+            try:
+                env.set_seed(1000000)
+                td = env.reset()
+                sizes[name] = red_pixels(td["observation", "image", "base_camera"])
+                goal = env._env.unwrapped.goal_site.pose.p[0]
+                assert env.state_layout[-1] == ("extra", "goal_pos")
+                assert torch.allclose(td[keys.STATE_KEY][-3:], goal)
+            finally:
+                env.close()
+        assert sizes["crl"] > 3 * max(sizes["maniskill"], 1), sizes
 
     def test_views_are_canonical(self):
         views = get_task("PickCube", camera_views={"base_camera": {"fov": 1, "eye": [0, 0, 1], "target": (0, 0, 0)}}).camera_views

@@ -41,6 +41,26 @@ class TestBCScript:
         assert "resumed" in again.stdout and "at step 20" in again.stdout
         assert json.loads((run / "results.json").read_text())["steps"] == 25
 
+    @pytest.mark.slow  # ~4-5 minutes each: expert demos, training and evaluation of a two-arm task
+    @pytest.mark.parametrize("task,subgoals", [("TwoRobotPickCube", {"is_obj_placed", "is_right_arm_static"}),
+                                               ("TwoRobotStackCube", {"is_cubeA_on_cubeB", "cubeB_placed"})])
+    def test_two_arm_smoke_run_and_evaluation(self, task, subgoals, tmp_path):
+        """The same scripts, no task-specific code: expert demos of both arms, an 8-D policy, its evaluation."""
+        run = tmp_path / "run"
+        result = bc(f"env={task}", "+experiment=smoke", f"data.dir={tmp_path / 'data'}", f"checkpoint_dir={run}", "logger.backend=csv")
+        assert result.returncode == 0, result.stderr[-3000:]
+        results = json.loads((run / "results.json").read_text())
+        assert results["data_source"] == "expert" and subgoals <= set(results["subgoal_rates"])
+        policy = CompressorVLAPolicy.from_pretrained(run / "last" / "policy")
+        assert policy.config.action_dim == 8
+        out = tmp_path / "eval.json"
+        evaluation = subprocess.run([sys.executable, str(ROOT / "scripts" / "rollout_eval.py"), f"checkpoint={run}", f"env={task}",
+                                     "episodes=2", f"output={out}", "videos=1", "attention_steps=[0]"],
+                                    capture_output=True, text=True, timeout=600, cwd=ROOT)
+        assert evaluation.returncode == 0, evaluation.stderr[-3000:]
+        report = json.loads(out.read_text())
+        assert report["episodes"] == 2 and subgoals <= set(report["subgoal_rates"]) and len(report["videos"]) == 1
+
     @pytest.mark.parametrize(
         "override,message",
         [
