@@ -6,7 +6,7 @@ defaults:
   - _self_
 
 seed: 0
-device: cpu
+device: auto             # cpu, cuda, cuda:N, or auto (the GPU where there is one); simulators always run on the CPU
 # one directory per run: re-running with the same one resumes from its last checkpoint
 checkpoint_dir: runs/bc/${env.id}-${compressor.variant}-seed${seed}
 
@@ -27,6 +27,7 @@ optim:
   weight_decay: 0.01
   batch_size: 64
   grad_clip: 1.0
+  backbone_lr: null      # the pretrained vision tower's and LLM's rate (LoRA adapters); null: optim.lr
 
 train:
   steps: 6000
@@ -39,6 +40,7 @@ train:
   eval_episodes: 10
   checkpoint_every: 500
   replan_interval: null  # null: execute whole chunks (8 of 8 beat 4 of 8 for the reference policy)
+  precision: fp32        # or bf16: autocast (the 7B config on a GPU); weights and optimizer state stay fp32
 
 eval:
   episodes: 100

@@ -19,6 +19,7 @@ correct:
   beta_decay: 0.5
   eval_episodes: 20       # held-out episodes after each round (seeds from eval.seed)
   lr: 1e-4                # constant during correction
+  collectors: 1           # simulator processes per round (TorchRL MultiSyncCollector when > 1; ~1.2 GB each)
 buffer:
   capacity: 100000        # rows kept, demos included (the demos are never evicted; the oldest corrections are)
 

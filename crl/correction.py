@@ -35,11 +35,12 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.collectors import Collector
+from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, ReplayBuffer, TensorStorage
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 from tqdm import tqdm
@@ -52,7 +53,8 @@ from crl.experts import ExpertLabels, ExpertMixer
 from crl.objectives import ChunkBCLoss
 from crl.trainer import BCTrainer, TrainConfig
 
-__all__ = ["CorrectionConfig", "DemoAndCorrectionReplay", "correction_rows", "encode_rows", "make_correction_env", "DAgger",
+__all__ = ["CorrectionConfig", "DemoAndCorrectionReplay", "correction_rows", "encode_rows", "make_correction_env",
+           "correction_env_factory", "make_correction_collector", "DAgger",
            "REPLAY_MODES"]
 
 ROUND_FILE, BUFFER_DIR, TOKEN_DIR = "correction.json", "corrections", "token_buffer"
@@ -72,9 +74,10 @@ class CorrectionConfig:
     eval_episodes: int = 20
     lr: float = 1e-4  # constant: a fine-tuning rate, a tenth of BC's peak... ten times its final
     seed: int = 0
+    collectors: int = 1  # simulator processes collecting each round (TorchRL's MultiSyncCollector when > 1)
 
     def __post_init__(self):
-        for name in ("rounds", "frames_per_round", "steps_per_round", "capacity"):
+        for name in ("rounds", "frames_per_round", "steps_per_round", "capacity", "collectors"):
             if getattr(self, name) < 1:
                 raise ValueError(f"correct.{name}={getattr(self, name)} must be >= 1")
         if self.eval_episodes < 0:
@@ -83,6 +86,8 @@ class CorrectionConfig:
             raise ValueError(f"correct.beta={self.beta} and correct.beta_decay={self.beta_decay} must be in [0, 1]")
         if self.lr <= 0:
             raise ValueError(f"correct.lr={self.lr} must be positive")
+        if self.frames_per_round % self.collectors:
+            raise ValueError(f"correct.frames_per_round={self.frames_per_round} must be divisible by correct.collectors={self.collectors}")
 
     def beta_at(self, round_: int) -> float:
         return self.beta * self.beta_decay**round_
@@ -154,7 +159,7 @@ def encode_rows(policy, rows: TensorDictBase, instruction: str, *, batch_size: i
             for start in range(0, rows.shape[0], batch_size):
                 part = rows[start : start + batch_size].copy()
                 part.set_non_tensor(keys.INSTRUCTION_KEY, instruction)
-                parts.append(encoder(part).exclude(*image_keys, keys.INSTRUCTION_KEY))
+                parts.append(encoder(part).exclude(*image_keys, keys.INSTRUCTION_KEY).cpu())  # buffers live on the CPU
     finally:
         encoder.train(was_training)
     return torch.cat(parts)
@@ -168,9 +173,38 @@ def row_bytes(rows: TensorDictBase) -> int:
 def make_correction_env(task: str, policy, env_kwargs: dict | None = None) -> TransformedEnv:
     """The task's env as the policy sees it (cameras, views, proprio), with ``InitTracker`` and the
     expert's labels on every observation."""
-    env = ManiSkillEnv(task, image_size=policy.config.vision.image_size, cameras=policy.config.cameras,
-                       **policy_env_kwargs(policy, env_kwargs))
-    return TransformedEnv(env, Compose(InitTracker(), ExpertLabels(policy.config.chunk_size)))
+    return correction_env_factory(task, policy, env_kwargs)()
+
+
+def correction_env_factory(task: str, policy, env_kwargs: dict | None = None) -> partial:
+    """A picklable ``() -> env`` of :func:`make_correction_env`: what a collector worker process builds."""
+    kwargs = dict(image_size=policy.config.vision.image_size, cameras=list(policy.config.cameras), **policy_env_kwargs(policy, env_kwargs))
+    return partial(_correction_env, task, policy.config.chunk_size, kwargs)
+
+
+def _correction_env(task: str, chunk_size: int, kwargs: dict) -> TransformedEnv:
+    return TransformedEnv(ManiSkillEnv(task, **kwargs), Compose(InitTracker(), ExpertLabels(chunk_size)))
+
+
+def make_correction_collector(task: str, policy, actor, env_kwargs: dict | None = None, *, frames_per_batch: int,
+                              total_frames: int, collectors: int = 1, seed: int = 0):
+    """TorchRL's ``Collector`` over one correction env, or its ``MultiSyncCollector`` over
+    ``collectors`` of them, one simulator (and labeller) per spawned process.
+
+    Both yield ``frames_per_batch`` steps per iteration with the same entries; the multi-process
+    one stacks its workers' steps (``[collectors, frames_per_batch / collectors]``). Its workers
+    hold copies of ``actor`` whose weights (and the mixer's beta, a buffer) follow the main
+    process's through ``update_policy_weights_()``.
+    """
+    if collectors == 1:
+        env = make_correction_env(task, policy, env_kwargs)
+        env.set_seed(seed)
+        return Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=total_frames)
+    collector = MultiSyncCollector([correction_env_factory(task, policy, env_kwargs)] * collectors, actor,
+                                   frames_per_batch=frames_per_batch, total_frames=total_frames, cat_results="stack",
+                                   num_threads=torch.get_num_threads(), num_sub_threads=1)  # keep the trainer's threads
+    collector.set_seed(seed)
+    return collector
 
 
 class DAgger:
@@ -193,7 +227,7 @@ class DAgger:
     """
 
     def __init__(self, policy, dataset: DemoDataset, cfg: CorrectionConfig, train_cfg: TrainConfig, *, run_dir, task: str,
-                 evaluate, logger=None, env_kwargs: dict | None = None, replay: str = "images"):
+                 evaluate, logger=None, env_kwargs: dict | None = None, replay: str = "images", device: torch.device | str = "cpu"):
         if replay not in REPLAY_MODES:
             raise ValueError(f"replay={replay!r}; expected one of {list(REPLAY_MODES)}")
         self.policy, self.cfg, self.task, self.evaluate_fn, self.mode = policy, cfg, task, evaluate, replay
@@ -214,7 +248,7 @@ class DAgger:
         tokens = replay == "tokens"
         self.trainer = BCTrainer(policy, dataset, train_cfg, run_dir=self.run_dir, task=task, seed=cfg.seed, logger=logger,
                                  buffer=self.replay, normalise=False, loss=ChunkBCLoss(policy.decoder) if tokens else None,
-                                 frozen=policy.encoder if tokens else None)
+                                 frozen=policy.encoder if tokens else None, device=device)
         self.trainer.checkpoint_extras = self._save_round
         self.round = 0
         self.rounds: list[dict] = []
@@ -254,15 +288,17 @@ class DAgger:
             return self.rounds
         mixer = ExpertMixer(seed=self.cfg.seed + self.round)
         actor = ExpertMixer.chunked_actor(self.policy, mixer, self.trainer.cfg.replan_interval)
-        env = make_correction_env(self.task, self.policy, self.env_kwargs)
-        env.set_seed(self.cfg.seed + 1000 * self.round)  # correction seeds: from 0 up, far below the evaluation's
-        collector = Collector(env, actor, frames_per_batch=self.cfg.frames_per_round,
-                              total_frames=self.cfg.frames_per_round * (self.cfg.rounds - self.round))
+        # correction seeds: from 0 up, far below the evaluation's
+        collector = make_correction_collector(self.task, self.policy, actor, self.env_kwargs, frames_per_batch=self.cfg.frames_per_round,
+                                              total_frames=self.cfg.frames_per_round * (self.cfg.rounds - self.round),
+                                              collectors=self.cfg.collectors, seed=self.cfg.seed + 1000 * self.round)
         try:
             batches = iter(collector)
             while self.round < self.cfg.rounds:
                 mixer.beta = self.cfg.beta_at(self.round)
                 self.policy.eval()
+                if self.cfg.collectors > 1:  # the workers' copies: this round's weights and beta
+                    collector.update_policy_weights_()
                 start = time.perf_counter()
                 batch = next(batches)
                 rows = correction_rows(batch, self.policy.config.cameras)

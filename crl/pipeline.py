@@ -16,6 +16,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from crl import keys
 from crl.data.dataset import DemoDataset, DemoDatasetSpec, build_demo_dataset, load_demo_dataset
+from crl.distributed import Distributed, resolve_device
 from crl.envs import get_task
 from crl.evaluation import SUCCESS_REPORTED, evaluate
 from crl.io import write_text_atomic
@@ -55,8 +56,7 @@ def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
     from crl.modules.factory import policy_config
 
     task = get_task(cfg.env.id)  # an unknown env, naming the known ones
-    if cfg.device != "cpu":
-        raise ValueError(f"device={cfg.device!r}: only 'cpu' is supported so far (the GPU path is not built yet)")
+    resolve_device(cfg.device)  # cuda where none is visible, or not a device at all
     if cfg.env.num_envs != 1:
         raise ValueError(f"env.num_envs={cfg.env.num_envs}: scripts/{script} trains in one process and does not read it; "
                          f"set eval.num_envs=N for N evaluation processes")
@@ -82,7 +82,7 @@ def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
 
 def train_config(cfg: DictConfig) -> TrainConfig:
     return TrainConfig(**OmegaConf.to_container(cfg.train), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay,
-                       batch_size=cfg.optim.batch_size, grad_clip=cfg.optim.grad_clip)
+                       batch_size=cfg.optim.batch_size, grad_clip=cfg.optim.grad_clip, backbone_lr=cfg.optim.get("backbone_lr"))
 
 
 def demo_spec(cfg: DictConfig) -> DemoDatasetSpec:
@@ -95,10 +95,17 @@ def demo_spec(cfg: DictConfig) -> DemoDatasetSpec:
     )
 
 
-def load_demos(cfg: DictConfig) -> tuple[DemoDatasetSpec, DemoDataset]:
-    """The config's demo rows (the cache is built on first use), with the task's proprio entries."""
+def load_demos(cfg: DictConfig, dist: Distributed | None = None) -> tuple[DemoDatasetSpec, DemoDataset]:
+    """The config's demo rows (the cache is built on first use), with the task's proprio entries.
+
+    Under torchrun rank 0 builds the cache while the other ranks wait, then every rank loads it."""
+    dist = dist or Distributed()
     spec = demo_spec(cfg)
-    cache = build_demo_dataset(spec, hydra.utils.to_absolute_path(cfg.data.dir), num_procs=cfg.data.num_procs)
+    root = hydra.utils.to_absolute_path(cfg.data.dir)
+    if dist.is_main:
+        build_demo_dataset(spec, root, num_procs=cfg.data.num_procs)
+    dist.barrier()
+    cache = build_demo_dataset(spec, root, num_procs=cfg.data.num_procs)  # found now: nothing is built twice
     proprio = list(cfg.env.proprio) if cfg.env.get("proprio") is not None else get_task(cfg.env.id).proprio
     return spec, load_demo_dataset(cache, chunk_size=cfg.model.chunk_size, proprio=proprio, num_demos=spec.num_demos)
 
@@ -109,16 +116,19 @@ def eval_env_kwargs(spec: DemoDatasetSpec) -> dict:
     return {"control_mode": spec.control_mode, "robot_uids": spec.robot_uids}
 
 
-def behaviour_cloning(cfg: DictConfig, run_dir: Path) -> dict:
+def behaviour_cloning(cfg: DictConfig, run_dir: Path, dist: Distributed | None = None) -> dict | None:
     """Demos -> trained policy in ``run_dir`` (resuming its last checkpoint) -> held-out success.
 
-    Writes ``results.json``, ``history.csv`` and ``training_curve.png`` in ``run_dir``; returns the results.
+    Writes ``results.json``, ``history.csv`` and ``training_curve.png`` in ``run_dir``; returns the
+    results (``None`` on the ranks other than 0 of a torchrun job, which only train).
     """
     started = time.perf_counter()
     task = get_task(cfg.env.id)  # an unknown env fails here, naming the known ones
     train_cfg = train_config(cfg)
-    torch.manual_seed(cfg.seed)
-    spec, dataset = load_demos(cfg)
+    dist = dist or Distributed()
+    device = resolve_device(cfg.device, local_rank=dist.local_rank)
+    torch.manual_seed(cfg.seed)  # the same on every rank: the same initial weights and global batches
+    spec, dataset = load_demos(cfg, dist)
     data_done = time.perf_counter()
 
     policy = policy_from_config(
@@ -126,13 +136,19 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path) -> dict:
         proprio_dim=dataset.data[keys.STATE_KEY].shape[-1], cameras=list(spec.cameras), camera_views=spec.camera_views,
         proprio=dataset.meta.get("proprio"),
     )
-    logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project)
+    logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project) if dist.is_main else None
     env_kwargs = eval_env_kwargs(spec)
     trainer = BCTrainer(policy, dataset, train_cfg, run_dir=run_dir, task=cfg.env.id, seed=cfg.seed, logger=logger,
-                        env_kwargs=env_kwargs, eval_processes=cfg.eval.num_envs)
+                        env_kwargs=env_kwargs, eval_processes=cfg.eval.num_envs, device=device, dist=dist)
+    if dist.enabled:
+        print(f"[crl.train] rank {dist.rank} of {dist.world_size} on {device}: global batch {train_cfg.batch_size} "
+              f"({train_cfg.batch_size // dist.world_size} per process), lr {train_cfg.lr} (not scaled: the global batch "
+              "is the one-process batch)", flush=True)
     trainer.maybe_resume()
     trainer.run()
     train_done = time.perf_counter()
+    if not dist.is_main:
+        return None
 
     final = evaluate(policy, cfg.env.id, episodes=cfg.eval.episodes, seed=cfg.eval.seed,
                      replan_interval=cfg.train.replan_interval, exclude_seeds=dataset.seeds,
@@ -146,7 +162,7 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path) -> dict:
         "subgoal_rates": final["subgoal_rates"],
         "mean_episode_length": final["mean_episode_length"], "policy_latency_ms": final["policy_latency_ms"],
         "eval_seeds": [final["seeds"][0], final["seeds"][-1]], "num_demos": len(dataset.seeds), "data_source": spec.source,
-        "train_frames": dataset.data.shape[0], "steps": trainer.step,
+        "train_frames": dataset.data.shape[0], "steps": trainer.step, "device": str(device), "processes": dist.world_size,
         "wall_s": {"data": data_done - started, "train": train_done - data_done, "eval": time.perf_counter() - train_done,
                    "total": time.perf_counter() - started},
         "checkpoint": str(trainer.last_checkpoint / "policy"), "config": OmegaConf.to_container(cfg, resolve=True),

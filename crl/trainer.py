@@ -22,13 +22,14 @@ from tqdm import tqdm
 
 from crl import keys
 from crl.data.dataset import DemoDataset
+from crl.distributed import PRECISIONS, Distributed, autocast
 from crl.evaluation import EVAL_SEED_BASE, evaluate, format_rates
 from crl.io import recover_directory, replace_directory
 from crl.modules.policy import CompressorVLAPolicy
 from crl.modules.vla import CompressorVLA
 from crl.objectives import ChunkBCLoss
 
-__all__ = ["TrainConfig", "BCTrainer", "paper_schedule", "random_shift", "write_history_csv", "plot_history"]
+__all__ = ["TrainConfig", "BCTrainer", "paper_schedule", "parameter_groups", "random_shift", "write_history_csv", "plot_history"]
 
 LAST, TRAINER_STATE = "last", "trainer.pt"
 
@@ -51,6 +52,8 @@ class TrainConfig:
     eval_episodes: int = 10  # 0: no evaluation inside run() (the caller evaluates)
     checkpoint_every: int = 1_000
     replan_interval: int | None = None
+    precision: str = "fp32"  # or "bf16": autocast for the forward and loss (the 7B config's)
+    backbone_lr: float | None = None  # the pretrained vision tower's and LLM's rate (under LoRA); None: lr
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "log_every", "eval_every", "checkpoint_every"):
@@ -58,6 +61,10 @@ class TrainConfig:
                 raise ValueError(f"{name}={getattr(self, name)} must be positive")
         if self.lr <= 0:
             raise ValueError(f"optim.lr={self.lr} must be positive")
+        if self.backbone_lr is not None and self.backbone_lr <= 0:
+            raise ValueError(f"optim.backbone_lr={self.backbone_lr} must be positive (or null: optim.lr)")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"train.precision={self.precision!r}; expected one of {list(PRECISIONS)}")
 
 
 def paper_schedule(optimizer: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
@@ -70,6 +77,35 @@ def paper_schedule(optimizer: torch.optim.Optimizer, cfg: TrainConfig) -> torch.
         return cfg.decay_factor if step >= decay_step else 1.0
 
     return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+#: parameter-name parts that take no weight decay besides biases and norms (any tensor under 2-D):
+#: the learnable queries (STC's and the action queries), FiLM and the position embeddings, as the
+#: field leaves learned tokens and embeddings undecayed (timm's ``no_weight_decay``, nanoGPT)
+NO_DECAY = ("queries", "film", "position", "norm")
+#: the pretrained backbones' modules, which ``optim.backbone_lr`` applies to
+BACKBONES = ("language_model.", "vision_tower.backbones.")
+
+
+def parameter_groups(model: torch.nn.Module, *, lr: float, weight_decay: float, backbone_lr: float | None = None) -> list[dict]:
+    """AdamW parameter groups: decay or not (see :data:`NO_DECAY`), backbone or not (see
+    :data:`BACKBONES`); only trainable parameters, each in exactly one group, empty groups dropped.
+
+    Example:
+        >>> groups = parameter_groups(policy.model, lr=5e-4, weight_decay=0.01, backbone_lr=1e-4)
+        >>> [g["name"] for g in groups]
+        ['decay', 'no_decay', 'backbone_decay', 'backbone_no_decay']
+    """
+    groups = {name: [] for name in ("decay", "no_decay", "backbone_decay", "backbone_no_decay")}
+    for name, param in model.named_parameters():
+        if not param.requires_grad:
+            continue
+        decay = param.ndim >= 2 and not any(part in name.lower() for part in NO_DECAY)
+        backbone = backbone_lr is not None and name.startswith(BACKBONES)
+        groups[("backbone_" if backbone else "") + ("decay" if decay else "no_decay")].append(param)
+    rates = {"decay": lr, "no_decay": lr, "backbone_decay": backbone_lr, "backbone_no_decay": backbone_lr}
+    return [{"name": name, "params": params, "lr": rates[name], "weight_decay": 0.0 if name.endswith("no_decay") else weight_decay}
+            for name, params in groups.items() if params]
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -114,6 +150,12 @@ class BCTrainer:
         frozen: a part of the policy that does not train (no gradient, eval mode, out of the
             optimizer): the encoder, when rows hold its tokens instead of frames.
 
+        device: where the policy, the batches and the loss live (the simulators of evaluation
+            stay on the CPU; the policy moves their observations).
+        dist: this process's place in a ``torchrun`` job (:class:`~crl.distributed.Distributed`):
+            the loss runs under ``DistributedDataParallel``, each rank trains on its slice of the
+            global batch, and only rank 0 logs, evaluates and checkpoints.
+
     Attributes:
         checkpoint_extras: ``None`` or a callable given each checkpoint's staging directory before
             it is renamed into place, to save more state in the same atomic step (a correction
@@ -122,20 +164,30 @@ class BCTrainer:
 
     def __init__(self, policy: CompressorVLAPolicy, dataset: DemoDataset, cfg: TrainConfig, *, run_dir, task: str,
                  seed: int = 0, logger=None, env_kwargs: dict | None = None, eval_processes: int = 1,
-                 buffer=None, normalise: bool = True, loss=None, frozen: torch.nn.Module | None = None):
+                 buffer=None, normalise: bool = True, loss=None, frozen: torch.nn.Module | None = None,
+                 device: torch.device | str = "cpu", dist: Distributed | None = None):
         self.policy, self.dataset, self.cfg, self.task, self.seed = policy, dataset, cfg, task, seed
         self.env_kwargs, self.eval_processes = env_kwargs or {}, eval_processes
+        self.device, self.dist = torch.device(device), dist or Distributed()
+        self.dist.check_batch(cfg.batch_size)
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.logger = logger
         if normalise:
             policy.model.set_normalization(**dataset.stats)
+        policy.to(self.device)
         self.frozen = frozen
         if frozen is not None:
             frozen.requires_grad_(False)
-        self.loss = loss if loss is not None else ChunkBCLoss(policy)
-        params = [p for p in policy.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.loss = (loss if loss is not None else ChunkBCLoss(policy)).to(self.device)
+        self.step_loss = self.loss  # what train_step calls: the loss itself, or its DDP wrapper
+        if self.dist.enabled:
+            from torch.nn.parallel import DistributedDataParallel
+
+            # broadcasts rank 0's weights at construction; all-reduces (averages) gradients in backward
+            self.step_loss = DistributedDataParallel(self.loss, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+        groups = parameter_groups(policy.model, lr=cfg.lr, weight_decay=cfg.weight_decay, backbone_lr=cfg.backbone_lr)
+        self.optimizer = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.scheduler = paper_schedule(self.optimizer, cfg)
         self.buffer = buffer if buffer is not None else ReplayBuffer(
             storage=TensorStorage(dataset.data), sampler=RandomSampler(), batch_size=cfg.batch_size
@@ -172,9 +224,11 @@ class BCTrainer:
 
     def maybe_resume(self) -> bool:
         """Load the last checkpoint of this run directory, if any. True when resumed."""
-        recover_directory(self.last_checkpoint)  # a save cut off between its two renames
-        for staging in self.run_dir.glob(".ckpt-*"):  # saves cut off before their rename: incomplete
-            shutil.rmtree(staging, ignore_errors=True)
+        if self.dist.is_main:
+            recover_directory(self.last_checkpoint)  # a save cut off between its two renames
+            for staging in self.run_dir.glob(".ckpt-*"):  # saves cut off before their rename: incomplete
+                shutil.rmtree(staging, ignore_errors=True)
+        self.dist.barrier()  # every rank reads the checkpoint rank 0 recovered
         if not (self.last_checkpoint / TRAINER_STATE).is_file():
             return False
         loaded = CompressorVLA.from_pretrained(self.last_checkpoint / "policy")
@@ -185,9 +239,14 @@ class BCTrainer:
         state = load_trainer_state(self.last_checkpoint / TRAINER_STATE)
         if state.get("task", self.task) != self.task:
             raise ValueError(f"{self.last_checkpoint} is a checkpoint of task {state['task']}, not {self.task}: use another checkpoint_dir")
-        self.policy.model.load_state_dict(loaded.state_dict())
+        self.policy.model.load_state_dict(loaded.state_dict())  # into this run's tensors, on its device
         # the vocabulary the weights were trained with, whatever the default tokenizer is today
         self.policy.model.tokenizer, self.policy.model.instructions = loaded.tokenizer, loaded.instructions
+        saved_groups, groups = len(state["optimizer"]["param_groups"]), len(self.optimizer.param_groups)
+        if saved_groups != groups:
+            raise ValueError(f"{self.last_checkpoint} holds an optimizer with {saved_groups} parameter group(s); this run has {groups} "
+                             "(no weight decay on biases, norms, queries and FiLM; optim.backbone_lr): resume it with the crl "
+                             "version that wrote it, or start another checkpoint_dir from its policy")
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step, self.history = state["step"], state["history"]
@@ -200,21 +259,25 @@ class BCTrainer:
     # -- the loop ---------------------------------------------------------------------------------
 
     def train_step(self) -> float:
+        """One optimizer step on one global batch; returns its loss (averaged over ranks)."""
         batch = self.buffer.sample()
         for camera in self.policy.config.cameras:
             key = (*keys.IMAGE_KEY, camera)
             if key in batch.keys(True):  # rows of visual tokens have no frames to shift
                 batch.set(key, random_shift(batch.get(key), self.cfg.random_shift, self.generator))
+        batch = self.dist.shard(batch).to(self.device, non_blocking=True)
         batch.set_non_tensor(keys.INSTRUCTION_KEY, self.dataset.instruction)
-        losses = self.loss(batch)
-        loss = sum(value for name, value in losses.items() if name.startswith("loss_"))
+        with autocast(self.device, self.cfg.precision):
+            losses = self.step_loss(batch)
+            loss = sum(value for name, value in losses.items() if name.startswith("loss_"))
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.optimizer.param_groups[0]["params"], self.cfg.grad_clip)
+        params = [p for group in self.optimizer.param_groups for p in group["params"]]
+        torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
         self.optimizer.step()
         self.scheduler.step()
         self.step += 1
-        return loss.item()
+        return self.dist.mean(loss.item())
 
     def evaluate(self, episodes: int, *, stop_on_success: bool, seed: int = EVAL_SEED_BASE) -> dict:
         return evaluate(
@@ -239,18 +302,19 @@ class BCTrainer:
             self.frozen.eval()
         start_step = self.step
         losses, tick = [], time.perf_counter()
-        with tqdm(total=self.cfg.steps, initial=self.step, desc="behaviour cloning") as bar:
+        main = self.dist.is_main  # the other ranks train only: no logs, evaluations or checkpoints
+        with tqdm(total=self.cfg.steps, initial=self.step, desc="behaviour cloning", disable=not main) as bar:
             while self.step < self.cfg.steps:
                 losses.append(self.train_step())
                 bar.update(1)
-                if self.step % self.cfg.log_every == 0:
+                if main and self.step % self.cfg.log_every == 0:
                     elapsed = time.perf_counter() - tick
                     row = {"step": self.step, "loss_bc": sum(losses) / len(losses),
                            "lr": self.scheduler.get_last_lr()[0], "steps_per_s": len(losses) / elapsed}
                     self.log(row)
                     bar.set_postfix(loss=f"{row['loss_bc']:.4f}")
                     losses, tick = [], time.perf_counter()
-                if self.cfg.eval_episodes and (self.step % self.cfg.eval_every == 0 or self.step == self.cfg.steps):
+                if main and self.cfg.eval_episodes and (self.step % self.cfg.eval_every == 0 or self.step == self.cfg.steps):
                     result = self.evaluate(self.cfg.eval_episodes, stop_on_success=True)
                     subgoals = {k: v for k, v in result["subgoal_rates"].items() if k != "success"}
                     self.log({"step": self.step, "eval_success": result["success_rate"],
@@ -258,7 +322,7 @@ class BCTrainer:
                     bar.write(f"[crl.train] step {self.step}: success {result['success_rate']:.0%} over {result['episodes']} "
                               f"episodes" + (f" (reached: {format_rates(subgoals)})" if subgoals else ""))
                     tick = time.perf_counter()
-                if self.step % self.cfg.checkpoint_every == 0 or (save_at_end and self.step == self.cfg.steps):
+                if main and (self.step % self.cfg.checkpoint_every == 0 or (save_at_end and self.step == self.cfg.steps)):
                     self.save_checkpoint()
         return {"start_step": start_step, "steps": self.step, "history": self.history}
 

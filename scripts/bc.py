@@ -1,6 +1,8 @@
 """Behaviour cloning end to end: demos -> Compressor-VLA policy -> closed-loop success rate.
 
     python scripts/bc.py env=PickCube [compressor=none] [seed=1] [data.source=expert] [checkpoint_dir=DIR] [+experiment=smoke]
+    python scripts/bc.py device=cuda train.precision=bf16 ...         # a GPU; device=auto takes one where there is one
+    torchrun --nproc_per_node=2 scripts/bc.py ...                      # data parallel (gloo on CPU, NCCL on GPUs)
 
 Generates (or reuses) the demo cache, trains with AdamW on the paper's schedule shape, evaluates
 in closed loop every train.eval_every steps on seeds the demos did not use, logs to wandb
@@ -13,6 +15,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
+from crl.distributed import Distributed
 from crl.evaluation import format_rates
 from crl.pipeline import behaviour_cloning, check_config
 
@@ -21,7 +24,13 @@ from crl.pipeline import behaviour_cloning, check_config
 def main(cfg: DictConfig) -> None:
     check_config(cfg, script="bc.py")  # before any demo is planned or model built
     run_dir = Path(hydra.utils.to_absolute_path(cfg.checkpoint_dir))
-    results = behaviour_cloning(cfg, run_dir)
+    dist = Distributed.from_environment(cfg.device)  # one process, or this rank of a torchrun job
+    try:
+        results = behaviour_cloning(cfg, run_dir, dist)
+    finally:
+        dist.close()
+    if results is None:  # a rank other than 0: it trained; rank 0 evaluates and reports
+        return
     first, last = results["eval_seeds"]
     print(f"success rate {results['success_rate']:.1%} over {results['episodes']} episodes (seeds {first}..{last})")
     print(f"episodes reaching each subgoal: {format_rates(results['subgoal_rates'])}")

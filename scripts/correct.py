@@ -10,6 +10,7 @@ eval.episodes held-out episodes; writes results.json, rounds.csv and correction_
 """
 
 import json
+import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -19,6 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from crl import keys
 from crl.correction import REPLAY_MODES, CorrectionConfig, DAgger, plot_rounds, write_rounds_csv
+from crl.distributed import resolve_device
 from crl.envs import get_task
 from crl.evaluation import SUCCESS_REPORTED, evaluate, format_rates
 from crl.io import write_text_atomic
@@ -35,6 +37,9 @@ def main(cfg: DictConfig) -> None:
     check_config(cfg, script="correct.py")
     if not cfg.init:  # the BC run it makes first
         check_config(OmegaConf.merge(cfg, {"checkpoint_dir": cfg.bc_dir}), script="correct.py")
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise RuntimeError("scripts/correct.py runs in one process so far (its rounds collect, label and extend one buffer): "
+                           "run it without torchrun; train the BC stage under torchrun with scripts/bc.py and pass init=")
     if cfg.replay not in REPLAY_MODES:
         raise ValueError(f"replay={cfg.replay!r}; expected one of {list(REPLAY_MODES)}")
     # checked now, before any demo or training; the corrections' share of the capacity is known once the demos are
@@ -66,7 +71,7 @@ def main(cfg: DictConfig) -> None:
 
     logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project)
     dagger = DAgger(policy, dataset, correct_cfg, train_cfg, run_dir=run_dir, task=cfg.env.id, evaluate=held_out,
-                    logger=logger, env_kwargs=env_kwargs, replay=cfg.replay)
+                    logger=logger, env_kwargs=env_kwargs, replay=cfg.replay, device=resolve_device(cfg.device))
     dagger.maybe_resume()
     rounds = dagger.run()
     correct_done = time.perf_counter()

@@ -79,6 +79,33 @@ class TestCollectedLabels:
         rows = correction_rows(batch, policy.config.cameras)
         assert torch.equal(rows[keys.ACTION_CHUNK_KEY], chunk) and rows[(*keys.IMAGE_KEY, "base_camera")].dtype == torch.uint8
 
+    def test_two_collector_processes_fill_the_buffer_as_one_does(self, dataset):
+        """TorchRL's MultiSyncCollector (two simulator processes, each with its labeller) gives rows
+        with the same keys, shapes and dtypes; the mixer's beta reaches the workers' copies."""
+        from crl.correction import make_correction_collector
+
+        policy = smoke_policy(dataset)
+        rows = {}
+        for collectors in (1, 2):
+            mixer = ExpertMixer(0.0)
+            collector = make_correction_collector("PickCube", policy, ExpertMixer.chunked_actor(policy, mixer), frames_per_batch=16,
+                                                  total_frames=32, collectors=collectors, seed=0)
+            try:
+                batches = iter(collector)
+                mixer.beta = 1.0  # set after the workers were made: the sync must carry it
+                if collectors > 1:
+                    collector.update_policy_weights_()
+                batch = next(batches)
+            finally:
+                collector.shutdown()
+            assert batch.numel() == 16 and batch[keys.EXPERT_ACTED_KEY].all(), collectors
+            rows[collectors] = correction_rows(batch, policy.config.cameras)
+        one, two = rows[1], rows[2]
+        assert set(one.keys(True, True)) == set(two.keys(True, True))
+        for key in one.keys(True, True):
+            assert (one[key].shape, one[key].dtype) == (two[key].shape, two[key].dtype), key
+        assert two[keys.STATE_KEY].shape[0] == 16 and not torch.equal(two[keys.STATE_KEY][:8], two[keys.STATE_KEY][8:])
+
 
 class TestDemoAndCorrectionReplay:
     def rows(self, n, value):

@@ -13,13 +13,13 @@ from crl.modules.factory import load_config_group, policy_from_config
 from crl.trainer import BCTrainer, TrainConfig, paper_schedule, random_shift
 
 
-def make_trainer(cache, run_dir, *, compressor=None, task="PickCube", **cfg):
+def make_trainer(cache, run_dir, *, compressor=None, task="PickCube", device="cpu", **cfg):
     torch.manual_seed(0)
     dataset = load_demo_dataset(cache, chunk_size=8, proprio=get_task("PickCube").proprio)
     policy = policy_from_config(load_config_group("model", "cpu"), {**load_config_group("compressor", "stc_src"), **(compressor or {})},
                                 action_dim=4, proprio_dim=dataset.data[keys.STATE_KEY].shape[-1], proprio=dataset.meta["proprio"])
     defaults = dict(steps=40, batch_size=8, warmup_steps=5, eval_every=10_000, checkpoint_every=10_000, log_every=10)
-    return BCTrainer(policy, dataset, TrainConfig(**{**defaults, **cfg}), run_dir=run_dir, task=task)
+    return BCTrainer(policy, dataset, TrainConfig(**{**defaults, **cfg}), run_dir=run_dir, task=task, device=device)
 
 
 class TestBCTrainer:

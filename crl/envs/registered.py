@@ -4,7 +4,10 @@
 every observation mode. ManiSkill hides the goal sphere from the cameras and observes the goal
 (as ``cube_to_goal_pos``) only in state modes, so a policy from pixels and proprio is never told
 where to bring the cube: the goal spans 10 x 10 x 30 cm and success needs the cube within 2.5 cm
-of it. ``PickCube-v1`` observes ``goal_pos`` in every mode; this does the same, and nothing else.
+of it. ``PickCube-v1`` observes ``goal_pos`` in every mode; this does the same. It also reports each
+arm's grasp (``is_left_grasped``, ``is_right_grasped``: ManiSkill's contact test) beside ManiSkill's
+``is_obj_placed`` and ``is_right_arm_static``, so evaluation's subgoal rates say how far the
+hand-over got. Success, reward and everything else are ManiSkill's.
 
 :func:`register_tasks` runs wherever ManiSkill's tasks are imported (crl's envs, the demo
 recorders' worker processes): registration must happen in each process that makes an env.
@@ -35,5 +38,9 @@ def register_tasks() -> None:
 
         def _get_obs_extra(self, info: dict):
             return {**super()._get_obs_extra(info), "goal_pos": self.goal_site.pose.p}
+
+        def evaluate(self):
+            return {**super().evaluate(), "is_left_grasped": self.left_agent.is_grasping(self.cube),
+                    "is_right_grasped": self.right_agent.is_grasping(self.cube)}
 
     _registered = True

@@ -94,25 +94,27 @@ class ExpertMixer(TensorDictModuleBase):
         super().__init__()
         self.in_keys = [keys.ACTION_CHUNK_KEY, keys.EXPERT_CHUNK_KEY]
         self.out_keys = [keys.ACTION_CHUNK_KEY, keys.ACTION_KEY, keys.EXPERT_ACTED_CHUNK_KEY]
+        # a buffer, not a float: a multi-process collector's weight sync carries it to its workers
+        self.register_buffer("_beta", torch.zeros(()))
         self.beta = beta
         self.generator = torch.Generator().manual_seed(seed)
 
     @property
     def beta(self) -> float:
-        return self._beta
+        return float(self._beta)
 
     @beta.setter
     def beta(self, value: float) -> None:
         if not 0.0 <= value <= 1.0:
             raise ValueError(f"beta={value} must be in [0, 1]: the probability that the expert acts")
-        self._beta = float(value)
+        self._beta.fill_(float(value))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         policy, expert = tensordict.get(keys.ACTION_CHUNK_KEY), tensordict.get(keys.EXPERT_CHUNK_KEY, None)
         if expert is None:
             raise KeyError(f"ExpertMixer needs {keys.EXPERT_CHUNK_KEY!r}: add ExpertLabels to the env's transforms")
         batch = tensordict.batch_size
-        acted = torch.rand(batch, generator=self.generator) < self._beta  # [*batch]
+        acted = torch.rand(batch, generator=self.generator) < self.beta  # [*batch]
         chunk = torch.where(acted[..., None, None], expert.to(policy.dtype), policy)
         tensordict.set(keys.ACTION_CHUNK_KEY, chunk)
         tensordict.set(keys.ACTION_KEY, chunk[..., 0, :])

@@ -106,7 +106,7 @@ class CompressorVLAEncoder(TensorDictModuleBase):
         images = {}
         for key in self.in_keys[:-1]:
             image = _finite(_get(tensordict, key, self), key, self)
-            images[key[-1]] = image.reshape(n, *image.shape[len(batch_shape):])
+            images[key[-1]] = image.reshape(n, *image.shape[len(batch_shape):]).to(self.model.device, non_blocking=True)
         tokens, weights = self.model.encode(images, _instructions(tensordict, n, self), need_weights=self.return_attention)
         tensordict.set(keys.VISUAL_TOKENS_KEY, tokens.reshape(*batch_shape, *tokens.shape[1:]))
         if self.return_attention:
@@ -129,11 +129,11 @@ class CompressorVLADecoder(TensorDictModuleBase):
         batch_shape = tensordict.batch_size
         n = batch_shape.numel()
         tokens = _get(tensordict, keys.VISUAL_TOKENS_KEY, self)
-        tokens = tokens.reshape(n, *tokens.shape[len(batch_shape):])
+        tokens = tokens.reshape(n, *tokens.shape[len(batch_shape):]).to(self.model.device, non_blocking=True)
         state = None
         if self.model.config.proprio_dim:
             state = _finite(_get(tensordict, keys.STATE_KEY, self), keys.STATE_KEY, self)
-            state = state.reshape(n, state.shape[-1]).to(tokens.dtype)
+            state = state.reshape(n, state.shape[-1]).to(self.model.device, tokens.dtype, non_blocking=True)
         chunk = self.model.decode(tokens, state, _instructions(tensordict, n, self))  # (n, chunk, A), normalised
         actions = self.model.denormalise_actions(chunk)
         tensordict.set(keys.ACTION_CHUNK_NORMALIZED_KEY, chunk.reshape(*batch_shape, *chunk.shape[1:]))

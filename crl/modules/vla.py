@@ -109,6 +109,11 @@ class CompressorVLA(nn.Module):
             parts["proprio_projector"] = self.proprio_projector
         return parts
 
+    @property
+    def device(self) -> torch.device:
+        """Where the weights are: the policy halves move their inputs here (env observations arrive on the CPU)."""
+        return self.action_queries.device
+
     def pooled_instruction(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """``L_pooled``: masked mean of the LLM input embeddings, (B, L) -> (B, D)."""
         return masked_mean(self.language_model.get_input_embeddings()(ids), mask)

@@ -42,7 +42,7 @@ class TestBCScript:
         assert json.loads((run / "results.json").read_text())["steps"] == 25
 
     @pytest.mark.slow  # ~4-5 minutes each: expert demos, training and evaluation of a two-arm task
-    @pytest.mark.parametrize("task,subgoals", [("TwoRobotPickCube", {"is_obj_placed", "is_right_arm_static"}),
+    @pytest.mark.parametrize("task,subgoals", [("TwoRobotPickCube", {"is_left_grasped", "is_right_grasped", "is_obj_placed"}),
                                                ("TwoRobotStackCube", {"is_cubeA_on_cubeB", "cubeB_placed"})])
     def test_two_arm_smoke_run_and_evaluation(self, task, subgoals, tmp_path):
         """The same scripts, no task-specific code: expert demos of both arms, an 8-D policy, its evaluation."""
