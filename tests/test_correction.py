@@ -79,6 +79,9 @@ class TestCollectedLabels:
         rows = correction_rows(batch, policy.config.cameras)
         assert torch.equal(rows[keys.ACTION_CHUNK_KEY], chunk) and rows[(*keys.IMAGE_KEY, "base_camera")].dtype == torch.uint8
 
+    # slow tier: 33 s, and inside the whole fast suite its worker failed to start once (torch's shared-memory
+    # rebuild in the spawned worker: "unable to resize file ... Invalid argument"); it passed alone. Issue 17's note.
+    @pytest.mark.slow
     def test_two_collector_processes_fill_the_buffer_as_one_does(self, dataset):
         """TorchRL's MultiSyncCollector (two simulator processes, each with its labeller) gives rows
         with the same keys, shapes and dtypes; the mixer's beta reaches the workers' copies."""

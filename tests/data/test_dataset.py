@@ -268,12 +268,13 @@ class TestBadInput:
         from crl.data.demos import plan_demos
         from crl.envs import get_task
 
-        with pytest.raises(ValueError, match="no motion-planning solution for TwoRobotPickCube-v1"):
-            plan_demos(get_task("TwoRobotPickCube"), 1, tmp_path)
+        with pytest.raises(ValueError, match="no motion-planning solution for TwoRobotStackCube-v1"):
+            plan_demos(get_task("TwoRobotStackCube"), 1, tmp_path)
 
 
+@pytest.mark.slow  # ~100 s (two-arm expert demos and their frames); the slow two-arm smoke run also covers the path
 class TestTwoArmDemos:
-    """Two-robot tasks: the two-arm expert's episodes, recorded per agent by ManiSkill, flattened in the env's layout."""
+    """Two-robot tasks: the two-arm expert's episodes, recorded flat (ManiSkill's FlattenActionSpaceWrapper) in the env's layout."""
 
     @pytest.fixture(scope="class")
     def two_arm_cache(self, demo_root):

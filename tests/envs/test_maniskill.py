@@ -41,8 +41,8 @@ def motion_planned_actions(seed: int) -> list[torch.Tensor]:
 
 
 class TestManiSkillEnv:
-    @pytest.mark.parametrize("task", sorted(TASKS))
-    def test_check_env_specs_rgb(self, task):
+    @pytest.mark.parametrize("task", [pytest.param(t, marks=pytest.mark.slow) if t == "PegInsertionSide" else t for t in sorted(TASKS)])
+    def test_check_env_specs_rgb(self, task):  # PegInsertionSide (two cameras, wrist-camera arm: 26 s) in the slow tier
         env = ManiSkillEnv(task, image_size=IMAGE)
         try:
             check_env_specs(env, seed=0)

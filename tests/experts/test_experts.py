@@ -55,8 +55,12 @@ class TestPandaExperts:
             td = env.step(td.set(keys.ACTION_KEY, torch.rand(4, generator=generator) * 2 - 1))["next"]
             assert not td[keys.SUCCESS_KEY].item()
 
-    def test_every_single_arm_task_with_a_planner_but_pegs_has_an_expert(self):
-        assert sorted(EXPERTS) == ["PickCube-v1", "PushCube-v1", "StackCube-v1"]
+    def test_every_task_but_pegs_has_an_expert(self):
+        from crl.envs import TASKS
+
+        assert sorted(EXPERTS) == ["PickCube-v1", "PushCube-v1", "StackCube-v1", "TwoRobotPickCube-v1", "TwoRobotPickCubeGoal-v1",
+                                   "TwoRobotStackCube-v1"]
+        assert [name for name, task in TASKS.items() if task.env_id not in EXPERTS] == ["PegInsertionSide"]
 
     def test_bad_arguments(self):
         with pytest.raises(ValueError, match="no scripted expert for PegInsertionSide-v1; experts exist for"):

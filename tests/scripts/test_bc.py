@@ -1,11 +1,13 @@
 """scripts/bc.py end to end through Hydra, as a user runs it (+experiment=smoke)."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from crl.modules import CompressorVLAPolicy
 
@@ -60,27 +62,20 @@ class TestBCScript:
         assert evaluation.returncode == 0, evaluation.stderr[-3000:]
         report = json.loads(out.read_text())
         assert report["episodes"] == 2 and subgoals <= set(report["subgoal_rates"]) and len(report["videos"]) == 1
+        # one DAgger round from it: the two-arm expert labels the states the policy reaches
+        corrected = subprocess.run([sys.executable, str(ROOT / "scripts" / "correct.py"), f"env={task}", "+experiment=smoke",
+                                    "logger.backend=csv", f"init={run}", f"data.dir={tmp_path / 'data'}",
+                                    f"checkpoint_dir={tmp_path / 'correct'}", "correct.rounds=1", "correct.frames_per_round=24",
+                                    "correct.steps_per_round=2", "correct.eval_episodes=0"],
+                                   capture_output=True, text=True, timeout=600, cwd=ROOT)
+        assert corrected.returncode == 0, corrected.stderr[-3000:]
+        rounds = json.loads((tmp_path / "correct" / "results.json").read_text())
+        assert rounds["correction_rows"] == 24 and rounds["rounds"][-1]["collected"] == 24
 
-    @pytest.mark.parametrize(
-        "override,message",
-        [
-            ("env=PickSphere", "Could not find 'env/PickSphere'"),
-            pytest.param("train.steps=-5", "steps=-5 must be positive", marks=pytest.mark.slow),
-            pytest.param("data.demo_path=/nonexistent/demos.h5", "data.demo_path=/nonexistent/demos.h5 does not exist",
-                         marks=pytest.mark.slow),  # each case is a ~11 s subprocess: three stay in the fast tier
-            pytest.param("compressor.k=0", "compressor.k=0 must be >= 1", marks=pytest.mark.slow),
-            ("compressor.w=3", "compressor.w=3: the window size must divide the patch grid 8x8"),
-            pytest.param("env.num_envs=0", "env.num_envs=0: scripts/bc.py trains in one process and does not read it",
-                         marks=pytest.mark.slow),
-            pytest.param("device=cuda", "device='cuda': only 'cpu' is supported so far", marks=pytest.mark.slow),
-            pytest.param("eval.episodes=0", "eval.episodes=0 must be >= 1", marks=pytest.mark.slow),
-        ],
-    )
-    def test_bad_config_values(self, override, message, tmp_path):
-        """Refused before any demo is planned: nothing appears in the demo cache."""
-        result = bc("+experiment=smoke", override, f"checkpoint_dir={tmp_path}", f"data.dir={tmp_path / 'data'}", timeout=120)
-        assert result.returncode != 0
-        assert message in result.stderr + result.stdout
+    def test_an_unknown_env_through_the_script(self, tmp_path):
+        """Hydra's own refusal, as a user meets it (the other bad values: TestCheckConfig, in-process)."""
+        result = bc("+experiment=smoke", "env=PickSphere", f"checkpoint_dir={tmp_path}", f"data.dir={tmp_path / 'data'}", timeout=120)
+        assert result.returncode != 0 and "Could not find 'env/PickSphere'" in result.stderr + result.stdout
         assert not (tmp_path / "data").exists()
 
     def test_a_file_where_the_last_checkpoint_goes(self, tmp_path):
@@ -89,3 +84,47 @@ class TestBCScript:
         assert result.returncode != 0 and "last is a file, where the run keeps its last checkpoint" in result.stderr
         assert (tmp_path / "last").read_text() == "not a checkpoint" and not (tmp_path / "data").exists()
         assert sorted(p.name for p in tmp_path.iterdir()) == ["hydra", "last"]
+
+
+def compose_bc(*overrides):
+    """``configs/bc.yaml`` with ``overrides``, composed as ``scripts/bc.py`` composes it (Hydra's compose API)."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        return compose("bc", overrides=list(overrides))
+
+
+class TestCheckConfig:
+    """``check_config``, which scripts/bc.py runs before any demo is planned (the subprocess cases above
+    show that it does): each bad value is refused with the key, the value and what was expected."""
+
+    @pytest.mark.parametrize(
+        "override,message",
+        [
+            ("train.steps=-5", "steps=-5 must be positive"),
+            ("data.demo_path=/nonexistent/demos.h5", "data.demo_path=/nonexistent/demos.h5 does not exist"),
+            ("compressor.k=0", "compressor.k=0 must be >= 1"),
+            ("compressor.w=3", "compressor.w=3: the window size must divide the patch grid 8x8"),
+            ("env.num_envs=0", "env.num_envs=0: scripts/bc.py trains in one process and does not read it"),
+            pytest.param("device=cuda", "device='cuda': no CUDA device is visible here", marks=pytest.mark.skipif(
+                torch.cuda.is_available(), reason="a CUDA device is present: device=cuda is valid here")),
+            ("device=tpu", "device='tpu' is not a device; expected cpu, cuda, cuda:N or auto"),
+            ("train.precision=fp8", "train.precision='fp8'; expected one of ['fp32', 'bf16']"),
+            ("optim.backbone_lr=-1", "optim.backbone_lr=-1 must be positive"),
+            ("eval.episodes=0", "eval.episodes=0 must be >= 1"),
+            ("logger.backend=tensorboard", "logger.backend='tensorboard'; expected 'wandb' or 'csv'"),
+        ],
+    )
+    def test_bad_config_values(self, override, message, tmp_path):
+        from crl.pipeline import check_config
+
+        cfg = compose_bc("+experiment=smoke", override, f"checkpoint_dir={tmp_path}", f"data.dir={tmp_path / 'data'}")
+        with pytest.raises((ValueError, FileNotFoundError), match=re.escape(message)):
+            check_config(cfg, script="bc.py")
+        assert not (tmp_path / "data").exists()
+
+    def test_the_defaults_pass(self, tmp_path):
+        from crl.pipeline import check_config
+
+        for env in ("PickCube", "PushCube", "TwoRobotPickCube"):
+            check_config(compose_bc(f"env={env}", f"checkpoint_dir={tmp_path}"), script="bc.py")
