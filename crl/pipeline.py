@@ -102,10 +102,10 @@ def load_demos(cfg: DictConfig, dist: Distributed | None = None) -> tuple[DemoDa
     dist = dist or Distributed()
     spec = demo_spec(cfg)
     root = hydra.utils.to_absolute_path(cfg.data.dir)
-    if dist.is_main:
-        build_demo_dataset(spec, root, num_procs=cfg.data.num_procs)
+    cache = build_demo_dataset(spec, root, num_procs=cfg.data.num_procs) if dist.is_main else None
     dist.barrier()
-    cache = build_demo_dataset(spec, root, num_procs=cfg.data.num_procs)  # found now: nothing is built twice
+    if cache is None:  # the other ranks, once rank 0's cache exists: found, not built
+        cache = build_demo_dataset(spec, root, num_procs=cfg.data.num_procs)
     proprio = list(cfg.env.proprio) if cfg.env.get("proprio") is not None else get_task(cfg.env.id).proprio
     return spec, load_demo_dataset(cache, chunk_size=cfg.model.chunk_size, proprio=proprio, num_demos=spec.num_demos)
 

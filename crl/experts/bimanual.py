@@ -175,7 +175,6 @@ class TwoRobotStackCubeExpert(_TwoArmExpert):
     HANDOVER_Y = 0.0
     PARK_Y = -0.22  # where A waits when it lay on the target: 12 cm from the target's centre line
 
-
     def act(self, base) -> torch.Tensor:
         left, right = _Arm(base.left_agent, self.gain), _Arm(base.right_agent, self.gain)
         a, b = base.cubeA.pose.p[0].float(), base.cubeB.pose.p[0].float()

@@ -14,6 +14,17 @@ from tests.conftest import SMOKE_DEMOS
 PLANNER_DEMOS = {**SMOKE_DEMOS, "source": "planner"}  # SMOKE_DEMOS's PickCube takes its expert's demos by default
 
 
+def replay_success(env, seed: int, actions: torch.Tensor) -> list[bool]:
+    """Recorded ``actions`` replayed in a crl ``env`` from the scene of ``seed``: success after each step."""
+    env.set_seed(seed)
+    td = env.reset()
+    success = []
+    for action in actions:
+        td = env.step(td.set(keys.ACTION_KEY, action))["next"]
+        success.append(td[keys.SUCCESS_KEY].item())
+    return success
+
+
 @pytest.fixture(scope="module")
 def planner_cache(demo_root):
     """ManiSkill's motion-planned demos, converted to the control mode and rendered."""
@@ -194,12 +205,7 @@ class TestExpertDemos:
             actions = torch.from_numpy(f["traj_1"]["actions"][:])
         env = ManiSkillEnv("PickCube", image_size=64)
         try:
-            env.set_seed(ds.seeds[1])
-            td = env.reset()
-            success = []
-            for action in actions:
-                td = env.step(td.set(keys.ACTION_KEY, action))["next"]
-                success.append(td[keys.SUCCESS_KEY].item())
+            success = replay_success(env, ds.seeds[1], actions)
         finally:
             env.close()
         assert success[-1] and not any(success[:-1])
@@ -294,12 +300,7 @@ class TestTwoArmDemos:
         try:
             # both arms act in the recorded demo: each slice of the layout moves
             assert all(actions[:, sl].abs().sum() > 0 for sl in env.action_layout.values())
-            env.set_seed(ds.seeds[1])
-            td = env.reset()
-            success = []
-            for action in actions:
-                td = env.step(td.set(keys.ACTION_KEY, action))["next"]
-                success.append(td[keys.SUCCESS_KEY].item())
+            success = replay_success(env, ds.seeds[1], actions)
         finally:
             env.close()
         assert success[-1] and not any(success[:-1])

@@ -160,17 +160,22 @@ def red_pixels(image: torch.Tensor) -> int:
     return int(((r > 120) & (g < 60) & (b < 60)).sum())
 
 
+def reset_in_both_views(task: str, seed: int):
+    """``(name, env, reset tensordict)`` in crl's registered view ("crl") and ManiSkill's own camera
+    ("maniskill"), each env closed once the caller is done with it."""
+    for name, views in (("crl", None), ("maniskill", {"base_camera": {}})):
+        env = ManiSkillEnv(task, image_size=64, camera_views=views)
+        try:
+            env.set_seed(seed)
+            yield name, env, env.reset()
+        finally:
+            env.close()
+
+
 class TestCameraViews:
     def test_pick_cube_view_shows_the_cube_larger(self):
         """The registered PickCube view (narrower, aimed at the spawn area) against ManiSkill's own camera."""
-        sizes = {}
-        for name, views in (("crl", None), ("maniskill", {"base_camera": {}})):
-            env = ManiSkillEnv("PickCube", image_size=64, camera_views=views)
-            try:
-                env.set_seed(5)
-                sizes[name] = red_pixels(env.reset()["observation", "image", "base_camera"])
-            finally:
-                env.close()
+        sizes = {name: red_pixels(td["observation", "image", "base_camera"]) for name, _, td in reset_in_both_views("PickCube", 5)}
         assert sizes["maniskill"] > 0 and sizes["crl"] > 3 * sizes["maniskill"], sizes
 
     def test_stack_cube_view_shows_both_cubes_larger(self):
@@ -180,15 +185,10 @@ class TestCameraViews:
             return int(((g > 120) & (r < 80) & (b < 80)).sum())
 
         sizes = {}
-        for name, views in (("crl", None), ("maniskill", {"base_camera": {}})):
-            env = ManiSkillEnv("StackCube", image_size=64, camera_views=views)
-            try:
-                env.set_seed(1000000)
-                image = env.reset()["observation", "image", "base_camera"]
-                sizes[name] = (red_pixels(image), green_pixels(image))
-                assert env.state_layout == [("agent", "qpos"), ("extra", "tcp_pose")] or name == "maniskill"
-            finally:
-                env.close()
+        for name, env, td in reset_in_both_views("StackCube", 1000000):
+            image = td["observation", "image", "base_camera"]
+            sizes[name] = (red_pixels(image), green_pixels(image))
+            assert env.state_layout == [("agent", "qpos"), ("extra", "tcp_pose")] or name == "maniskill"
         assert all(crl > 1.5 * ms > 0 for crl, ms in zip(sizes["crl"], sizes["maniskill"])), sizes
 
     def test_push_cube_view_sees_the_cube_the_gripper_hid(self):
@@ -198,30 +198,19 @@ class TestCameraViews:
             return int(((b > r + 40) & (b > g + 40)).sum())
 
         sizes = {}
-        for name, views in (("crl", None), ("maniskill", {"base_camera": {}})):
-            env = ManiSkillEnv("PushCube", image_size=64, camera_views=views)
-            try:
-                env.set_seed(1000000)
-                sizes[name] = blue_pixels(env.reset()["observation", "image", "base_camera"])
-                assert env.state_layout == [("agent", "qpos"), ("extra", "tcp_pose")] or name == "maniskill"
-            finally:
-                env.close()
+        for name, env, td in reset_in_both_views("PushCube", 1000000):
+            sizes[name] = blue_pixels(td["observation", "image", "base_camera"])
+            assert env.state_layout == [("agent", "qpos"), ("extra", "tcp_pose")] or name == "maniskill"
         assert sizes["crl"] > 2 * sizes["maniskill"] and sizes["crl"] >= 30, sizes
 
     def test_two_robot_pick_cube_sees_the_cube_and_is_told_the_goal(self):
         """ManiSkill hides TwoRobotPickCube's goal from cameras and rgb observations; crl's task observes it."""
         sizes = {}
-        for name, views in (("crl", None), ("maniskill", {"base_camera": {}})):
-            env = ManiSkillEnv("TwoRobotPickCube", image_size=64, camera_views=views)
-            try:
-                env.set_seed(1000000)
-                td = env.reset()
-                sizes[name] = red_pixels(td["observation", "image", "base_camera"])
-                goal = env._env.unwrapped.goal_site.pose.p[0]
-                assert env.state_layout[-1] == ("extra", "goal_pos")
-                assert torch.allclose(td[keys.STATE_KEY][-3:], goal)
-            finally:
-                env.close()
+        for name, env, td in reset_in_both_views("TwoRobotPickCube", 1000000):
+            sizes[name] = red_pixels(td["observation", "image", "base_camera"])
+            goal = env._env.unwrapped.goal_site.pose.p[0]
+            assert env.state_layout[-1] == ("extra", "goal_pos")
+            assert torch.allclose(td[keys.STATE_KEY][-3:], goal)
         assert sizes["crl"] > 3 * max(sizes["maniskill"], 1), sizes
 
     def test_views_are_canonical(self):
