@@ -10,7 +10,8 @@ seed: 1000000
 replan_interval: null   # steps of each chunk executed before re-planning; null: the whole chunk
 full_episodes: true     # ManiSkill's protocol: run to the limit, report success once and at the end
 output: results.json
-videos: 2               # episodes saved as captioned GIFs
+videos: 2               # episodes saved as captioned videos: the human-view camera beside the policy's view
+video_format: mp4       # or gif
 attention_steps: [0, 30, 60]   # frames of the first episode with STC/SRC maps overlaid
 contrast_instruction: null     # a second instruction for the side-by-side maps; null: another task's
 

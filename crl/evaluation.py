@@ -9,6 +9,7 @@ ManiSkill's protocol for policies learnt from demos: run each episode for the ta
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import torch
@@ -18,7 +19,7 @@ from crl import keys
 from crl.envs import make_env
 from crl.modules.policy import CompressorVLAPolicy, make_closed_loop_actor, with_init_tracker
 
-__all__ = ["evaluate", "policy_env_kwargs", "subgoal_rates", "format_rates", "EVAL_SEED_BASE"]
+__all__ = ["evaluate", "EpisodeRecording", "policy_env_kwargs", "subgoal_rates", "format_rates", "EVAL_SEED_BASE"]
 
 #: evaluation seeds start here; motion-planned demos use seeds from 0 up
 EVAL_SEED_BASE = 1_000_000
@@ -30,6 +31,27 @@ def policy_env_kwargs(policy: CompressorVLAPolicy, env_kwargs: dict | None = Non
     plus ``env_kwargs``."""
     trained = {"camera_views": policy.config.camera_views, "proprio": policy.config.proprio}
     return {**{k: v for k, v in trained.items() if v is not None}, **(env_kwargs or {})}
+
+
+@dataclass
+class EpisodeRecording:
+    """One recorded evaluation episode, frame by frame (frame 0 is the reset).
+
+    Attributes:
+        seed: the episode's seed.
+        cameras: the policy's own view, ``{camera: uint8 (T+1, 3, H, W)}``.
+        human: the human-view camera (:meth:`ManiSkillEnv.render_human_view`), uint8
+            ``(T+1, H', W', 3)``, or ``None`` where it was not rendered.
+        flags: for each frame, the subgoals (ManiSkill's boolean ``info`` entries) reached by then.
+    """
+
+    seed: int
+    cameras: dict[str, torch.Tensor]
+    human: torch.Tensor | None = None
+    flags: list[dict[str, bool]] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return next(iter(self.cameras.values())).shape[0]
 
 
 #: which success a results file reports, written beside the figures (references differ on it)
@@ -50,6 +72,7 @@ def evaluate(
     env_kwargs: dict | None = None,
     progress: bool = True,
     record: int = 0,
+    human_view: bool = True,
     num_envs: int = 1,
 ) -> dict:
     """Run ``episodes`` episodes on seeds ``seed, seed+1, ...`` and report success.
@@ -60,8 +83,10 @@ def evaluate(
         replan_interval: steps of each chunk executed before re-planning (None: the whole chunk).
         exclude_seeds: seeds that must not be evaluated on (the demos'): overlapping is an error.
         env: an env to reuse (built with ``ignore_terminations=not stop_on_success``); else one is made.
-        record: keep the camera frames of the first ``record`` episodes (``frames`` in the result:
-            one ``{camera: uint8 (T+1, 3, H, W)}`` per episode).
+        record: keep the frames of the first ``record`` episodes (``recordings`` in the result: one
+            :class:`EpisodeRecording` per episode).
+        human_view: in recorded episodes, also render the human-view camera at every step (the
+            other episodes never render it, so evaluation speed is unchanged).
         num_envs: simulator processes (spawned; one simulator each). Each takes a contiguous block
             of the seeds, so the results equal a single-process run's.
 
@@ -80,7 +105,8 @@ def evaluate(
         raise ValueError(f"evaluate got an env and num_envs={num_envs}: the env lives in this process and cannot be "
                          "split over simulator processes; pass one or the other")
     if num_envs > 1 and episodes > 1:
-        return _evaluate_in_processes(policy, task, seeds, num_envs, record=record, replan_interval=replan_interval,
+        return _evaluate_in_processes(policy, task, seeds, num_envs, record=record, human_view=human_view,
+                                      replan_interval=replan_interval,
                                       stop_on_success=stop_on_success, env_kwargs=env_kwargs)
     own_env = env is None
     if own_env:
@@ -99,17 +125,16 @@ def evaluate(
         for s in tqdm(seeds, desc=f"evaluating on {task}", disable=not progress, leave=False):
             env.set_seed(s)
             with torch.no_grad():
-                td = env.rollout(env.base_env.task.max_episode_steps, actor, break_when_any_done=True)
+                if len(recorded) < record:
+                    td, episode = _recorded_rollout(env, actor, s, policy.config.cameras, human_view)
+                    recorded.append(episode)
+                else:
+                    td = env.rollout(env.base_env.task.max_episode_steps, actor, break_when_any_done=True)
             success = td["next", keys.SUCCESS_KEY].reshape(-1)
             success_once.append(bool(success.any()))
             success_end.append(bool(success[-1]))
             lengths.append(int(td.shape[-1]))
             flags.append(dict(getattr(env.base_env, "episode_flags", {})))
-            if len(recorded) < record:
-                recorded.append({
-                    c: torch.cat([td[(*keys.IMAGE_KEY, c)][:1], td[("next", *keys.IMAGE_KEY, c)]])
-                    for c in policy.config.cameras
-                })
     finally:
         timer.remove()
         timer_end.remove()
@@ -127,8 +152,30 @@ def evaluate(
         "success_per_episode": success_once,
         "subgoal_rates": subgoal_rates(flags),
         "flags_per_episode": flags,
-        "frames": recorded,
+        "recordings": recorded,
     }
+
+
+def _recorded_rollout(env, actor, seed: int, cameras, human_view: bool):
+    """One episode as ``env.rollout`` runs it, keeping every frame (and the human view)."""
+    base = env.base_env
+    views, flags = [], []
+
+    def watch(*_) -> None:  # after the reset and after every step
+        flags.append(dict(base.episode_flags))
+        if human_view:
+            views.append(base.render_human_view())
+
+    first = env.reset()
+    watch()
+    td = env.rollout(base.task.max_episode_steps, actor, break_when_any_done=True, auto_reset=False,
+                     tensordict=first, callback=watch)
+    if len(flags) == td.shape[-1]:  # rollout calls back after every step but the last (it stops first)
+        watch()
+    if len(flags) != td.shape[-1] + 1:
+        raise RuntimeError(f"recorded {len(flags)} frames of a {td.shape[-1]}-step episode: expected one per step and the reset")
+    frames = {c: torch.cat([td[(*keys.IMAGE_KEY, c)][:1], td[("next", *keys.IMAGE_KEY, c)]]) for c in cameras}
+    return td, EpisodeRecording(seed, frames, torch.stack(views) if views else None, flags)
 
 
 def subgoal_rates(flags_per_episode: Sequence[dict[str, bool]]) -> dict[str, float]:
@@ -181,5 +228,5 @@ def _evaluate_in_processes(policy, task, seeds, num_envs, *, record, **kwargs) -
         "success_per_episode": per_episode,
         "subgoal_rates": subgoal_rates(flags),
         "flags_per_episode": flags,
-        "frames": [f for part in parts for f in part["frames"]],
+        "recordings": [r for part in parts for r in part["recordings"]],
     }

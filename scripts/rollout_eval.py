@@ -4,8 +4,10 @@
 
 Prints a table and writes JSON: success_rate (success at any step), success_at_end, episodes,
 mean_episode_length, policy_latency_ms per chunk, actions_per_s (chunk / latency), visual_tokens,
-FLOPs per chunk and the seeds. Beside the JSON: captioned episode GIFs and PNGs of the STC / SRC
-attention over camera frames, for the task's instruction and a contrasting one.
+FLOPs per chunk and the seeds. Beside the JSON: captioned episode videos (MP4, or GIF with
+video_format=gif: the task's human-view camera beside the policy's own frames, with the step, the
+success and the subgoals reached) and PNGs of the STC / SRC attention over camera frames, for the
+task's instruction and a contrasting one.
 """
 
 import json
@@ -34,6 +36,8 @@ def newest_checkpoint(runs_dir: Path) -> Path:
 
 @hydra.main(config_path="../configs", config_name="rollout_eval", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    if cfg.video_format not in ("mp4", "gif"):  # before any simulation
+        raise ValueError(f"video_format={cfg.video_format!r}; expected 'mp4' or 'gif'")
     if cfg.checkpoint:  # a policy directory, or a run directory (its last policy)
         checkpoint = resolve_policy_dir(hydra.utils.to_absolute_path(cfg.checkpoint))
     else:
@@ -76,12 +80,11 @@ def main(cfg: DictConfig) -> None:
     output.parent.mkdir(parents=True, exist_ok=True)
     media = output.parent / f"{output.stem}_media"
     media.mkdir(exist_ok=True)
-    report["videos"] = [str(write_video(ep[policy.config.cameras[0]].permute(0, 2, 3, 1).numpy(), task.instruction,
-                                        media / f"episode_{i}_seed{result['seeds'][i]}.gif"))
-                        for i, ep in enumerate(result["frames"][: cfg.videos])]
+    report["videos"] = [str(write_video(rec, task.instruction, media / f"episode_{i}_seed{rec.seed}.{cfg.video_format}"))
+                        for i, rec in enumerate(result["recordings"][: cfg.videos])]
     if policy.config.compressor.variant != "none":
         contrast = cfg.contrast_instruction or next(t.instruction for n, t in TASKS.items() if n != cfg.env.id)
-        first = result["frames"][0]
+        first = result["recordings"][0].cameras
         report["attention_maps"] = []
         for step in cfg.attention_steps:
             t = min(step, first[policy.config.cameras[0]].shape[0] - 1)

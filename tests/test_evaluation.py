@@ -14,12 +14,21 @@ def policy():
 
 
 class TestEvaluate:
-    def test_same_policy_and_seed_same_episodes(self, policy):
-        runs = [evaluate(policy, "PickCube", episodes=1, seed=1000007, record=1, progress=False,
-                         env_kwargs=dict(max_episode_steps=12)) for _ in range(2)]
+    def test_same_policy_and_seed_same_episodes_with_or_without_the_human_view(self, policy):
+        runs = [evaluate(policy, "PickCube", episodes=1, seed=1000007, record=1, progress=False, human_view=human,
+                         env_kwargs=dict(max_episode_steps=12)) for human in (True, False)]
         assert runs[0]["seeds"] == runs[1]["seeds"] == [1000007]
-        assert torch.equal(runs[0]["frames"][0]["base_camera"], runs[1]["frames"][0]["base_camera"])
-        assert runs[0]["frames"][0]["base_camera"].shape == (13, 3, 64, 64)
+        watched, unwatched = runs[0]["recordings"][0], runs[1]["recordings"][0]
+        # rendering the human view (goal marker shown) leaves the policy's frames as they were
+        assert torch.equal(watched.cameras["base_camera"], unwatched.cameras["base_camera"])
+        assert watched.cameras["base_camera"].shape == (13, 3, 64, 64) and len(watched) == 13 and watched.seed == 1000007
+        assert watched.human.shape == (13, 256, 256, 3) and watched.human.dtype == torch.uint8 and unwatched.human is None
+        assert watched.human.float().std() > 10 and not torch.equal(watched.human[0], watched.human[-1])  # the arm moved
+        assert len(watched.flags) == 13 and watched.flags[0] == {} and "is_grasped" in watched.flags[1]
+        for name in watched.flags[-1]:  # a subgoal once reached stays reached
+            reached = [f[name] for f in watched.flags[1:]]
+            assert reached == sorted(reached)
+        assert watched.flags[-1] == runs[0]["flags_per_episode"][0]
         assert runs[0]["policy_latency_ms"] > 0
 
     def test_demo_seeds_are_refused(self, policy):
@@ -31,7 +40,7 @@ class TestEvaluate:
             evaluate(policy, "PickCube", episodes=2, env=object(), num_envs=2, progress=False)
 
     def test_several_processes_give_the_single_process_results(self, policy):
-        kwargs = dict(episodes=3, seed=1000010, record=3, progress=False, env_kwargs=dict(max_episode_steps=6))
+        kwargs = dict(episodes=3, seed=1000010, record=3, human_view=False, progress=False, env_kwargs=dict(max_episode_steps=6))
         single = evaluate(policy, "PickCube", **kwargs)
         multi = evaluate(policy, "PickCube", num_envs=2, **kwargs)
         assert multi["seeds"] == single["seeds"] == [1000010, 1000011, 1000012]
@@ -42,10 +51,12 @@ class TestEvaluate:
         assert {"is_grasped", "is_obj_placed", "success"} <= set(single["subgoal_rates"])
         assert single["subgoal_rates"]["success"] == single["success_rate"]
         # every episode's frames, step by step: a fingerprint of the whole episode, not a constant field
-        assert len(multi["frames"]) == len(single["frames"]) == 3
-        for ours, theirs in zip(multi["frames"], single["frames"]):
-            assert torch.equal(ours["base_camera"], theirs["base_camera"])
-        assert not torch.equal(single["frames"][0]["base_camera"], single["frames"][1]["base_camera"])  # seeds differ
+        assert len(multi["recordings"]) == len(single["recordings"]) == 3
+        for ours, theirs in zip(multi["recordings"], single["recordings"]):
+            assert ours.seed == theirs.seed and ours.flags == theirs.flags
+            assert torch.equal(ours.cameras["base_camera"], theirs.cameras["base_camera"])
+        first, second = (r.cameras["base_camera"] for r in single["recordings"][:2])
+        assert not torch.equal(first, second)  # seeds differ
 
     def test_the_policy_reads_the_proprio_entries_it_was_trained_on(self):
         torch.manual_seed(0)

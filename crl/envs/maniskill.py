@@ -238,6 +238,22 @@ class ManiSkillWrapper(_EnvWrapper):
         out[keys.DONE_KEY] = terminated | truncated
         return TensorDict(out, batch_size=[], device=self.device)
 
+    def render_human_view(self) -> torch.Tensor:
+        """The scene from the task's human-view camera (ManiSkill's ``render_camera``, goal markers
+        shown) as one ``(H, W, 3)`` uint8 frame: what a person watches, beside the policy's own
+        cameras. Rendered only when called, so an evaluation pays for it only in the episodes it
+        records. Its size is ``ManiSkillEnv(render_size=)`` (ManiSkill's task default otherwise).
+
+        ManiSkill shows the hidden objects for this camera only: its sensor cameras hide them again
+        before every capture, so a recorded episode's policy frames equal an unrecorded one's.
+        """
+        self._check_open()
+        base = self._env.unwrapped
+        image = base.render_rgb_array()
+        if image is None:
+            raise RuntimeError(f"{base.spec.id if base.spec else type(base).__name__} has no human-view camera to render")
+        return torch.as_tensor(image)[0].to("cpu", torch.uint8)
+
     def _note_flags(self, info: dict) -> None:
         for name, value in info.items():
             if not isinstance(value, torch.Tensor) or value.dtype != torch.bool or value.numel() != 1:
@@ -297,6 +313,8 @@ class ManiSkillEnv(ManiSkillWrapper):
         reward_mode: ManiSkill reward (``"sparse"``, ``"dense"``, ``"normalized_dense"``);
             ``None`` keeps ManiSkill's default.
         shader: camera shader; ``"minimal"`` is the fastest on the CPU renderer.
+        render_size: side in pixels of the human-view camera (:meth:`render_human_view`, videos);
+            ``None`` keeps the task's (512 for most ManiSkill tasks).
         env_kwargs: extra ``gym.make`` arguments.
 
     Example:
@@ -321,6 +339,7 @@ class ManiSkillEnv(ManiSkillWrapper):
         proprio: Sequence[str] | None = None,
         reward_mode: str | None = None,
         shader: str = "minimal",
+        render_size: int | None = 256,
         ignore_terminations: bool = False,
         env_kwargs: dict[str, Any] | None = None,
         **kwargs,
@@ -345,6 +364,8 @@ class ManiSkillEnv(ManiSkillWrapper):
         if self.task.max_episode_steps <= 0:
             raise ValueError(f"max_episode_steps={self.task.max_episode_steps} must be positive")
         self.image_size = (int(height), int(width))
+        if render_size is not None and not 16 <= int(render_size) <= 2048:
+            raise ValueError(f"render_size={render_size!r} must be between 16 and 2048 pixels (or None: the task's)")
         self._make_kwargs = dict(
             obs_mode=obs_mode,
             control_mode=self.task.control_mode,
@@ -354,6 +375,7 @@ class ManiSkillEnv(ManiSkillWrapper):
             sim_backend="physx_cpu",
             render_backend="cpu",
             num_envs=1,
+            **({"human_render_camera_configs": dict(width=int(render_size), height=int(render_size))} if render_size else {}),
             **({"reward_mode": reward_mode} if reward_mode is not None else {}),
             **(env_kwargs or {}),
         )

@@ -33,11 +33,19 @@ NO_VELOCITY = ("qpos", "is_grasped", "tcp_pose", "goal_pos")
 PUSH_CUBE_VIEW = {"base_camera": {"fov": 0.75, "eye": [0.45, 0.0, 0.45], "target": [0.1, 0.0, 0.0]}}
 
 
-#: TwoRobotPickCube's base camera between the arms' bases, closer than ManiSkill's (1.2 m away,
-#: fov 90 degrees: the 4 cm cube is ~1 px at 64 px; here ~4 px). The cube's spawn area (y -0.2 to
-#: -0.1), the hand-over line (y = 0) and the whole goal volume (y 0.1 to 0.2, up to 32 cm above the
-#: table) project inside the frame (within 0.8 of its half-width and -0.45..0.7 of its half-height).
-TWO_ROBOT_PICK_CUBE_VIEW = {"base_camera": {"fov": 0.9, "eye": [0.6, 0.0, 0.45], "target": [0.0, 0.0, 0.15]}}
+#: The two-arm tasks' wide view, between the arms' bases and closer than ManiSkill's (1.2 m away,
+#: fov 90 degrees: the 4 cm cube is ~1 px at 64 px; here ~4 px). Both spawn areas (y -0.2 to -0.1 and
+#: +0.1 to +0.2), the hand-over line (y = 0) and TwoRobotPickCube's whole goal volume (up to 32 cm above
+#: the table) project inside the frame (within 0.8 of its half-width and -0.45..0.7 of its half-height).
+#: Its elevation is low (26 degrees): a cube's x (depth) moves it by ~1 px.
+TWO_ROBOT_VIEW = {"base_camera": {"fov": 0.9, "eye": [0.6, 0.0, 0.45], "target": [0.0, 0.0, 0.15]}}
+
+#: TwoRobotPickCube's base camera: PickCube's geometry (61 degrees down, ~0.65 m away) over the cube's
+#: spawn area and the hand-over line (y -0.28..+0.14 in frame). With TWO_ROBOT_VIEW the default run reached
+#: 0% held-out (25% on demo seeds), its arm descending in front of or behind the cube (the x error a
+#: low camera cannot show). Red pixels at 64 px, seeds 1,000,000-1,000,002: 46-58 at reset and 13-18 at the
+#: hand-over here, 19-21 and 2 there. The goal leaves the frame: it is in the proprio (goal_pos).
+TWO_ROBOT_PICK_CUBE_VIEW = {"base_camera": {"fov": 0.6, "eye": [0.3, -0.07, 0.6], "target": [0.0, -0.07, 0.02]}}
 
 
 def normalise_camera_views(views: Mapping[str, Mapping] | None, cameras) -> dict:
@@ -196,8 +204,8 @@ TASKS: dict[str, TaskSpec] = {
         robot_uids=("panda", "panda"),
         num_agents=2,
         # the cubes spawn at y -0.15 and +0.15 and the target lies at y = -0.1, as TwoRobotPickCube's
-        # cube and goal: the same view (ManiSkill's is PickCube's default, aimed behind the scene)
-        camera_views=TWO_ROBOT_PICK_CUBE_VIEW,
+        # cube and goal: the wide two-arm view (ManiSkill's is PickCube's default, aimed behind the scene)
+        camera_views=TWO_ROBOT_VIEW,
         proprio=("qpos", "left_arm_tcp", "right_arm_tcp"),  # no qvel; the target is in the image
         demo_source="expert",  # ManiSkill has no motion-planning solution for any two-robot task
     ),

@@ -29,6 +29,15 @@ def rollout_eval(*overrides):
                           text=True, timeout=600, cwd=ROOT)
 
 
+def load_script():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("rollout_eval_script", ROOT / "scripts" / "rollout_eval.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    return script
+
+
 class TestRolloutEval:
     def test_two_episodes_end_to_end_from_a_run_directory(self, checkpoint, tmp_path):
         out = tmp_path / "results.json"
@@ -40,14 +49,25 @@ class TestRolloutEval:
         assert FIELDS <= set(report)
         assert report["episodes"] == 2 and report["seeds"] == [1000000, 1000001] and report["visual_tokens"] == 32
         assert report["actions_per_s"] == pytest.approx(8 / (report["policy_latency_ms"] / 1e3))
-        gif = imageio.mimread(report["videos"][0])
-        assert len(gif) > 5 and gif[0].shape[0] > 64 and gif[0].std() > 5  # enlarged, captioned, not blank
+        video = imageio.mimread(report["videos"][0])  # MP4: the human view beside the policy's 64 px view
+        assert report["videos"][0].endswith(".mp4") and len(video) > 5
+        assert video[0].shape[1] == 512 and video[0].shape[0] % 16 == 0 and video[0].shape[0] > 256 + 3 * 16 and video[0][:, :256].std() > 5 and video[0][:, 256:].std() > 5
         for png in report["attention_maps"]:
             image = Image.open(png)
-            assert image.size[0] > 300 and (Image.open(png).convert("L").getextrema()[1] > 0)
+            assert image.size[0] > 1000 and (Image.open(png).convert("L").getextrema()[1] > 0)  # the frame + 2 instructions
         assert "success_rate" in result.stdout
         assert f"{run_dir} is a run directory: using its last policy" in result.stdout
         assert report["checkpoint"] == str(checkpoint)
+
+    def test_an_unknown_video_format_before_any_simulation(self, checkpoint, tmp_path):
+        from hydra import compose, initialize_config_dir
+
+        script = load_script()
+        with initialize_config_dir(str(ROOT / "configs"), version_base="1.3"):
+            cfg = compose("rollout_eval", overrides=[f"checkpoint={checkpoint}", "video_format=avi", f"output={tmp_path}/r.json"])
+        with pytest.raises(ValueError, match="video_format='avi'; expected 'mp4' or 'gif'"):
+            script.main(cfg)
+        assert not list(tmp_path.iterdir())
 
     def test_missing_checkpoint(self, tmp_path):
         result = rollout_eval(f"checkpoint={tmp_path}/nope", "episodes=1")
@@ -63,13 +83,10 @@ class TestRolloutEval:
 
 class TestNewestCheckpoint:
     def test_the_default_is_the_newest_policy_under_runs(self, checkpoint, tmp_path):
-        import importlib.util
         import os
         import shutil
 
-        spec = importlib.util.spec_from_file_location("rollout_eval_script", ROOT / "scripts" / "rollout_eval.py")
-        script = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(script)
+        script = load_script()
         older, newer = tmp_path / "bc" / "a" / "last" / "policy", tmp_path / "correct" / "b" / "last" / "policy"
         for path, mtime in ((older, 1_000_000), (newer, 2_000_000)):
             shutil.copytree(checkpoint, path)
