@@ -55,3 +55,6 @@ logger:
 hydra:
   run:
     dir: ${checkpoint_dir}/hydra
+  callbacks:
+    check_run_directory:  # checkpoint_dir refused clearly before Hydra makes its run directory inside it
+      _target_: crl.pipeline.CheckRunDirectory

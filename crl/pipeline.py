@@ -7,11 +7,13 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
 import hydra
 import torch
+from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 from crl import keys
@@ -24,7 +26,7 @@ from crl.loggers import make_logger
 from crl.modules.factory import policy_from_config
 from crl.trainer import BCTrainer, TrainConfig, plot_history, write_history_csv
 
-__all__ = ["check_config", "train_config", "demo_spec", "load_demos", "eval_env_kwargs", "behaviour_cloning", "resolve_policy_dir"]
+__all__ = ["check_config", "check_run_directory", "CheckRunDirectory", "train_config", "demo_spec", "load_demos", "eval_env_kwargs", "behaviour_cloning", "resolve_policy_dir"]
 
 
 def resolve_policy_dir(path: str | Path) -> Path:
@@ -45,14 +47,40 @@ def resolve_policy_dir(path: str | Path) -> Path:
                             f"or a run directory (with last/policy/{CONFIG_FILE})")
 
 
+def check_run_directory(value: str) -> Path:
+    """``checkpoint_dir`` as an absolute path that is, or can be made, a writable directory; else an
+    error naming the value and the part of it that is in the way (checked before anything is written)."""
+    path = Path(value).expanduser().absolute()
+    for part in (path, *path.parents):
+        if part.exists():
+            if not part.is_dir():
+                raise NotADirectoryError(f"checkpoint_dir={value}: {part} is a file; expected a directory there "
+                                         "(or nothing, for the run to create)")
+            if not os.access(part, os.W_OK | os.X_OK):
+                raise PermissionError(f"checkpoint_dir={value}: {part} is not writable")
+            return path
+    return path
+
+
+class CheckRunDirectory(Callback):
+    """Hydra callback (``hydra.callbacks`` in ``configs/bc.yaml``): :func:`check_run_directory` on
+    ``checkpoint_dir`` before Hydra creates its run directory inside it, which would otherwise fail
+    with a bare ``NotADirectoryError`` under a regular file. Hydra turns a callback's exceptions into
+    warnings and goes on, so a refusal ends the process (``SystemExit``) with the message."""
+
+    def on_run_start(self, config: DictConfig, **kwargs) -> None:
+        try:
+            check_run_directory(str(config.checkpoint_dir))
+        except OSError as error:
+            raise SystemExit(f"Error: {error}") from None
+
+
 def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
     """Every setting of ``configs/bc.yaml`` (and what ``correct.yaml`` adds to it) checked before any
     demo is planned or model built: each error names the key, the value and what was expected.
 
     Cheap by construction: dataclasses validate themselves, nothing is simulated or allocated.
     """
-    import os
-
     from crl.modules.factory import policy_config
 
     task = get_task(cfg.env.id)  # an unknown env, naming the known ones
@@ -71,13 +99,11 @@ def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
             raise ValueError(f"eval.{key}={cfg.eval[key]} must be >= 1")
     if cfg.logger.backend not in ("wandb", "csv"):
         raise ValueError(f"logger.backend={cfg.logger.backend!r}; expected 'wandb' or 'csv'")
-    run_dir = Path(hydra.utils.to_absolute_path(cfg.checkpoint_dir))
+    run_dir = check_run_directory(hydra.utils.to_absolute_path(cfg.checkpoint_dir))
     last = run_dir / "last"
     if last.exists() and not last.is_dir():
         raise NotADirectoryError(f"checkpoint_dir={cfg.checkpoint_dir}: {last} is a file, where the run keeps its last "
                                  "checkpoint (a directory); move it away or choose another checkpoint_dir")
-    if not os.access(run_dir, os.W_OK):
-        raise PermissionError(f"checkpoint_dir={cfg.checkpoint_dir} is not writable")
 
 
 def train_config(cfg: DictConfig) -> TrainConfig:

@@ -78,6 +78,13 @@ class TestBCScript:
         assert result.returncode != 0 and "Could not find 'env/PickSphere'" in result.stderr + result.stdout
         assert not (tmp_path / "data").exists()
 
+    @pytest.mark.slow  # ~15 s; the in-process case covers the callback (TestCheckConfig)
+    def test_a_checkpoint_dir_under_a_file_through_the_script(self, tmp_path):
+        (tmp_path / "afile").write_text("x")
+        result = bc("+experiment=smoke", f"checkpoint_dir={tmp_path / 'afile' / 'run'}", f"data.dir={tmp_path / 'data'}", timeout=120)
+        assert result.returncode == 1 and f"{tmp_path}/afile is a file; expected a directory there" in result.stderr
+        assert "Traceback" not in result.stderr and sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
     def test_a_file_where_the_last_checkpoint_goes(self, tmp_path):
         (tmp_path / "last").write_text("not a checkpoint")
         result = bc("+experiment=smoke", f"checkpoint_dir={tmp_path}", f"data.dir={tmp_path / 'data'}", timeout=120)
@@ -86,12 +93,12 @@ class TestBCScript:
         assert sorted(p.name for p in tmp_path.iterdir()) == ["hydra", "last"]
 
 
-def compose_bc(*overrides):
-    """``configs/bc.yaml`` with ``overrides``, composed as ``scripts/bc.py`` composes it (Hydra's compose API)."""
+def compose_bc(*overrides, name="bc", hydra_config=False):
+    """``configs/<name>.yaml`` with ``overrides``, composed as the script composes it (Hydra's compose API)."""
     from hydra import compose, initialize_config_dir
 
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
-        return compose("bc", overrides=list(overrides))
+        return compose(name, overrides=list(overrides), return_hydra_config=hydra_config)
 
 
 class TestCheckConfig:
@@ -122,6 +129,23 @@ class TestCheckConfig:
         with pytest.raises((ValueError, FileNotFoundError), match=re.escape(message)):
             check_config(cfg, script="bc.py")
         assert not (tmp_path / "data").exists()
+
+    @pytest.mark.parametrize("script", ["bc", "correct"])
+    def test_a_checkpoint_dir_under_a_file_before_hydra_makes_its_run_dir(self, script, tmp_path):
+        """The configs' Hydra callback, run as Hydra runs it before creating ``<checkpoint_dir>/hydra``."""
+        from hydra.utils import instantiate
+
+        (tmp_path / "afile").write_text("x")
+        cfg = compose_bc(f"checkpoint_dir={tmp_path / 'afile' / 'run'}", name=script, hydra_config=True)
+        callbacks = [instantiate(c) for c in cfg.hydra.callbacks.values()]
+        with pytest.raises(SystemExit, match=re.escape(f"checkpoint_dir={tmp_path}/afile/run: {tmp_path}/afile is a file; "
+                                                       "expected a directory")):
+            for callback in callbacks:
+                callback.on_run_start(config=cfg)
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+        for callback in callbacks:  # a path that can be made passes, and nothing is made by checking it
+            callback.on_run_start(config=compose_bc(f"checkpoint_dir={tmp_path / 'new' / 'run'}", name=script, hydra_config=True))
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
 
     def test_the_defaults_pass(self, tmp_path):
         from crl.pipeline import check_config
