@@ -37,9 +37,10 @@ import time
 from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
+from typing import Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NonTensorStack, TensorDict, TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, ReplayBuffer, TensorStorage
 from torchrl.envs import Compose, InitTracker, TransformedEnv
@@ -53,7 +54,7 @@ from crl.experts import ExpertLabels, ExpertMixer
 from crl.objectives import ChunkBCLoss
 from crl.trainer import BCTrainer, TrainConfig
 
-__all__ = ["CorrectionConfig", "DemoAndCorrectionReplay", "correction_rows", "encode_rows", "make_correction_env",
+__all__ = ["CorrectionConfig", "DemoAndCorrectionReplay", "correction_rows", "row_instructions", "encode_rows", "make_correction_env",
            "correction_env_factory", "make_correction_collector", "DAgger",
            "REPLAY_MODES"]
 
@@ -136,20 +137,43 @@ class DemoAndCorrectionReplay:
         self.corrections.loads(path)
 
 
-def correction_rows(batch: TensorDictBase, cameras) -> TensorDictBase:
+def correction_rows(batch: TensorDictBase, cameras, instructions: Sequence[str] | None = None) -> TensorDictBase:
     """Collected steps as training rows in the demo layout: the observation, and the expert's chunk
-    for that observation as the target (``("vla_action", "chunk")``, ``action_is_pad``)."""
+    for that observation as the target (``("vla_action", "chunk")``, ``action_is_pad``). With
+    ``instructions`` (the dataset's list), each row also gets the id of the instruction it was
+    collected under (``instruction_id``), as the demo rows carry it."""
     batch = batch.reshape(-1)
     rows = {(*keys.IMAGE_KEY, c): batch.get((*keys.IMAGE_KEY, c)) for c in cameras}
     rows[keys.STATE_KEY] = batch.get(keys.STATE_KEY)
     rows[keys.ACTION_CHUNK_KEY] = batch.get(keys.EXPERT_CHUNK_KEY)
     rows[keys.ACTION_IS_PAD_KEY] = batch.get(keys.EXPERT_IS_PAD_KEY)
+    if instructions is not None:
+        index = {text: i for i, text in enumerate(instructions)}
+        texts = row_instructions(batch)
+        unknown = sorted(set(texts) - set(index))
+        if unknown:
+            raise ValueError(f"collected under instruction(s) {unknown}, not among the dataset's {list(instructions)}")
+        rows[keys.INSTRUCTION_ID_KEY] = torch.tensor([index[t] for t in texts], dtype=torch.int64)
     return TensorDict(rows, batch_size=batch.batch_size)
 
 
-def encode_rows(policy, rows: TensorDictBase, instruction: str, *, batch_size: int = 256) -> TensorDictBase:
+def row_instructions(rows: TensorDictBase) -> list[str]:
+    """The instruction of each row of a flat TensorDict (one shared string or one per row)."""
+    value = rows[keys.INSTRUCTION_KEY]
+    if isinstance(value, str):
+        return [value] * rows.shape[0]
+    texts = value.tolist() if hasattr(value, "tolist") else list(value)
+    if len(texts) != rows.shape[0]:
+        raise ValueError(f"{len(texts)} instructions for {rows.shape[0]} rows")
+    return [str(t) for t in texts]
+
+
+def encode_rows(policy, rows: TensorDictBase, instructions: str | Sequence[str], *, batch_size: int = 256) -> TensorDictBase:
     """``rows`` with their frames replaced by the encoder's compressed visual tokens (no gradient,
-    eval mode): what a token replay buffer stores. Every other entry is kept."""
+    eval mode): what a token replay buffer stores. Every other entry is kept.
+
+    ``instructions``: one instruction for every row, or the dataset's list, indexed by each row's
+    ``instruction_id`` (the SRC / STC guidance differs per instruction, so the tokens do too)."""
     image_keys = [(*keys.IMAGE_KEY, c) for c in policy.config.cameras]
     encoder, was_training = policy.encoder, policy.encoder.training
     encoder.eval()
@@ -158,7 +182,11 @@ def encode_rows(policy, rows: TensorDictBase, instruction: str, *, batch_size: i
         with torch.no_grad():
             for start in range(0, rows.shape[0], batch_size):
                 part = rows[start : start + batch_size].copy()
-                part.set_non_tensor(keys.INSTRUCTION_KEY, instruction)
+                if isinstance(instructions, str):
+                    part.set_non_tensor(keys.INSTRUCTION_KEY, instructions)
+                else:
+                    ids = part.get(keys.INSTRUCTION_ID_KEY).tolist()
+                    part.set(keys.INSTRUCTION_KEY, NonTensorStack.from_list([instructions[i] for i in ids]))
                 parts.append(encoder(part).exclude(*image_keys, keys.INSTRUCTION_KEY).cpu())  # buffers live on the CPU
     finally:
         encoder.train(was_training)
@@ -231,11 +259,11 @@ class DAgger:
         if replay not in REPLAY_MODES:
             raise ValueError(f"replay={replay!r}; expected one of {list(REPLAY_MODES)}")
         self.policy, self.cfg, self.task, self.evaluate_fn, self.mode = policy, cfg, task, evaluate, replay
-        self.instruction = dataset.instruction
+        self.instructions = dataset.instructions
         self.run_dir = Path(run_dir)
         self.env_kwargs = env_kwargs or {}
         if replay == "tokens":  # the encoder is frozen (below): the tokens of a row never go stale
-            demos = encode_rows(policy, dataset.data, dataset.instruction)
+            demos = encode_rows(policy, dataset.data, dataset.instructions)
             storage = LazyMemmapStorage(cfg.capacity, scratch_dir=self.run_dir / TOKEN_DIR)
         else:
             demos, storage = dataset.data, None
@@ -301,9 +329,9 @@ class DAgger:
                     collector.update_policy_weights_()
                 start = time.perf_counter()
                 batch = next(batches)
-                rows = correction_rows(batch, self.policy.config.cameras)
+                rows = correction_rows(batch, self.policy.config.cameras, self.instructions)
                 if self.mode == "tokens":
-                    rows = encode_rows(self.policy, rows, self.instruction)
+                    rows = encode_rows(self.policy, rows, self.instructions)
                 self.replay.extend(rows)
                 collect_s = time.perf_counter() - start
                 expert_share = float(batch.get(keys.EXPERT_ACTED_KEY).float().mean())

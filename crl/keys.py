@@ -20,6 +20,9 @@ from torchrl.data.vla import (
 SUCCESS_KEY = "success"
 #: int64 ``[1]``: the seed ManiSkill drew this episode's initial scene from.
 EPISODE_SEED_KEY = "episode_seed"
+#: int64 ``[]`` per row: which of the dataset's instructions (``DemoDataset.instructions``) a
+#: training row was recorded under; buffers store the id, the trainer hands the policy the text.
+INSTRUCTION_ID_KEY = "instruction_id"
 #: float ``[T, D]``: compressed visual tokens in the LLM width, all cameras (the policy encoder's
 #: output and the decoder's input; what replay buffers store to train the decoder alone).
 VISUAL_TOKENS_KEY = ("vla_observation", "visual_tokens")
@@ -58,6 +61,7 @@ __all__ = [
     "EXPERT_CHUNK_KEY",
     "EXPERT_IS_PAD_KEY",
     "IMAGE_KEY",
+    "INSTRUCTION_ID_KEY",
     "INSTRUCTION_KEY",
     "OBSERVATION_KEY",
     "REWARD_KEY",

@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
+from tensordict import NonTensorStack
 from torchrl.data import RandomSampler, ReplayBuffer, TensorStorage
 from tqdm import tqdm
 
@@ -266,7 +267,11 @@ class BCTrainer:
             if key in batch.keys(True):  # rows of visual tokens have no frames to shift
                 batch.set(key, random_shift(batch.get(key), self.cfg.random_shift, self.generator))
         batch = self.dist.shard(batch).to(self.device, non_blocking=True)
-        batch.set_non_tensor(keys.INSTRUCTION_KEY, self.dataset.instruction)
+        if keys.INSTRUCTION_ID_KEY in batch.keys():  # each row its own instruction
+            texts = self.dataset.instruction_texts(batch.get(keys.INSTRUCTION_ID_KEY))
+            batch.set(keys.INSTRUCTION_KEY, NonTensorStack.from_list(texts))
+        else:  # a buffer of rows without ids (e.g. a user's own): the dataset's instruction
+            batch.set_non_tensor(keys.INSTRUCTION_KEY, self.dataset.instruction)
         with autocast(self.device, self.cfg.precision):
             losses = self.step_loss(batch)
             loss = sum(value for name, value in losses.items() if name.startswith("loss_"))

@@ -76,8 +76,11 @@ class TestCollectedLabels:
         end = int(success.nonzero()[0])
         assert is_pad[end].tolist() == [False] + [True] * 7  # one step to success, then padding
         assert not is_pad[: end - 7].any()
-        rows = correction_rows(batch, policy.config.cameras)
+        rows = correction_rows(batch, policy.config.cameras, ["another instruction", get_task("PickCube").instruction])
         assert torch.equal(rows[keys.ACTION_CHUNK_KEY], chunk) and rows[(*keys.IMAGE_KEY, "base_camera")].dtype == torch.uint8
+        assert rows[keys.INSTRUCTION_ID_KEY].tolist() == [1] * 60  # the id of the instruction the env gave
+        with pytest.raises(ValueError, match="not among the dataset's"):
+            correction_rows(batch, policy.config.cameras, ["another instruction"])
 
     # slow tier: 33 s, and inside the whole fast suite its worker failed to start once (torch's shared-memory
     # rebuild in the spawned worker: "unable to resize file ... Invalid argument"); it passed alone. Issue 17's note.
@@ -160,7 +163,8 @@ class TestDAgger:
             assert stored[keys.VISUAL_TOKENS_KEY].shape[1:] == (32, 128) and stored[keys.VISUAL_TOKENS_KEY].dtype == torch.float32
         assert isinstance(dagger.replay.corrections.storage, LazyMemmapStorage)
         assert list((tmp_path / "token_buffer").rglob("*.memmap"))  # on disk, under the run directory
-        assert dagger.bytes_per_row == 32 * 128 * 4 + 8 * 4 * 4 + 8 + dataset.data[keys.STATE_KEY].shape[-1] * 4
+        # tokens, the chunk (8 x 4 float), its padding mask (8 bool), the state, the instruction id (int64)
+        assert dagger.bytes_per_row == 32 * 128 * 4 + 8 * 4 * 4 + 8 + dataset.data[keys.STATE_KEY].shape[-1] * 4 + 8
         changed = {n for n, p in policy.model.named_parameters() if not torch.equal(p, before[n])}
         decoder = {n for n, p in policy.model.named_parameters() if any(p is q for q in policy.decoder.parameters())}
         encoder_only = {n for n, p in policy.model.named_parameters() if not any(p is q for q in policy.decoder.parameters())}

@@ -28,6 +28,28 @@ class TestBCTrainer:
         losses = [trainer.train_step() for _ in range(120)]
         assert sum(losses[-10:]) / 10 < 0.6 * sum(losses[:10]) / 10, losses[::5]
 
+    def test_each_row_reaches_the_policy_with_its_own_instruction(self, smoke_cache, tmp_path):
+        """Rows carry an instruction id; the trainer hands the policy each row's text (the suite's need)."""
+        from crl.correction import row_instructions
+
+        trainer = make_trainer(smoke_cache, tmp_path, batch_size=16)
+        dataset = trainer.dataset
+        assert dataset.instructions == [dataset.instruction] and not dataset.data[keys.INSTRUCTION_ID_KEY].any()
+        dataset.instructions = [dataset.instruction, "stack the red cube on the green one"]
+        ids = torch.arange(dataset.data.shape[0]) % 2
+        dataset.data[keys.INSTRUCTION_ID_KEY] = ids
+        seen, step_loss = [], trainer.step_loss
+        trainer.step_loss = lambda batch: (seen.append(batch.clone()), step_loss(batch))[1]
+        for _ in range(3):
+            assert torch.isfinite(torch.tensor(trainer.train_step()))
+        for batch in seen:
+            texts = row_instructions(batch)
+            assert texts == [dataset.instructions[i] for i in batch[keys.INSTRUCTION_ID_KEY].tolist()]
+            assert len(set(texts)) == 2
+        with pytest.raises(ValueError, match=r"instruction\(s\) \['push it'\] are not among the dataset's"):
+            dataset.instruction_ids(["push it"])
+        assert dataset.instruction_ids([dataset.instructions[1], dataset.instruction]).tolist() == [1, 0]
+
     def test_resume_continues_at_the_saved_step(self, smoke_cache, tmp_path):
         first = make_trainer(smoke_cache, tmp_path)
         for _ in range(6):

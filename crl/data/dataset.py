@@ -107,11 +107,32 @@ class DemoDatasetSpec:
 class DemoDataset:
     """Training rows ``[M]`` in the VLA layout, with the statistics the policy normalises by."""
 
-    data: TensorDict  # observation.image.<cam> u8 [M,3,H,W], observation.state [M,P], vla_action.chunk [M,H,A], action_is_pad [M,H]
-    instruction: str
+    data: TensorDict  # observation.image.<cam> u8 [M,3,H,W], observation.state [M,P], vla_action.chunk [M,H,A],
+    #                   action_is_pad [M,H], instruction_id int64 [M]
+    instruction: str  # the task's (the first of ``instructions``)
     stats: dict[str, torch.Tensor]
     seeds: list[int]  # episode seeds of the demos: evaluate on others
     meta: dict = field(default_factory=dict)
+    #: every instruction a row may carry; row i's is ``instructions[data["instruction_id"][i]]``
+    instructions: list[str] = field(default_factory=list)
+
+    def __post_init__(self):
+        if not self.instructions:
+            self.instructions = [self.instruction]
+        if keys.INSTRUCTION_ID_KEY not in self.data.keys():  # one instruction for every row
+            self.data[keys.INSTRUCTION_ID_KEY] = torch.zeros(self.data.shape[0], dtype=torch.int64)
+
+    def instruction_ids(self, texts: Sequence[str]) -> torch.Tensor:
+        """The ids of ``texts`` in :attr:`instructions` (an unknown instruction is an error naming it)."""
+        index = {text: i for i, text in enumerate(self.instructions)}
+        unknown = sorted({t for t in texts if t not in index})
+        if unknown:
+            raise ValueError(f"instruction(s) {unknown} are not among the dataset's {self.instructions}")
+        return torch.tensor([index[t] for t in texts], dtype=torch.int64)
+
+    def instruction_texts(self, ids: torch.Tensor) -> list[str]:
+        """Row instructions as text, for the policy: ``ids`` -> ``[instructions[i], ...]``."""
+        return [self.instructions[i] for i in ids.reshape(-1).tolist()]
 
 
 def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_procs: int = 2) -> Path:
