@@ -222,12 +222,18 @@ def make_correction_collector(task: str, policy, actor, env_kwargs: dict | None 
     Both yield ``frames_per_batch`` steps per iteration with the same entries; the multi-process
     one stacks its workers' steps (``[collectors, frames_per_batch / collectors]``). Its workers
     hold copies of ``actor`` whose weights (and the mixer's beta, a buffer) follow the main
-    process's through ``update_policy_weights_()``.
+    process's through ``update_policy_weights_()``. Several collectors switch torch's tensor
+    sharing strategy to ``"file_system"`` for the process (see the comment below).
     """
     if collectors == 1:
         env = make_correction_env(task, policy, env_kwargs)
         env.set_seed(seed)
         return Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=total_frames)
+    # Tensors reach the spawned workers through shared memory. With torch's default "file_descriptor"
+    # strategy a worker failed to rebuild one ("unable to resize file <filename not specified> ...:
+    # Invalid argument") every time in benchmarks/collector_scaling.py and once in the test suite;
+    # "file_system" (shared files by name, torch's other strategy) started them every time.
+    torch.multiprocessing.set_sharing_strategy("file_system")
     collector = MultiSyncCollector([correction_env_factory(task, policy, env_kwargs)] * collectors, actor,
                                    frames_per_batch=frames_per_batch, total_frames=total_frames, cat_results="stack",
                                    num_threads=torch.get_num_threads(), num_sub_threads=1)  # keep the trainer's threads
