@@ -47,10 +47,11 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 from tqdm import tqdm
 
 from crl import keys
-from crl.data.dataset import DemoDataset
+from crl.data.dataset import DemoDataset, instruction_ids
 from crl.envs import ManiSkillEnv
 from crl.evaluation import format_rates, policy_env_kwargs
 from crl.experts import ExpertLabels, ExpertMixer
+from crl.modules.policy import instruction_list
 from crl.objectives import ChunkBCLoss
 from crl.trainer import BCTrainer, TrainConfig
 
@@ -148,24 +149,13 @@ def correction_rows(batch: TensorDictBase, cameras, instructions: Sequence[str] 
     rows[keys.ACTION_CHUNK_KEY] = batch.get(keys.EXPERT_CHUNK_KEY)
     rows[keys.ACTION_IS_PAD_KEY] = batch.get(keys.EXPERT_IS_PAD_KEY)
     if instructions is not None:
-        index = {text: i for i, text in enumerate(instructions)}
-        texts = row_instructions(batch)
-        unknown = sorted(set(texts) - set(index))
-        if unknown:
-            raise ValueError(f"collected under instruction(s) {unknown}, not among the dataset's {list(instructions)}")
-        rows[keys.INSTRUCTION_ID_KEY] = torch.tensor([index[t] for t in texts], dtype=torch.int64)
+        rows[keys.INSTRUCTION_ID_KEY] = instruction_ids(row_instructions(batch), instructions)
     return TensorDict(rows, batch_size=batch.batch_size)
 
 
 def row_instructions(rows: TensorDictBase) -> list[str]:
     """The instruction of each row of a flat TensorDict (one shared string or one per row)."""
-    value = rows[keys.INSTRUCTION_KEY]
-    if isinstance(value, str):
-        return [value] * rows.shape[0]
-    texts = value.tolist() if hasattr(value, "tolist") else list(value)
-    if len(texts) != rows.shape[0]:
-        raise ValueError(f"{len(texts)} instructions for {rows.shape[0]} rows")
-    return [str(t) for t in texts]
+    return instruction_list(rows[keys.INSTRUCTION_KEY], rows.shape[0])
 
 
 def encode_rows(policy, rows: TensorDictBase, instructions: str | Sequence[str], *, batch_size: int = 256) -> TensorDictBase:

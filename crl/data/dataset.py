@@ -33,7 +33,7 @@ from crl import keys
 from crl.data.demos import DEMO_SOURCES, convert_demos, demo_seeds, expert_demos, plan_demos
 from crl.envs.tasks import get_task, normalise_camera_views
 
-__all__ = ["DemoDatasetSpec", "DemoDataset", "build_demo_dataset", "find_larger_cache", "load_demo_dataset"]
+__all__ = ["DemoDatasetSpec", "DemoDataset", "instruction_ids", "build_demo_dataset", "find_larger_cache", "load_demo_dataset"]
 
 META_FILE, FRAMES_DIR, EPISODES_DIR, TRAJECTORIES = "meta.json", "frames", "episodes", "trajectories.h5"
 
@@ -103,6 +103,16 @@ class DemoDatasetSpec:
         return f"{self.task}-{self.num_demos}demos-{self.image_size}px-s{self.frame_stride}-{digest}"
 
 
+def instruction_ids(texts: Sequence[str], instructions: Sequence[str]) -> torch.Tensor:
+    """The index of each of ``texts`` in ``instructions`` (a dataset's list), int64; an instruction
+    not in the list is an error naming it."""
+    index = {text: i for i, text in enumerate(instructions)}
+    unknown = sorted({t for t in texts if t not in index})
+    if unknown:
+        raise ValueError(f"instruction(s) {unknown} are not among the dataset's {list(instructions)}")
+    return torch.tensor([index[t] for t in texts], dtype=torch.int64)
+
+
 @dataclass
 class DemoDataset:
     """Training rows ``[M]`` in the VLA layout, with the statistics the policy normalises by."""
@@ -124,11 +134,7 @@ class DemoDataset:
 
     def instruction_ids(self, texts: Sequence[str]) -> torch.Tensor:
         """The ids of ``texts`` in :attr:`instructions` (an unknown instruction is an error naming it)."""
-        index = {text: i for i, text in enumerate(self.instructions)}
-        unknown = sorted({t for t in texts if t not in index})
-        if unknown:
-            raise ValueError(f"instruction(s) {unknown} are not among the dataset's {self.instructions}")
-        return torch.tensor([index[t] for t in texts], dtype=torch.int64)
+        return instruction_ids(texts, self.instructions)
 
     def instruction_texts(self, ids: torch.Tensor) -> list[str]:
         """Row instructions as text, for the policy: ``ids`` -> ``[instructions[i], ...]``."""

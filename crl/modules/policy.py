@@ -31,6 +31,7 @@ from crl.modules.vla import CompressorVLA
 
 __all__ = [
     "CompressorVLAEncoder", "CompressorVLADecoder", "CompressorVLAPolicy", "ChunkedActor", "make_closed_loop_actor", "with_init_tracker",
+    "instruction_list",
 ]
 
 
@@ -60,7 +61,12 @@ def _finite(value, key, reader: TensorDictModuleBase):
 
 def _instructions(td: TensorDictBase, n: int, reader: TensorDictModuleBase) -> list[str]:
     """The instruction of each of the ``n`` flattened batch elements, as a list of strings."""
-    value = _get(td, keys.INSTRUCTION_KEY, reader)
+    return instruction_list(_get(td, keys.INSTRUCTION_KEY, reader), n)
+
+
+def instruction_list(value, n: int) -> list[str]:
+    """An instruction entry (one string, or a list / ``NonTensorStack`` of them, nested for
+    multi-dim batches) as one string per each of ``n`` flattened batch elements."""
     if isinstance(value, str):
         return [value] * n
     texts = value.tolist() if hasattr(value, "tolist") else list(value)
