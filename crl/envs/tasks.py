@@ -37,7 +37,8 @@ PUSH_CUBE_VIEW = {"base_camera": {"fov": 0.75, "eye": [0.45, 0.0, 0.45], "target
 #: fov 90 degrees: the 4 cm cube is ~1 px at 64 px; here ~4 px). Both spawn areas (y -0.2 to -0.1 and
 #: +0.1 to +0.2), the hand-over line (y = 0) and TwoRobotPickCube's whole goal volume (up to 32 cm above
 #: the table) project inside the frame (within 0.8 of its half-width and -0.45..0.7 of its half-height).
-#: Its elevation is low (26 degrees): a cube's x (depth) moves it by ~1 px.
+#: Its elevation is low (26 degrees): a cube's x (depth) moves it by ~1 px. No task uses it now: it is the
+#: baseline the two views below were measured against.
 TWO_ROBOT_VIEW = {"base_camera": {"fov": 0.9, "eye": [0.6, 0.0, 0.45], "target": [0.0, 0.0, 0.15]}}
 
 #: TwoRobotPickCube's base camera: PickCube's geometry (61 degrees down, ~0.65 m away) over the cube's
@@ -46,6 +47,13 @@ TWO_ROBOT_VIEW = {"base_camera": {"fov": 0.9, "eye": [0.6, 0.0, 0.45], "target":
 #: low camera cannot show). Red pixels at 64 px, seeds 1,000,000-1,000,002: 46-58 at reset and 13-18 at the
 #: hand-over here, 19-21 and 2 there. The goal leaves the frame: it is in the proprio (goal_pos).
 TWO_ROBOT_PICK_CUBE_VIEW = {"base_camera": {"fov": 0.6, "eye": [0.3, -0.07, 0.6], "target": [0.0, -0.07, 0.02]}}
+
+
+#: TwoRobotStackCube's base camera: from above the table's centre line (66 degrees down, ~0.64 m away)
+#: over both cubes' spawn areas (y -0.2..-0.1 and +0.1..+0.2) and the target (y = -0.1), arms in view.
+#: Cube pixels at 64 px (expert episodes, seeds 1,000,000-1,000,002, at reset): blue 41-48 and green
+#: 39-48 here, 20-26 and 21-29 in TWO_ROBOT_VIEW, whose upper half is the wall behind the table.
+TWO_ROBOT_STACK_CUBE_VIEW = {"base_camera": {"fov": 0.7, "eye": [0.3, -0.02, 0.6], "target": [0.0, -0.02, 0.02]}}
 
 
 def normalise_camera_views(views: Mapping[str, Mapping] | None, cameras) -> dict:
@@ -203,9 +211,9 @@ TASKS: dict[str, TaskSpec] = {
         max_episode_steps=100,  # the expert's demos take 74-82 steps
         robot_uids=("panda", "panda"),
         num_agents=2,
-        # the cubes spawn at y -0.15 and +0.15 and the target lies at y = -0.1, as TwoRobotPickCube's
-        # cube and goal: the wide two-arm view (ManiSkill's is PickCube's default, aimed behind the scene)
-        camera_views=TWO_ROBOT_VIEW,
+        # the cubes spawn at y -0.15 and +0.15 and the target lies at y = -0.1: a view from above the
+        # whole scene (ManiSkill's is PickCube's default, aimed behind the scene)
+        camera_views=TWO_ROBOT_STACK_CUBE_VIEW,
         proprio=("qpos", "left_arm_tcp", "right_arm_tcp"),  # no qvel; the target is in the image
         demo_source="expert",  # ManiSkill has no motion-planning solution for any two-robot task
     ),
