@@ -47,6 +47,8 @@ eval:
   seed: 1000000          # demos use seeds from 0 up
   full_episodes: false   # true: run every episode to its limit (adds success_at_end); false: stop at success
   num_envs: 2            # simulator processes for evaluation (one per core), also used by train.eval_every
+  instructions: null     # phrasing sets evaluated: [train], [heldout] (paraphrases never trained on) or both;
+                         # null: train, and heldout where the tasks have held-out phrasings (env=ColorSuite)
 
 logger:
   backend: wandb         # wandb (offline) + csv, or csv

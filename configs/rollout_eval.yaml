@@ -14,6 +14,7 @@ videos: 2               # episodes saved as captioned videos: the human-view cam
 video_format: mp4       # or gif
 attention_steps: [0, 30, 60]   # frames of the first episode with STC/SRC maps overlaid
 contrast_instruction: null     # a second instruction for the side-by-side maps; null: another task's
+instructions: train     # train: the phrasings trained on; heldout: the task's paraphrases never trained on
 
 hydra:
   run:

@@ -17,9 +17,10 @@ from tqdm import tqdm
 
 from crl import keys
 from crl.envs import make_env
+from crl.envs.tasks import get_suite, get_task
 from crl.modules.policy import CompressorVLAPolicy, make_closed_loop_actor, with_init_tracker
 
-__all__ = ["evaluate", "EpisodeRecording", "policy_env_kwargs", "subgoal_rates", "format_rates", "EVAL_SEED_BASE"]
+__all__ = ["evaluate", "evaluate_suite", "EpisodeRecording", "policy_env_kwargs", "subgoal_rates", "format_rates", "EVAL_SEED_BASE"]
 
 #: evaluation seeds start here; motion-planned demos use seeds from 0 up
 EVAL_SEED_BASE = 1_000_000
@@ -43,12 +44,14 @@ class EpisodeRecording:
         human: the human-view camera (:meth:`ManiSkillEnv.render_human_view`), uint8
             ``(T+1, H', W', 3)``, or ``None`` where it was not rendered.
         flags: for each frame, the subgoals (ManiSkill's boolean ``info`` entries) reached by then.
+        instruction: the instruction the policy was given.
     """
 
     seed: int
     cameras: dict[str, torch.Tensor]
     human: torch.Tensor | None = None
     flags: list[dict[str, bool]] = field(default_factory=list)
+    instruction: str = ""  # the phrasing the policy was given
 
     def __len__(self) -> int:
         return next(iter(self.cameras.values())).shape[0]
@@ -175,7 +178,7 @@ def _recorded_rollout(env, actor, seed: int, cameras, human_view: bool):
     if len(flags) != td.shape[-1] + 1:
         raise RuntimeError(f"recorded {len(flags)} frames of a {td.shape[-1]}-step episode: expected one per step and the reset")
     frames = {c: torch.cat([td[(*keys.IMAGE_KEY, c)][:1], td[("next", *keys.IMAGE_KEY, c)]]) for c in cameras}
-    return td, EpisodeRecording(seed, frames, torch.stack(views) if views else None, flags)
+    return td, EpisodeRecording(seed, frames, torch.stack(views) if views else None, flags, instruction=base.instruction)
 
 
 def subgoal_rates(flags_per_episode: Sequence[dict[str, bool]]) -> dict[str, float]:
@@ -228,5 +231,85 @@ def _evaluate_in_processes(policy, task, seeds, num_envs, *, record, **kwargs) -
         "success_per_episode": per_episode,
         "subgoal_rates": subgoal_rates(flags),
         "flags_per_episode": flags,
+        "recordings": [r for part in parts for r in part["recordings"]],
+    }
+
+
+def evaluate_suite(
+    policy: CompressorVLAPolicy,
+    name: str | Sequence[str],
+    *,
+    episodes: int,
+    instructions: str = "train",
+    seed: int = EVAL_SEED_BASE,
+    env_kwargs: dict | None = None,
+    num_envs: int = 1,
+    **kwargs,
+) -> dict:
+    """Success on every task of suite ``name`` (a task name: that task alone; a list: those tasks),
+    ``episodes`` per task.
+
+    Each task's episodes are split over its phrasings of the set ``instructions`` (``"train"``: the
+    phrasings trained on; ``"heldout"``: paraphrases never trained on, :attr:`TaskSpec.heldout_instructions`)
+    in contiguous blocks of seeds from ``seed``, the env giving the policy that phrasing. With
+    ``num_envs > 1`` every (task, phrasing) block runs in one pool of spawned simulator processes.
+    Other keyword arguments go to :func:`evaluate` (``stop_on_success``, ``exclude_seeds``, ...).
+
+    Returns:
+        what :func:`evaluate` returns, each rate the mean over the tasks (``subgoal_rates``: one task's
+        subgoals, or a suite's success per task), plus ``instructions`` and ``tasks``: per task
+        ``success_rate``, ``success_at_end``, ``episodes``, ``mean_episode_length``, ``subgoal_rates``
+        and ``phrasings`` (success per phrasing). ``recordings`` carry the phrasing each episode had.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes} must be >= 1 per task")
+    if num_envs < 1:
+        raise ValueError(f"num_envs={num_envs} must be >= 1")
+    tasks = get_suite(name) if isinstance(name, str) else tuple(name)
+    name = name if isinstance(name, str) else "+".join(tasks)
+    env_kwargs = policy_env_kwargs(policy, env_kwargs)
+    blocks = []  # (task, phrasing, first seed, episodes)
+    for task in tasks:
+        phrasings = get_task(task).phrasings(instructions)
+        bounds = [round(i * episodes / len(phrasings)) for i in range(len(phrasings) + 1)]
+        blocks += [(task, text, seed + a, b - a) for text, a, b in zip(phrasings, bounds, bounds[1:]) if b > a]
+    jobs = [dict(task=task, episodes=n, seed=first, env_kwargs={**env_kwargs, "instruction": text}, **kwargs)
+            for task, text, first, n in blocks]
+    if num_envs == 1 or len(jobs) == 1:
+        parts = [evaluate(policy, progress=False, **job) for job in tqdm(jobs, desc=f"evaluating on {name}")]
+    else:
+        import multiprocessing as mp
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="crl-eval-") as tmp:
+            checkpoint = str(policy.save_pretrained(f"{tmp}/policy"))
+            with mp.get_context("spawn").Pool(min(num_envs, len(jobs))) as pool:
+                parts = list(tqdm(pool.imap(_worker, [dict(checkpoint=checkpoint, **job) for job in jobs]), total=len(jobs),
+                                  desc=f"evaluating on {name} in {min(num_envs, len(jobs))} processes"))
+    summary = {}
+    for task in tasks:
+        mine = [(text, part) for (name, text, _, _), part in zip(blocks, parts) if name == task]
+        n = sum(part["episodes"] for _, part in mine)
+        weighted = lambda key: sum(part[key] * part["episodes"] for _, part in mine) / n  # noqa: E731
+        summary[task] = {
+            "success_rate": weighted("success_rate"), "success_at_end": weighted("success_at_end"), "episodes": n,
+            "mean_episode_length": weighted("mean_episode_length"),
+            "subgoal_rates": subgoal_rates([f for _, part in mine for f in part["flags_per_episode"]]),
+            "phrasings": {text: part["success_rate"] for text, part in mine},
+        }
+    mean = lambda key: sum(t[key] for t in summary.values()) / len(summary)  # noqa: E731
+    return {
+        "success_rate": mean("success_rate"),
+        "success_at_end": mean("success_at_end"),
+        "mean_episode_length": mean("mean_episode_length"),
+        "episodes": sum(t["episodes"] for t in summary.values()),
+        "instructions": instructions,
+        "tasks": summary,
+        "seeds": [s for part in parts for s in part["seeds"]],
+        "success_per_episode": [s for part in parts for s in part["success_per_episode"]],
+        # one task: its subgoals; a suite: each task's success
+        "subgoal_rates": summary[tasks[0]]["subgoal_rates"] if len(tasks) == 1 else
+        {f"{task}_success": t["success_rate"] for task, t in summary.items()},
+        "policy_latency_ms": sum(p["policy_latency_ms"] for p in parts) / len(parts),
         "recordings": [r for part in parts for r in part["recordings"]],
     }

@@ -1,6 +1,7 @@
 """The steps ``scripts/bc.py`` and ``scripts/correct.py`` share, from a Hydra config (``configs/bc.yaml``).
 
-- :func:`load_demos`: the demo cache the config names (built if missing) and its training rows;
+- :func:`load_demos`: the demo cache the config names (built if missing) and its training rows (for a
+  suite, ``env=ColorSuite``, every task's cache and their rows together, each row with its instruction);
 - :func:`behaviour_cloning`: demos -> policy -> checkpoints -> held-out evaluation -> ``results.json``.
 """
 
@@ -17,16 +18,17 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 from crl import keys
-from crl.data.dataset import DemoDataset, DemoDatasetSpec, build_demo_dataset, load_demo_dataset
+from crl.data.dataset import DemoDataset, DemoDatasetSpec, build_demo_dataset, combine_datasets, load_demo_dataset
 from crl.distributed import Distributed, resolve_device
 from crl.envs import get_task
-from crl.evaluation import SUCCESS_REPORTED, evaluate
+from crl.envs.tasks import INSTRUCTION_SETS, get_suite, is_suite
+from crl.evaluation import SUCCESS_REPORTED, evaluate, evaluate_suite
 from crl.io import write_text_atomic
 from crl.loggers import make_logger
 from crl.modules.factory import policy_from_config
 from crl.trainer import BCTrainer, TrainConfig, plot_history, write_history_csv
 
-__all__ = ["check_config", "check_run_directory", "CheckRunDirectory", "train_config", "demo_spec", "load_demos", "eval_env_kwargs", "behaviour_cloning", "resolve_policy_dir"]
+__all__ = ["check_config", "check_run_directory", "CheckRunDirectory", "train_config", "demo_spec", "demo_specs", "suite_tasks", "eval_instruction_sets", "load_demos", "eval_env_kwargs", "behaviour_cloning", "resolve_policy_dir"]
 
 
 def resolve_policy_dir(path: str | Path) -> Path:
@@ -83,13 +85,17 @@ def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
     """
     from crl.modules.factory import policy_config
 
-    task = get_task(cfg.env.id)  # an unknown env, naming the known ones
+    task = get_task(suite_tasks(cfg)[0])  # an unknown env, naming the known ones
     resolve_device(cfg.device)  # cuda where none is visible, or not a device at all
     if cfg.env.num_envs != 1:
         raise ValueError(f"env.num_envs={cfg.env.num_envs}: scripts/{script} trains in one process and does not read it; "
                          f"set eval.num_envs=N for N evaluation processes")
     train_config(cfg)  # steps, batch, rates
-    spec = demo_spec(cfg)  # source, counts, demo_path, cameras and views
+    spec = demo_specs(cfg)[0]  # source, counts, demo_path, cameras and views (every task of a suite alike)
+    sets = eval_instruction_sets(cfg)
+    for name in suite_tasks(cfg):
+        for which in sets:
+            get_task(name).phrasings(which)  # a task without held-out phrasings, named
     if cfg.data.num_procs < 1:
         raise ValueError(f"data.num_procs={cfg.data.num_procs} must be >= 1")
     action_dim = 4 * task.num_agents
@@ -111,9 +117,45 @@ def train_config(cfg: DictConfig) -> TrainConfig:
                        batch_size=cfg.optim.batch_size, grad_clip=cfg.optim.grad_clip, backbone_lr=cfg.optim.get("backbone_lr"))
 
 
-def demo_spec(cfg: DictConfig) -> DemoDatasetSpec:
+def suite_tasks(cfg: DictConfig) -> tuple[str, ...]:
+    """The tasks the config trains on: ``env.id`` alone, or a suite's (``env.tasks``: some of them)."""
+    return get_suite(cfg.env.id, cfg.env.get("tasks"))
+
+
+def eval_instruction_sets(cfg: DictConfig) -> list[str]:
+    """``eval.instructions``: the phrasing sets the final evaluation runs, e.g. ``[train, heldout]``;
+    ``null``: ``train``, and ``heldout`` too where every task has held-out phrasings."""
+    value = cfg.eval.get("instructions")
+    if value is None:
+        tasks = [get_task(name) for name in suite_tasks(cfg)]
+        return ["train"] + (["heldout"] if all(t.heldout_instructions for t in tasks) else [])
+    sets = [value] if isinstance(value, str) else list(value)
+    bad = [v for v in sets if v not in INSTRUCTION_SETS]
+    if not sets or bad:
+        raise ValueError(f"eval.instructions={value}; expected some of {list(INSTRUCTION_SETS)}")
+    return sets
+
+
+def demo_specs(cfg: DictConfig) -> list[DemoDatasetSpec]:
+    """One demo spec per task of the config's env (a suite: every task, ``data.num_demos`` split
+    evenly over them, rounded up). The tasks of one policy must render and act alike."""
+    tasks = suite_tasks(cfg)
+    per_task = -(-cfg.data.num_demos // len(tasks))
+    specs = [demo_spec(cfg, task=task, num_demos=per_task) for task in tasks]
+    for spec in specs[1:]:
+        for name in ("control_mode", "cameras", "robot_uids", "camera_views", "image_size"):
+            if getattr(spec, name) != getattr(specs[0], name):
+                raise ValueError(f"suite {cfg.env.id}: {spec.task} has {name}={getattr(spec, name)} but {specs[0].task} has "
+                                 f"{getattr(specs[0], name)}; one policy needs the same for every task")
+    return specs
+
+
+def demo_spec(cfg: DictConfig, task: str | None = None, num_demos: int | None = None) -> DemoDatasetSpec:
+    if task is None and is_suite(cfg.env.id):
+        raise ValueError(f"env={cfg.env.id} is a suite: use demo_specs (one spec per task)")
     return DemoDatasetSpec(
-        task=cfg.env.id, num_demos=cfg.data.num_demos, image_size=cfg.env.image_size, frame_stride=cfg.data.frame_stride,
+        task=task or cfg.env.id, num_demos=num_demos or cfg.data.num_demos, image_size=cfg.env.image_size,
+        frame_stride=cfg.data.frame_stride,
         control_mode=cfg.env.control_mode, cameras=cfg.env.cameras, robot_uids=cfg.env.robot_uids,
         camera_views=OmegaConf.to_container(cfg.env.camera_views) if cfg.env.camera_views is not None else None,
         demo_path=hydra.utils.to_absolute_path(cfg.data.demo_path) if cfg.data.demo_path else None,
@@ -126,14 +168,21 @@ def load_demos(cfg: DictConfig, dist: Distributed | None = None) -> tuple[DemoDa
 
     Under torchrun rank 0 builds the cache while the other ranks wait, then every rank loads it."""
     dist = dist or Distributed()
-    spec = demo_spec(cfg)
+    specs = demo_specs(cfg)
     root = hydra.utils.to_absolute_path(cfg.data.dir)
-    cache = build_demo_dataset(spec, root, num_procs=cfg.data.num_procs) if dist.is_main else None
-    dist.barrier()
-    if cache is None:  # the other ranks, once rank 0's cache exists: found, not built
-        cache = build_demo_dataset(spec, root, num_procs=cfg.data.num_procs)
-    proprio = list(cfg.env.proprio) if cfg.env.get("proprio") is not None else get_task(cfg.env.id).proprio
-    return spec, load_demo_dataset(cache, chunk_size=cfg.model.chunk_size, proprio=proprio, num_demos=spec.num_demos)
+    parts = []
+    for spec in specs:
+        cache = build_demo_dataset(spec, root, num_procs=cfg.data.num_procs) if dist.is_main else None
+        dist.barrier()
+        if cache is None:  # the other ranks, once rank 0's cache exists: found, not built
+            cache = build_demo_dataset(spec, root, num_procs=cfg.data.num_procs)
+        task = get_task(spec.task)
+        proprio = list(cfg.env.proprio) if cfg.env.get("proprio") is not None else task.proprio
+        dataset = load_demo_dataset(cache, chunk_size=cfg.model.chunk_size, proprio=proprio, num_demos=spec.num_demos)
+        parts.append((dataset, task.instructions))
+    if len(parts) == 1 and len(parts[0][1]) == 1:  # one task, one phrasing: its rows as they are
+        return specs[0], parts[0][0]
+    return specs[0], combine_datasets(parts)
 
 
 def eval_env_kwargs(spec: DemoDatasetSpec) -> dict:
@@ -149,7 +198,7 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path, dist: Distributed | None =
     results (``None`` on the ranks other than 0 of a torchrun job, which only train).
     """
     started = time.perf_counter()
-    task = get_task(cfg.env.id)  # an unknown env fails here, naming the known ones
+    task = get_task(suite_tasks(cfg)[0])  # an unknown env fails here, naming the known ones
     train_cfg = train_config(cfg)
     dist = dist or Distributed()
     device = resolve_device(cfg.device, local_rank=dist.local_rank)
@@ -164,7 +213,7 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path, dist: Distributed | None =
     )
     logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project) if dist.is_main else None
     env_kwargs = eval_env_kwargs(spec)
-    trainer = BCTrainer(policy, dataset, train_cfg, run_dir=run_dir, task=cfg.env.id, seed=cfg.seed, logger=logger,
+    trainer = BCTrainer(policy, dataset, train_cfg, run_dir=run_dir, task=cfg.env.id, tasks=suite_tasks(cfg), seed=cfg.seed, logger=logger,
                         env_kwargs=env_kwargs, eval_processes=cfg.eval.num_envs, device=device, dist=dist)
     if dist.enabled:
         print(f"[crl.train] rank {dist.rank} of {dist.world_size} on {device}: global batch {train_cfg.batch_size} "
@@ -176,23 +225,34 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path, dist: Distributed | None =
     if not dist.is_main:
         return None
 
-    final = evaluate(policy, cfg.env.id, episodes=cfg.eval.episodes, seed=cfg.eval.seed,
-                     replan_interval=cfg.train.replan_interval, exclude_seeds=dataset.seeds,
-                     stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
+    common = dict(episodes=cfg.eval.episodes, seed=cfg.eval.seed, replan_interval=cfg.train.replan_interval,
+                  exclude_seeds=dataset.seeds, stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs,
+                  num_envs=cfg.eval.num_envs)
+    sets = eval_instruction_sets(cfg)
+    suite = is_suite(cfg.env.id) or sets != ["train"] or len(task.instructions) > 1
+    if suite:  # per task and phrasing set: success on each, and on average
+        by_set = {which: evaluate_suite(policy, suite_tasks(cfg), instructions=which, **common) for which in sets}
+        final = by_set[sets[0]]
+        final.update(success_at_end=None, subgoal_rates={}, mean_episode_length=None)
+    else:
+        final = evaluate(policy, cfg.env.id, **common)
     write_history_csv(trainer.history, run_dir / "history.csv")
     plot_history(trainer.history, run_dir / "training_curve.png")
     results = {
-        "task": cfg.env.id, "instruction": task.instruction, "compressor": cfg.compressor.variant,
+        "task": cfg.env.id, "instruction": task.instruction if not suite else dataset.instructions,
+        "compressor": cfg.compressor.variant,
         "visual_tokens": policy.config.visual_tokens, "success_rate": final["success_rate"], "success": SUCCESS_REPORTED,
         "success_at_end": final["success_at_end"] if cfg.eval.full_episodes else None, "episodes": final["episodes"],
         "subgoal_rates": final["subgoal_rates"],
         "mean_episode_length": final["mean_episode_length"], "policy_latency_ms": final["policy_latency_ms"],
-        "eval_seeds": [final["seeds"][0], final["seeds"][-1]], "num_demos": len(dataset.seeds), "data_source": spec.source,
+        "eval_seeds": [final["seeds"][0], final["seeds"][-1]], "num_demos": dataset.meta.get("num_demos", len(dataset.seeds)), "data_source": spec.source,
         "train_frames": dataset.data.shape[0], "steps": trainer.step, "device": str(device), "processes": dist.world_size,
         "wall_s": {"data": data_done - started, "train": train_done - data_done, "eval": time.perf_counter() - train_done,
                    "total": time.perf_counter() - started},
         "checkpoint": str(trainer.last_checkpoint / "policy"), "config": OmegaConf.to_container(cfg, resolve=True),
     }
+    if suite:  # success per task, per phrasing, for each phrasing set (success_rate: the first set's average)
+        results["instruction_sets"] = {which: {"success_rate": r["success_rate"], "tasks": r["tasks"]} for which, r in by_set.items()}
     write_text_atomic(run_dir / "results.json", json.dumps(results, indent=2))
     logger.close()
     return results

@@ -15,6 +15,7 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Sequence
 
 import torch
 from tensordict import NonTensorStack
@@ -24,7 +25,8 @@ from tqdm import tqdm
 from crl import keys
 from crl.data.dataset import DemoDataset
 from crl.distributed import PRECISIONS, Distributed, autocast
-from crl.evaluation import EVAL_SEED_BASE, evaluate, format_rates
+from crl.envs.tasks import is_suite
+from crl.evaluation import EVAL_SEED_BASE, evaluate, evaluate_suite, format_rates
 from crl.io import recover_directory, replace_directory
 from crl.modules.policy import CompressorVLAPolicy
 from crl.modules.vla import CompressorVLA
@@ -164,10 +166,11 @@ class BCTrainer:
     """
 
     def __init__(self, policy: CompressorVLAPolicy, dataset: DemoDataset, cfg: TrainConfig, *, run_dir, task: str,
-                 seed: int = 0, logger=None, env_kwargs: dict | None = None, eval_processes: int = 1,
+                 tasks: Sequence[str] | None = None, seed: int = 0, logger=None, env_kwargs: dict | None = None, eval_processes: int = 1,
                  buffer=None, normalise: bool = True, loss=None, frozen: torch.nn.Module | None = None,
                  device: torch.device | str = "cpu", dist: Distributed | None = None):
         self.policy, self.dataset, self.cfg, self.task, self.seed = policy, dataset, cfg, task, seed
+        self.tasks = tuple(tasks) if tasks is not None else None  # a suite's tasks evaluated (None: all of them)
         self.env_kwargs, self.eval_processes = env_kwargs or {}, eval_processes
         self.device, self.dist = torch.device(device), dist or Distributed()
         self.dist.check_batch(cfg.batch_size)
@@ -285,6 +288,13 @@ class BCTrainer:
         return self.dist.mean(loss.item())
 
     def evaluate(self, episodes: int, *, stop_on_success: bool, seed: int = EVAL_SEED_BASE) -> dict:
+        if is_suite(self.task):  # every task of the suite, ``episodes`` each
+            result = evaluate_suite(
+                self.policy, self.tasks or self.task, episodes=episodes, seed=seed, replan_interval=self.cfg.replan_interval,
+                stop_on_success=stop_on_success, exclude_seeds=self.dataset.seeds, env_kwargs=self.env_kwargs,
+                num_envs=self.eval_processes,
+            )
+            return {**result, "subgoal_rates": {f"{name}_success": t["success_rate"] for name, t in result["tasks"].items()}}
         return evaluate(
             self.policy, self.task, episodes=episodes, seed=seed, replan_interval=self.cfg.replan_interval,
             stop_on_success=stop_on_success, exclude_seeds=self.dataset.seeds, env_kwargs=self.env_kwargs,

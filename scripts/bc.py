@@ -33,7 +33,13 @@ def main(cfg: DictConfig) -> None:
         return
     first, last = results["eval_seeds"]
     print(f"success rate {results['success_rate']:.1%} over {results['episodes']} episodes (seeds {first}..{last})")
-    print(f"episodes reaching each subgoal: {format_rates(results['subgoal_rates'])}")
+    if "instruction_sets" in results:  # a suite or several phrasings: success per task, for each phrasing set
+        for which, entry in results["instruction_sets"].items():
+            print(f"{which} phrasings: mean success {entry['success_rate']:.1%}")
+            for name, task in entry["tasks"].items():
+                print(f"  {name}: {task['success_rate']:.0%} (reached: {format_rates(task['subgoal_rates'])})")
+    else:
+        print(f"episodes reaching each subgoal: {format_rates(results['subgoal_rates'])}")
     print(f"checkpoint: {results['checkpoint']}")
 
 

@@ -1,13 +1,17 @@
 """Closed-loop evaluation of a checkpoint, with videos and attention maps.
 
     python scripts/rollout_eval.py [checkpoint=DIR] env=PickCube episodes=100 seed=S output=results.json
+    python scripts/rollout_eval.py env=PickBlueCube instructions=heldout   # paraphrases never trained on
+    python scripts/rollout_eval.py env=ColorSuite episodes=50              # every task of a suite, 50 each
 
 Prints a table and writes JSON: success_rate (success at any step), success_at_end, episodes,
 mean_episode_length, policy_latency_ms per chunk, actions_per_s (chunk / latency), visual_tokens,
 FLOPs per chunk and the seeds. Beside the JSON: captioned episode videos (MP4, or GIF with
 video_format=gif: the task's human-view camera beside the policy's own frames, with the step, the
 success and the subgoals reached) and PNGs of the STC / SRC attention over camera frames, for the
-task's instruction and a contrasting one.
+task's instruction and a contrasting one. ``instructions=heldout`` gives the policy the task's held-out
+paraphrases instead of its training phrasings (episodes split evenly over them); a suite reports success
+per task and phrasing (``tasks`` in the JSON) and their mean.
 """
 
 import json
@@ -19,7 +23,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from crl.io import write_text_atomic
 from crl.envs import TASKS, get_task, make_env
-from crl.evaluation import SUCCESS_REPORTED, evaluate, format_rates, policy_env_kwargs
+from crl.envs.tasks import INSTRUCTION_SETS, get_suite, is_suite
+from crl.evaluation import SUCCESS_REPORTED, evaluate, evaluate_suite, format_rates, policy_env_kwargs
 from crl.modules import CompressorVLAPolicy
 from crl.modules.flops import count_macs
 from crl.modules.vla import CONFIG_FILE
@@ -43,30 +48,43 @@ def main(cfg: DictConfig) -> None:
     else:
         checkpoint = newest_checkpoint(Path(hydra.utils.to_absolute_path(cfg.runs_dir)))
         print(f"[rollout_eval] newest checkpoint: {checkpoint}")
+    if cfg.instructions not in INSTRUCTION_SETS:
+        raise ValueError(f"instructions={cfg.instructions!r}; expected one of {list(INSTRUCTION_SETS)}")
+    tasks = get_suite(cfg.env.id, cfg.env.get("tasks"))  # an unknown env, naming the known ones
+    for name in tasks:
+        get_task(name).phrasings(cfg.instructions)  # a task without held-out phrasings, named
     torch.manual_seed(0)
     policy = CompressorVLAPolicy.from_pretrained(checkpoint).eval()
-    task = get_task(cfg.env.id)
+    task = get_task(tasks[0])
+    phrasings = task.phrasings(cfg.instructions)
     env_kwargs = policy_env_kwargs(policy, {k: v for k, v in OmegaConf.to_container(cfg.env, resolve=True).items()
-                                            if k not in ("id", "num_envs", "image_size", "cameras", "ignore_terminations")
+                                            if k not in ("id", "tasks", "num_envs", "image_size", "cameras", "ignore_terminations")
                                             and v is not None})
-    env = make_env(cfg.env.id, image_size=policy.config.vision.image_size, cameras=policy.config.cameras,
+    env = make_env(tasks[0], image_size=policy.config.vision.image_size, cameras=policy.config.cameras,
                    ignore_terminations=cfg.full_episodes, **env_kwargs)
     if env.action_spec.shape[-1] != policy.config.action_dim:
         env.close()
         raise ValueError(f"checkpoint {checkpoint} predicts {policy.config.action_dim}-D actions; "
-                         f"env {cfg.env.id} takes {env.action_spec.shape[-1]}-D actions")
-    if cfg.env.num_envs > 1:  # several simulator processes, each with its own env
-        env.close()
-        env = None
-    result = evaluate(policy, cfg.env.id, episodes=cfg.episodes, seed=cfg.seed, replan_interval=cfg.replan_interval,
-                      stop_on_success=not cfg.full_episodes, env=env, env_kwargs=env_kwargs, record=max(cfg.videos, 1),
-                      num_envs=cfg.env.num_envs)
-    if env is not None:
-        env.close()
+                         f"env {tasks[0]} takes {env.action_spec.shape[-1]}-D actions")
+    common = dict(episodes=cfg.episodes, seed=cfg.seed, replan_interval=cfg.replan_interval,
+                  stop_on_success=not cfg.full_episodes, record=max(cfg.videos, 1))
+    if is_suite(cfg.env.id) or len(phrasings) > 1 or cfg.instructions != "train":
+        env.close()  # per task and phrasing, each block its own env
+        env_kwargs.pop("instruction", None)
+        result = evaluate_suite(policy, tasks if is_suite(cfg.env.id) else cfg.env.id, instructions=cfg.instructions, env_kwargs=env_kwargs,
+                                num_envs=cfg.env.num_envs, **common)
+    else:
+        if cfg.env.num_envs > 1:  # several simulator processes, each with its own env
+            env.close()
+            env = None
+        result = evaluate(policy, cfg.env.id, env=env, env_kwargs=env_kwargs, num_envs=cfg.env.num_envs, **common)
+        if env is not None:
+            env.close()
     macs = count_macs(policy.config, text_tokens=len(policy.model.instructions([task.instruction])[1][0]))
     chunk = policy.config.chunk_size
     report = {
-        "checkpoint": str(checkpoint), "task": cfg.env.id, "instruction": task.instruction,
+        "checkpoint": str(checkpoint), "task": cfg.env.id, "instructions": cfg.instructions,
+        "instruction": phrasings[0] if len(tasks) == 1 and len(phrasings) == 1 else None,
         "success_rate": result["success_rate"], "success_at_end": result["success_at_end"] if cfg.full_episodes else None,
         "success": SUCCESS_REPORTED,
         "subgoal_rates": result["subgoal_rates"],
@@ -76,22 +94,24 @@ def main(cfg: DictConfig) -> None:
         "gflops_per_chunk": 2 * macs["total"] / 1e9, "seeds": result["seeds"],
         "replan_interval": cfg.replan_interval, "success_per_episode": result["success_per_episode"],
     }
+    if "tasks" in result:  # per task and phrasing
+        report["tasks"] = result["tasks"]
     output = Path(hydra.utils.to_absolute_path(cfg.output))
     output.parent.mkdir(parents=True, exist_ok=True)
     media = output.parent / f"{output.stem}_media"
     media.mkdir(exist_ok=True)
-    report["videos"] = [str(write_video(rec, task.instruction, media / f"episode_{i}_seed{rec.seed}.{cfg.video_format}"))
+    report["videos"] = [str(write_video(rec, rec.instruction, media / f"episode_{i}_seed{rec.seed}.{cfg.video_format}"))
                         for i, rec in enumerate(result["recordings"][: cfg.videos])]
     if policy.config.compressor.variant != "none":
-        contrast = cfg.contrast_instruction or next(t.instruction for n, t in TASKS.items() if n != cfg.env.id)
-        first = result["recordings"][0].cameras
+        first = result["recordings"][0]
+        contrast = cfg.contrast_instruction or next(t.instruction for n, t in TASKS.items() if n != tasks[0])
         report["attention_maps"] = []
         for step in cfg.attention_steps:
-            t = min(step, first[policy.config.cameras[0]].shape[0] - 1)
-            frames = {c: first[c][t] for c in policy.config.cameras}
+            t = min(step, first.cameras[policy.config.cameras[0]].shape[0] - 1)
+            frames = {c: first.cameras[c][t] for c in policy.config.cameras}
             report["attention_maps"].append(str(attention_figure(
-                policy, frames, [task.instruction, contrast], media / f"attention_step{t}.png",
-                title=f"{cfg.env.id}, seed {result['seeds'][0]}, step {t}")))
+                policy, frames, [first.instruction, contrast], media / f"attention_step{t}.png",
+                title=f"{tasks[0]}, seed {first.seed}, step {t}")))
     write_text_atomic(output, json.dumps(report, indent=2))
     width = max(len(k) for k in report)
     for key in ("checkpoint", "task", "success_rate", "success_at_end", "episodes", "mean_episode_length",
@@ -100,6 +120,8 @@ def main(cfg: DictConfig) -> None:
         print(f"{key:>{width}}  {value:.4g}" if isinstance(value, float) else f"{key:>{width}}  {value}")
     print(f"{'seeds':>{width}}  {report['seeds'][0]}..{report['seeds'][-1]}")
     print(f"{'subgoals':>{width}}  {format_rates(report['subgoal_rates'])}")
+    for name, entry in report.get("tasks", {}).items():
+        print(f"{name:>{width}}  {entry['success_rate']:.0%}  " + ", ".join(f"{text!r} {rate:.0%}" for text, rate in entry["phrasings"].items()))
     print(f"wrote {output} and {media}/")
 
 

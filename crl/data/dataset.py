@@ -33,7 +33,7 @@ from crl import keys
 from crl.data.demos import DEMO_SOURCES, convert_demos, demo_seeds, expert_demos, plan_demos
 from crl.envs.tasks import get_task, normalise_camera_views
 
-__all__ = ["DemoDatasetSpec", "DemoDataset", "instruction_ids", "build_demo_dataset", "find_larger_cache", "load_demo_dataset"]
+__all__ = ["combine_datasets", "DemoDatasetSpec", "DemoDataset", "instruction_ids", "build_demo_dataset", "find_larger_cache", "load_demo_dataset"]
 
 META_FILE, FRAMES_DIR, EPISODES_DIR, TRAJECTORIES = "meta.json", "frames", "episodes", "trajectories.h5"
 
@@ -139,6 +139,57 @@ class DemoDataset:
     def instruction_texts(self, ids: torch.Tensor) -> list[str]:
         """Row instructions as text, for the policy: ``ids`` -> ``[instructions[i], ...]``."""
         return [self.instructions[i] for i in ids.reshape(-1).tolist()]
+
+
+def combine_datasets(parts: Sequence[tuple[DemoDataset, Sequence[str]]]) -> DemoDataset:
+    """One training set from several tasks' datasets, each row tagged with its own instruction.
+
+    ``parts``: ``(dataset, phrasings)`` per task; the rows of a dataset's episode ``e`` carry
+    ``phrasings[e % len(phrasings)]`` (the phrasings take the episodes in turn). The statistics
+    are those of all rows and all demo actions together, combined exactly from each part's
+    (count, mean, std). Every part must have the same state and action layout.
+
+    Example:
+        >>> suite = combine_datasets([(pick, ["pick up the red cube", "lift the red cube"]), (stack, ["stack ..."])])
+    """
+    if not parts:
+        raise ValueError("combine_datasets needs at least one (dataset, phrasings) part")
+    first = parts[0][0]
+    for dataset, phrasings in parts:
+        if not phrasings or isinstance(phrasings, str):
+            raise ValueError(f"phrasings={phrasings!r} must be a non-empty list of instructions")
+        for key in (keys.STATE_KEY, keys.ACTION_CHUNK_KEY):
+            if dataset.data[key].shape[1:] != first.data[key].shape[1:]:
+                raise ValueError(f"{key} is {tuple(dataset.data[key].shape[1:])} per row in {dataset.meta.get('task')} but "
+                                 f"{tuple(first.data[key].shape[1:])} in {first.meta.get('task')}: one policy needs one layout")
+        if dataset.meta.get("proprio") != first.meta.get("proprio"):
+            raise ValueError(f"proprio entries differ: {dataset.meta.get('proprio')} against {first.meta.get('proprio')}")
+    instructions = list(dict.fromkeys(text for _, phrasings in parts for text in phrasings))
+    rows, episodes = [], 0
+    for dataset, phrasings in parts:
+        ids = instruction_ids(list(phrasings), instructions)
+        data = dataset.data.clone(recurse=False)
+        data[keys.INSTRUCTION_ID_KEY] = ids[data["episode"] % len(ids)]
+        data["episode"] = data["episode"] + episodes  # episode numbers stay unique across the parts
+        episodes += len(dataset.seeds)
+        rows.append(data)
+    data = torch.cat(rows) if len(rows) > 1 else rows[0]
+    stats = {}
+    for name, count in (("state", lambda d: d.data.shape[0]), ("action", lambda d: d.meta["num_steps"])):
+        stats.update(_combined_statistics(name, [(count(d), d.stats[f"{name}_mean"], d.stats[f"{name}_std"]) for d, _ in parts]))
+    seeds = sorted({s for dataset, _ in parts for s in dataset.seeds})
+    meta = {**first.meta, "tasks": [d.meta.get("task") for d, _ in parts], "num_demos": episodes,
+            "num_frames": data.shape[0], "num_steps": sum(d.meta["num_steps"] for d, _ in parts)}
+    return DemoDataset(data=data, instruction=instructions[0], stats=stats, seeds=seeds, meta=meta, instructions=instructions)
+
+
+def _combined_statistics(name: str, parts: Sequence[tuple[int, torch.Tensor, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """Mean and (unbiased) std of the union of groups given as (count, mean, std): the pooled
+    variance, sum((n_i - 1) s_i^2 + n_i (m_i - m)^2) / (N - 1)."""
+    total = sum(n for n, _, _ in parts)
+    mean = sum(n * m for n, m, _ in parts) / total
+    squares = sum((n - 1) * s.pow(2) + n * (m - mean).pow(2) for n, m, s in parts)
+    return {f"{name}_mean": mean, f"{name}_std": (squares / max(total - 1, 1)).sqrt()}
 
 
 def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_procs: int = 2) -> Path:
@@ -325,6 +376,7 @@ def load_demo_dataset(cache: str | os.PathLike, chunk_size: int, proprio: Sequen
     stats = {**statistics("state", state), **statistics("action", all_actions)}
     if kept is not None:  # the entry names the rows hold, for the policy config
         meta = {**meta, "proprio": list(dict.fromkeys(path[-1] for path in kept))}
+    meta = {**meta, "task": meta["spec"]["task"]}
     return DemoDataset(data=data, instruction=meta["instruction"], stats=stats, seeds=meta["seeds"], meta=meta)
 
 

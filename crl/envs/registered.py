@@ -9,16 +9,21 @@ arm's grasp (``is_left_grasped``, ``is_right_grasped``: ManiSkill's contact test
 ``is_obj_placed`` and ``is_right_arm_static``, so evaluation's subgoal rates say how far the
 hand-over got. Success, reward and everything else are ManiSkill's.
 
+The colour suite's tasks (``Pick<Colour>Cube-v1``, ``Stack<Top>On<Base>-v1``): several coloured cubes,
+the instruction names which; see :mod:`crl.envs.color_cubes`.
+
 :func:`register_tasks` runs wherever ManiSkill's tasks are imported (crl's envs, the demo
 recorders' worker processes): registration must happen in each process that makes an env.
 """
 
 from __future__ import annotations
 
+from crl.envs.tasks import color_tasks
+
 __all__ = ["register_tasks", "CRL_TASK_IDS"]
 
 #: the gym ids crl registers
-CRL_TASK_IDS = ("TwoRobotPickCubeGoal-v1",)
+CRL_TASK_IDS = ("TwoRobotPickCubeGoal-v1", *(f"{name}-v1" for name in color_tasks()))
 
 _registered = False
 
@@ -43,4 +48,7 @@ def register_tasks() -> None:
             return {**super().evaluate(), "is_left_grasped": self.left_agent.is_grasping(self.cube),
                     "is_right_grasped": self.right_agent.is_grasping(self.cube)}
 
+    from crl.envs.color_cubes import register_color_tasks
+
+    register_color_tasks()
     _registered = True

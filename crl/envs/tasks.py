@@ -8,9 +8,13 @@ finish, and which cameras to render.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Mapping
+from typing import Mapping, Sequence
 
-__all__ = ["TaskSpec", "TASKS", "get_task", "normalise_camera_views"]
+__all__ = ["TaskSpec", "TASKS", "SUITES", "INSTRUCTION_SETS", "COLORS", "STACK_PAIRS", "get_task", "get_suite",
+           "is_suite", "color_tasks", "normalise_camera_views"]
+
+#: the phrasing sets a task keeps: the ones trained on, and paraphrases kept for evaluation only
+INSTRUCTION_SETS = ("train", "heldout")
 
 #: PickCube's base camera aimed at the cube's spawn area with a narrower field of view. ManiSkill's
 #: default view (fov 90 degrees, aimed 10 cm behind the spawn area) shows the 4 cm cube as ~2 px at
@@ -110,6 +114,9 @@ class TaskSpec:
         demo_source: where ``scripts/bc.py`` takes demos from by default (``data.source``):
             ``"planner"`` (ManiSkill's motion planner + conversion) or ``"expert"`` (crl's scripted
             expert, :mod:`crl.experts`), chosen per task by measured BC success.
+        paraphrases: more training phrasings of ``instruction`` (demo episodes take them in turn).
+        heldout_instructions: phrasings never trained on (other verbs, word order, synonyms),
+            for evaluation with ``instructions=heldout``; disjoint from the training ones.
 
     The two-robot tasks register ``panda_wristcam`` arms only; crl defaults them to ``panda``
     (same kinematics, no wrist cameras to render: ~3x faster on the CPU renderer). Override
@@ -126,13 +133,35 @@ class TaskSpec:
     camera_views: Mapping[str, Mapping] = field(default_factory=dict)
     proprio: tuple[str, ...] | None = None
     demo_source: str = "planner"
+    paraphrases: tuple[str, ...] = ()
+    heldout_instructions: tuple[str, ...] = ()
 
     def __post_init__(self):
         object.__setattr__(self, "camera_views", normalise_camera_views(self.camera_views, self.cameras))
+        for name in ("paraphrases", "heldout_instructions"):
+            value = getattr(self, name)
+            if isinstance(value, str) or not all(isinstance(t, str) and t.strip() for t in value):
+                raise ValueError(f"{name}={value!r} must be a list of non-empty instruction strings")
+            object.__setattr__(self, name, tuple(value))
         if self.proprio is not None:
             if isinstance(self.proprio, str) or not all(isinstance(n, str) for n in self.proprio):
                 raise ValueError(f"proprio={self.proprio!r} must be a list of state entry names, e.g. ['qpos', 'tcp_pose']")
             object.__setattr__(self, "proprio", tuple(self.proprio))
+
+    @property
+    def instructions(self) -> tuple[str, ...]:
+        """The training phrasings: ``instruction`` first, then ``paraphrases``."""
+        return (self.instruction, *self.paraphrases)
+
+    def phrasings(self, which: str = "train") -> tuple[str, ...]:
+        """``"train"``: :attr:`instructions`; ``"heldout"``: :attr:`heldout_instructions`."""
+        if which not in INSTRUCTION_SETS:
+            raise ValueError(f"instructions={which!r}; expected one of {list(INSTRUCTION_SETS)}")
+        if which == "heldout":
+            if not self.heldout_instructions:
+                raise ValueError(f"{self.env_id} has no held-out instructions (TaskSpec.heldout_instructions)")
+            return self.heldout_instructions
+        return self.instructions
 
     def with_overrides(self, **overrides) -> TaskSpec:
         """A copy with some fields replaced; unknown field names are an error."""
@@ -220,6 +249,78 @@ TASKS: dict[str, TaskSpec] = {
 }
 
 
+#: -- The colour suite (crl/envs/color_cubes.py): three coloured cubes, only the instruction names the one
+#: to pick (or the two to stack). Colour names here, RGBA there.
+COLORS = ("red", "green", "blue", "yellow")
+#: ``(top, base)`` of the stacking tasks
+STACK_PAIRS = (("red", "yellow"), ("blue", "green"))
+#: held-out colour words: never in a training phrasing
+COLOR_SYNONYMS = {"red": "crimson", "green": "emerald", "blue": "azure", "yellow": "golden"}
+#: the colour tasks' proprio: no is_grasped (it would say which cube is held), goal_pos in both families
+COLOR_PROPRIO = ("qpos", "tcp_pose", "goal_pos")
+
+
+def _title(word: str) -> str:
+    return word[0].upper() + word[1:]
+
+
+def color_tasks() -> dict[str, tuple[str, ...]]:
+    """crl task name -> the colours it names, e.g. ``"PickBlueCube": ("blue",)`` (the cube to pick) and
+    ``"StackRedOnYellow": ("red", "yellow")`` (top, then base). Each one's ManiSkill id is ``<name>-v1``."""
+    return {**{f"Pick{_title(c)}Cube": (c,) for c in COLORS},
+            **{f"Stack{_title(a)}On{_title(b)}": (a, b) for a, b in STACK_PAIRS}}
+
+
+def _color_tasks() -> dict[str, TaskSpec]:
+    tasks = {}
+    for c in COLORS:
+        tasks[f"Pick{_title(c)}Cube"] = TaskSpec(
+            env_id=f"Pick{_title(c)}Cube-v1",
+            instruction=f"pick up the {c} cube and move it to the goal",
+            paraphrases=(f"lift the {c} cube to the goal",),
+            heldout_instructions=(f"grab the {COLOR_SYNONYMS[c]} block and bring it to the target",
+                                  f"to the goal, carry the {c} box"),
+            max_episode_steps=100, camera_views=PICK_CUBE_VIEW, proprio=COLOR_PROPRIO, demo_source="expert",
+        )
+    for a, b in STACK_PAIRS:
+        tasks[f"Stack{_title(a)}On{_title(b)}"] = TaskSpec(
+            env_id=f"Stack{_title(a)}On{_title(b)}-v1",
+            instruction=f"stack the {a} cube on the {b} cube",
+            paraphrases=(f"put the {a} cube on top of the {b} cube",),
+            heldout_instructions=(f"place the {COLOR_SYNONYMS[a]} block onto the {COLOR_SYNONYMS[b]} one",
+                                  f"onto the {b} box, set the {a} box"),
+            max_episode_steps=100, camera_views=PICK_CUBE_VIEW, proprio=COLOR_PROPRIO, demo_source="expert",
+        )
+    return tasks
+
+
+TASKS.update(_color_tasks())
+
+#: suite name -> its tasks; ``scripts/bc.py env=<suite>`` trains one policy on all of them
+SUITES: dict[str, tuple[str, ...]] = {"ColorSuite": tuple(color_tasks())}
+
+
+def is_suite(name: str) -> bool:
+    return name in SUITES
+
+
+def get_suite(name: str, tasks: Sequence[str] | None = None) -> tuple[str, ...]:
+    """The task names of suite ``name`` (a task name gives itself alone); ``tasks`` picks some of
+    a suite's tasks (each must belong to it), e.g. to train on a subset."""
+    if name not in SUITES:
+        get_task(name)  # an unknown name fails here, naming the known ones
+        if tasks is not None:
+            raise ValueError(f"env.tasks={list(tasks)} picks tasks of a suite; {name} is a task (suites: {sorted(SUITES)})")
+        return (name,)
+    if tasks is None:
+        return SUITES[name]
+    tasks = tuple(tasks)
+    unknown = [t for t in tasks if t not in SUITES[name]]
+    if not tasks or unknown:
+        raise ValueError(f"env.tasks={list(tasks)}: expected some of {name}'s tasks {list(SUITES[name])}")
+    return tasks
+
+
 def get_task(name: str, **overrides) -> TaskSpec:
     """The registered task ``name``, with optional field overrides.
 
@@ -230,5 +331,5 @@ def get_task(name: str, **overrides) -> TaskSpec:
         50
     """
     if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; known tasks: {sorted(TASKS)}")
+        raise ValueError(f"unknown task {name!r}; known tasks: {sorted(TASKS)}, suites: {sorted(SUITES)}")
     return TASKS[name].with_overrides(**overrides) if overrides else TASKS[name]

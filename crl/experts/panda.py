@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import torch
 
+from crl.envs.tasks import color_tasks
+
 __all__ = ["EXPERT_CONTROL_MODE", "PandaExpert", "PickCubeExpert", "StackCubeExpert", "PushCubeExpert"]
 
 #: the control mode every Panda expert acts in
@@ -109,7 +111,8 @@ class PickCubeExpert(PandaExpert):
         >>> action = expert(env._env)  # env: a crl ManiSkillEnv("PickCube")
     """
 
-    env_ids = ("PickCube-v1",)
+    #: the colour suite's pick tasks point ``base.cube`` at the named cube (crl/envs/color_cubes.py)
+    env_ids = ("PickCube-v1", *(f"{n}-v1" for n in color_tasks() if n.startswith("Pick")))
 
     def act(self, base) -> torch.Tensor:
         tcp = self.tcp(base)
@@ -125,7 +128,8 @@ class StackCubeExpert(PandaExpert):
     Success needs A on B, A static and A released, so after the release the gripper opens and lifts away.
     """
 
-    env_ids = ("StackCube-v1",)
+    #: the colour suite's stacking tasks point ``cubeA`` / ``cubeB`` at the named top / base cube
+    env_ids = ("StackCube-v1", *(f"{n}-v1" for n in color_tasks() if n.startswith("Stack")))
     #: A's centre this far above B's when stacked (two 2 cm half-sizes)
     STACK_HEIGHT = 0.04
 

@@ -305,3 +305,56 @@ class TestTwoArmDemos:
             env.close()
         assert success[-1] and not any(success[:-1])
         assert ds.instruction == "with both arms, bring the red cube to the goal"
+
+
+def _part(task: str, episodes: int, rows_per_episode: int, seed: int) -> "DemoDataset":
+    """A dataset of random rows (as load_demo_dataset lays them out) with its own statistics."""
+    from tensordict import TensorDict
+
+    from crl import keys
+    from crl.data.dataset import DemoDataset, statistics
+
+    g = torch.Generator().manual_seed(seed)
+    n = episodes * rows_per_episode
+    data = TensorDict({
+        keys.STATE_KEY: torch.randn(n, 5, generator=g) * (seed + 1), keys.ACTION_CHUNK_KEY: torch.randn(n, 8, 4, generator=g),
+        keys.ACTION_IS_PAD_KEY: torch.zeros(n, 8, dtype=torch.bool),
+        "episode": torch.arange(episodes).repeat_interleave(rows_per_episode), "step": torch.arange(n) % rows_per_episode,
+    }, batch_size=[n])
+    actions = torch.randn(3 * n, 4, generator=g) + seed  # every demo step's action (more than the rendered rows)
+    stats = {**statistics("state", data[keys.STATE_KEY]), **statistics("action", actions)}
+    part = DemoDataset(data=data, instruction=f"{task} it", stats=stats, seeds=list(range(episodes)),
+                       meta={"task": task, "num_steps": 3 * n, "proprio": ["qpos"]})
+    part.actions = actions  # for the test's own reference statistics
+    return part
+
+
+class TestCombineDatasets:
+    def test_rows_carry_their_phrasing_and_statistics_are_exact(self):
+        from crl import keys
+        from crl.data.dataset import combine_datasets, statistics
+
+        a, b = _part("pick", 4, 3, seed=0), _part("stack", 2, 5, seed=1)
+        combined = combine_datasets([(a, ["pick it", "lift it"]), (b, ["stack it"])])
+        assert combined.instructions == ["pick it", "lift it", "stack it"]
+        assert combined.data.shape[0] == 12 + 10
+        texts = combined.instruction_texts(combined.data[keys.INSTRUCTION_ID_KEY])
+        assert texts[:12] == ["pick it"] * 3 + ["lift it"] * 3 + ["pick it"] * 3 + ["lift it"] * 3  # episodes in turn
+        assert texts[12:] == ["stack it"] * 10
+        assert combined.data["episode"].unique().tolist() == list(range(6))  # unique across the parts
+        state = statistics("state", torch.cat([a.data[keys.STATE_KEY], b.data[keys.STATE_KEY]]))
+        action = statistics("action", torch.cat([a.actions, b.actions]))
+        for name, value in {**state, **action}.items():
+            torch.testing.assert_close(combined.stats[name], value, rtol=1e-5, atol=1e-5)
+        assert combined.meta["tasks"] == ["pick", "stack"] and combined.meta["num_steps"] == 36 + 30
+
+    def test_layouts_must_match(self):
+        from crl import keys
+        from crl.data.dataset import combine_datasets
+
+        a, b = _part("pick", 2, 2, seed=0), _part("stack", 2, 2, seed=1)
+        b.data[keys.STATE_KEY] = torch.zeros(4, 7)
+        with pytest.raises(ValueError, match=r"observation.*is \(7,\) per row in stack but \(5,\) in pick"):
+            combine_datasets([(a, ["a"]), (b, ["b"])])
+        with pytest.raises(ValueError, match="must be a non-empty list"):
+            combine_datasets([(a, "pick it")])

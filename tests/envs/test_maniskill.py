@@ -10,6 +10,7 @@ from crl.envs import TASKS, ManiSkillEnv, get_task, make_env
 from crl.envs.vulkan import configure_vulkan
 
 IMAGE = 32  # small frames keep the suite fast; the renderer's cost barely depends on size
+SLOW_SPEC_CHECKS = {"PegInsertionSide", "PickRedCube", "PickGreenCube", "PickYellowCube", "StackBlueOnGreen"}
 
 
 @pytest.fixture(scope="module")
@@ -41,8 +42,10 @@ def motion_planned_actions(seed: int) -> list[torch.Tensor]:
 
 
 class TestManiSkillEnv:
-    @pytest.mark.parametrize("task", [pytest.param(t, marks=pytest.mark.slow) if t == "PegInsertionSide" else t for t in sorted(TASKS)])
-    def test_check_env_specs_rgb(self, task):  # PegInsertionSide (two cameras, wrist-camera arm: 26 s) in the slow tier
+    # in the slow tier: PegInsertionSide (two cameras, wrist-camera arm: 26 s) and the colour tasks beyond one
+    # per family (tests/envs/test_color_cubes.py checks every one's scene)
+    @pytest.mark.parametrize("task", [pytest.param(t, marks=pytest.mark.slow) if t in SLOW_SPEC_CHECKS else t for t in sorted(TASKS)])
+    def test_check_env_specs_rgb(self, task):
         env = ManiSkillEnv(task, image_size=IMAGE)
         try:
             check_env_specs(env, seed=0)

@@ -58,8 +58,10 @@ class TestPandaExperts:
     def test_every_task_but_pegs_has_an_expert(self):
         from crl.envs import TASKS
 
-        assert sorted(EXPERTS) == ["PickCube-v1", "PushCube-v1", "StackCube-v1", "TwoRobotPickCube-v1", "TwoRobotPickCubeGoal-v1",
-                                   "TwoRobotStackCube-v1"]
+        from crl.envs.tasks import color_tasks
+
+        assert sorted(EXPERTS) == sorted(["PickCube-v1", "PushCube-v1", "StackCube-v1", "TwoRobotPickCube-v1",
+                                          "TwoRobotPickCubeGoal-v1", "TwoRobotStackCube-v1", *(f"{n}-v1" for n in color_tasks())])
         assert [name for name, task in TASKS.items() if task.env_id not in EXPERTS] == ["PegInsertionSide"]
 
     def test_bad_arguments(self):
@@ -69,7 +71,7 @@ class TestPandaExperts:
             PickCubeExpert(gain=0)
         env = ManiSkillEnv("PushCube", obs_mode="state")
         try:
-            with pytest.raises(ValueError, match=r"PickCubeExpert solves \['PickCube-v1'\], not PushCube-v1"):
+            with pytest.raises(ValueError, match=r"PickCubeExpert solves \['PickCube-v1', 'PickRedCube-v1', .*\], not PushCube-v1"):
                 PickCubeExpert()(env._env)
         finally:
             env.close()

@@ -1,0 +1,124 @@
+"""The colour suite's tasks: only the instruction names the cube, success only for the named one."""
+
+import pytest
+import torch
+
+from crl import keys
+from crl.envs import ManiSkillEnv, get_task
+from crl.envs.tasks import COLORS, SUITES, TASKS, color_tasks, get_suite
+from crl.experts import make_expert
+
+SUITE = SUITES["ColorSuite"]
+
+
+def _pose(base, cube, xyz):
+    from mani_skill.utils.structs.pose import Pose
+
+    cube.set_pose(Pose.create_from_pq(torch.tensor([xyz], dtype=torch.float32)))
+
+
+@pytest.fixture(scope="module")
+def pick_blue():
+    env = ManiSkillEnv("PickBlueCube", obs_mode="state")
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def stack_red_on_yellow():
+    env = ManiSkillEnv("StackRedOnYellow", obs_mode="state")
+    yield env
+    env.close()
+
+
+class TestRegistry:
+    def test_suite_lists_every_colour_task(self):
+        assert SUITE == tuple(color_tasks())
+        assert [n for n in SUITE if n.startswith("Pick")] == [f"Pick{c.title()}Cube" for c in COLORS]
+        assert get_suite("ColorSuite") == SUITE and get_suite("PickCube") == ("PickCube",)
+        with pytest.raises(ValueError, match="unknown task 'NoSuite'.*suites: \\['ColorSuite'\\]"):
+            get_suite("NoSuite")
+
+    def test_heldout_phrasings_are_disjoint_from_training_ones(self):
+        training = {text for task in TASKS.values() for text in task.instructions}
+        for name in SUITE:
+            task = get_task(name)
+            assert len(task.instructions) >= 2 and len(task.heldout_instructions) >= 2
+            assert not set(task.heldout_instructions) & training, name
+            assert task.phrasings("heldout") == task.heldout_instructions
+        with pytest.raises(ValueError, match="PickCube-v1 has no held-out instructions"):
+            get_task("PickCube").phrasings("heldout")
+        with pytest.raises(ValueError, match="instructions='test'; expected one of"):
+            get_task("PickCube").phrasings("test")
+
+    def test_every_task_shares_one_layout(self):
+        specs = [get_task(n) for n in SUITE]
+        for field in ("proprio", "cameras", "camera_views", "control_mode", "robot_uids"):
+            assert len({repr(getattr(s, field)) for s in specs}) == 1, field
+
+
+class TestScene:
+    def test_named_colours_always_shown_others_vary_and_seeds_repeat(self, pick_blue):
+        base, shown = pick_blue._env.unwrapped, []
+        for seed in range(12):
+            pick_blue.set_seed(seed)
+            pick_blue.reset()
+            shown.append(tuple(base.shown_colors))
+            on_table = [c for c, cube in base.cubes.items() if float(cube.pose.p[0, 2]) > 0]
+            assert sorted(on_table) == sorted(base.shown_colors) and len(on_table) == 3
+            xy = torch.stack([base.cubes[c].pose.p[0, :2] for c in on_table])
+            assert torch.pdist(xy).min() >= 0.07 - 1e-4
+        assert all("blue" in s for s in shown) and len({frozenset(s) for s in shown}) > 1
+        pick_blue.set_seed(3)
+        pick_blue.reset()
+        assert tuple(base.shown_colors) == shown[3]
+
+    def test_pick_success_only_for_the_named_cube(self, pick_blue):
+        base = pick_blue._env.unwrapped
+        pick_blue.set_seed(0)
+        pick_blue.reset()
+        goal = base.goal_site.pose.p[0].tolist()
+        other = next(c for c in base.shown_colors if c != "blue")
+        _pose(base, base.cubes[other], goal)
+        info = base.evaluate()
+        assert not bool(info["is_obj_placed"]) and not bool(info["success"])
+        _pose(base, base.cubes["blue"], goal)
+        assert bool(base.evaluate()["is_obj_placed"])
+
+    def test_stack_success_only_for_the_named_pair(self, stack_red_on_yellow):
+        base = stack_red_on_yellow._env.unwrapped
+        stack_red_on_yellow.set_seed(0)
+        stack_red_on_yellow.reset()
+        other = next(c for c in base.shown_colors if c not in ("red", "yellow"))
+        yellow = base.cubes["yellow"].pose.p[0].tolist()
+        _pose(base, base.cubes[other], [yellow[0], yellow[1], yellow[2] + 0.04])  # the wrong cube on the base
+        assert not bool(base.evaluate()["is_cubeA_on_cubeB"])
+        _pose(base, base.cubes[other], [0.0, 0.3, 0.02])
+        _pose(base, base.cubes["red"], [yellow[0], yellow[1], yellow[2] + 0.04])
+        assert bool(base.evaluate()["is_cubeA_on_cubeB"])
+
+    def test_goal_pos_is_observed_in_both_families(self, pick_blue, stack_red_on_yellow):
+        for env in (pick_blue, stack_red_on_yellow):
+            base = env._env.unwrapped
+            assert base._get_obs_extra(base.evaluate())["goal_pos"].shape == (1, 3)
+
+
+class TestExperts:
+    @pytest.mark.parametrize("name", [n if n in ("PickBlueCube", "StackRedOnYellow") else pytest.param(n, marks=pytest.mark.slow)
+                                      for n in SUITE])
+    def test_expert_solves_the_named_task(self, name):
+        task = get_task(name)
+        env, expert = ManiSkillEnv(name, obs_mode="state"), make_expert(task.env_id)
+        try:
+            for seed in (1_000_000, 1_000_001):
+                env.set_seed(seed)
+                td, done = env.reset(), False
+                for _ in range(task.max_episode_steps):
+                    td = env.step(td.set(keys.ACTION_KEY, expert(env._env).float()))["next"]
+                    if td[keys.SUCCESS_KEY].item():
+                        done = True
+                        break
+                assert done, f"{name} expert failed on seed {seed}"
+                assert not bool(env._env.unwrapped.evaluate()["is_other_grasped"])
+        finally:
+            env.close()
