@@ -102,7 +102,7 @@ def main(cfg: DictConfig) -> None:
     media.mkdir(exist_ok=True)
     report["videos"] = [str(write_video(rec, rec.instruction, media / f"episode_{i}_seed{rec.seed}.{cfg.video_format}"))
                         for i, rec in enumerate(result["recordings"][: cfg.videos])]
-    if policy.config.compressor.variant != "none":
+    if policy.config.compressor.spec.attention:  # the variant returns attention maps
         first = result["recordings"][0]
         contrast = cfg.contrast_instruction or next(t.instruction for n, t in TASKS.items() if n != tasks[0])
         report["attention_maps"] = []

@@ -10,27 +10,19 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+
+from crl.modules.variants import VARIANTS, CompressorVariant, get_variant
 
 __all__ = ["VARIANTS", "CompressorConfig", "VisionConfig", "LLMConfig", "PolicyConfig"]
 
-#: The paper's compressor configurations (Table 2). ``stc_only``/``src_only`` keep one pathway
-#: (32 / 128 tokens for 2 images at paper scale); ``none`` is the OpenVLA-OFT MLP projector.
-VARIANTS: dict[str, dict[str, Any]] = {
-    "stc_src": dict(stc=True, stc_guided=True, src=True, src_guidance="add"),
-    "stc_src_film": dict(stc=True, stc_guided=True, src=True, src_guidance="film"),
-    "no_guidance": dict(stc=True, stc_guided=False, src=True, src_guidance=None),
-    "stc_only": dict(stc=True, stc_guided=True, src=False, src_guidance=None),
-    "src_only": dict(stc=False, stc_guided=False, src=True, src_guidance="add"),
-    "none": dict(stc=False, stc_guided=False, src=False, src_guidance=None),
-}
 VISION_BACKBONES = ("conv", "dinov2", "siglip")
 FINETUNE = ("auto", "full", "lora", "frozen")
 
 
 @dataclass
 class CompressorConfig:
-    """Which compressor, with k global queries (STC) and w x w windows (SRC)."""
+    """Which compressor (a name in :data:`crl.modules.variants.VARIANTS`), with k global queries
+    (STC) and w x w windows (SRC)."""
 
     variant: str = "stc_src"
     k: int = 16
@@ -38,25 +30,20 @@ class CompressorConfig:
     num_heads: int = 8
 
     def __post_init__(self):
-        if self.variant not in VARIANTS:
-            raise ValueError(f"unknown compressor variant {self.variant!r}; expected one of {sorted(VARIANTS)}")
+        get_variant(self.variant)  # an unknown name, listing the registered ones
         if self.k < 1:
             raise ValueError(f"compressor.k={self.k} must be >= 1")
         if self.w < 1:
             raise ValueError(f"compressor.w={self.w} must be >= 1")
 
     @property
-    def flags(self) -> dict[str, Any]:
-        return VARIANTS[self.variant]
+    def spec(self) -> CompressorVariant:
+        """The registered variant: its builder, token count and attention maps."""
+        return get_variant(self.variant)
 
     def tokens_per_image(self, grid: tuple[int, int]) -> int:
         """``k + (H/w)(W/w)`` for ``stc_src``; the single-path variants keep one term; ``none``: ``H*W``."""
-        height, width = grid
-        if self.variant == "none":
-            return height * width
-        if self.flags["src"] and (height % self.w or width % self.w):
-            raise ValueError(f"compressor.w={self.w}: the window size must divide the patch grid {height}x{width}")
-        return self.k * self.flags["stc"] + self.flags["src"] * (height // self.w) * (width // self.w)
+        return self.spec.tokens(grid, self)
 
 
 @dataclass

@@ -103,8 +103,8 @@ class CompressorVLAEncoder(TensorDictModuleBase):
         self.in_keys = [(*keys.IMAGE_KEY, c) for c in model.config.cameras] + [keys.INSTRUCTION_KEY]
         self.out_keys = [keys.VISUAL_TOKENS_KEY]
         if return_attention:
-            variant = model.config.compressor.flags
-            self.out_keys += [keys.STC_ATTENTION_KEY] * variant["stc"] + [keys.SRC_ATTENTION_KEY] * variant["src"]
+            maps = model.config.compressor.spec.attention
+            self.out_keys += [keys.STC_ATTENTION_KEY] * ("stc" in maps) + [keys.SRC_ATTENTION_KEY] * ("src" in maps)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch_shape = tensordict.batch_size

@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from crl.io import replace_directory
-from crl.modules.compressor import MLPProjector, SemanticTaskCompressor, SpatialRefinementCompressor, TokenCompressor
+from crl.modules.compressor import MLPProjector
 from crl.modules.config import PolicyConfig
 from crl.modules.heads import L1RegressionActionHead, ProprioProjector
 from crl.modules.language import InstructionTokenizer, load_tokenizer, masked_mean
@@ -62,13 +62,7 @@ class CompressorVLA(nn.Module):
 
         self.vision_tower = _build_vision(vis_cfg, _load_pretrained)
         dim, grid = self.vision_tower.dim, self.vision_tower.grid
-        flags = comp_cfg.flags
-        if comp_cfg.variant == "none":
-            self.compressor = None
-        else:
-            stc = SemanticTaskCompressor(dim, width, comp_cfg.k, comp_cfg.num_heads, flags["stc_guided"]) if flags["stc"] else None
-            src = SpatialRefinementCompressor(dim, width, comp_cfg.w, comp_cfg.num_heads, flags["src_guidance"]) if flags["src"] else None
-            self.compressor = TokenCompressor(stc, src)
+        self.compressor = comp_cfg.spec.build(dim, width, comp_cfg)  # None: every patch through the projector
         self.multi_modal_projector = MLPProjector(dim, width)
         self.tokens_per_image = comp_cfg.tokens_per_image(grid)
 

@@ -48,6 +48,35 @@ class TestCompressorVLAPolicy:
         assert out[keys.ACTION_CHUNK_KEY].shape == (3, 4, 4)
         assert torch.equal(out[keys.ACTION_KEY], out[keys.ACTION_CHUNK_KEY][:, 0])
 
+    def test_a_new_variant_is_one_registry_entry(self, tmp_path):
+        """A contributor's variant: registered once, it builds, counts its tokens, returns its attention
+        maps, and saves and reloads; bad registrations are refused."""
+        from crl.modules.compressor import SemanticTaskCompressor, TokenCompressor
+        from crl.modules.variants import register_variant
+
+        register_variant("stc_unguided_only", attention=("stc",), description="STC without the instruction, no SRC",
+                         build=lambda dim, lang, c: TokenCompressor(SemanticTaskCompressor(dim, lang, c.k, c.num_heads, False), None),
+                         tokens=lambda grid, c: c.k)
+        try:
+            policy = CompressorVLAPolicy(config("stc_unguided_only", compressor={"variant": "stc_unguided_only", "k": 6,
+                                                                                  "num_heads": 4}), return_attention=True)
+            out = policy(batch())
+            assert out[keys.VISUAL_TOKENS_KEY].shape == (3, 6, 128) and policy.config.visual_tokens == 6
+            assert keys.STC_ATTENTION_KEY in out.keys(True) and keys.SRC_ATTENTION_KEY not in out.keys(True)
+            a = policy.encoder(batch(instruction=PICK))[keys.VISUAL_TOKENS_KEY]
+            b = policy.encoder(batch(instruction=PUSH))[keys.VISUAL_TOKENS_KEY]
+            assert torch.allclose(a, b)  # unguided, as registered
+            again = CompressorVLAPolicy.from_pretrained(policy.save_pretrained(tmp_path / "p"))
+            assert again.config.compressor.variant == "stc_unguided_only"
+            with pytest.raises(ValueError, match="'stc_unguided_only' is already registered"):
+                register_variant("stc_unguided_only", build=None, tokens=None)
+        finally:
+            VARIANTS.pop("stc_unguided_only")
+        with pytest.raises(ValueError, match="attention=\\['xyz'\\] names \\['xyz'\\]"):
+            register_variant("bad", build=None, tokens=None, attention=("xyz",))
+        with pytest.raises(ValueError, match="unknown compressor variant 'stc_unguided_only'; expected one of"):
+            config("stc_unguided_only")
+
     def test_two_cameras_concatenate(self):
         policy = CompressorVLAPolicy(config(cameras=["base_camera", "hand_camera"]))
         td = batch()

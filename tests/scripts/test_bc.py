@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from crl.envs import get_task
 from crl.modules import CompressorVLAPolicy
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -71,6 +72,40 @@ class TestBCScript:
         assert corrected.returncode == 0, corrected.stderr[-3000:]
         rounds = json.loads((tmp_path / "correct" / "results.json").read_text())
         assert rounds["correction_rows"] == 24 and rounds["rounds"][-1]["collected"] == 24
+
+    @pytest.mark.slow  # ~5 minutes alone: two tasks' expert demos, training, and evaluation on 2 phrasing sets
+    def test_suite_smoke_run_and_heldout_evaluation(self, tmp_path):
+        """One policy on two colour tasks, every row with its own phrasing; evaluated per task, on training
+        phrasings and held-out paraphrases; then rollout_eval.py with instructions=heldout."""
+        run, tasks = tmp_path / "run", ["PickBlueCube", "StackRedOnYellow"]
+        result = bc("env=ColorSuite", f"env.tasks=[{','.join(tasks)}]", "+experiment=smoke", "data.num_demos=2",
+                    f"data.dir={tmp_path / 'data'}", f"checkpoint_dir={run}", "logger.backend=csv", timeout=900)
+        assert result.returncode == 0, result.stderr[-3000:]
+        results = json.loads((run / "results.json").read_text())
+        assert results["task"] == "ColorSuite" and results["num_demos"] == 2
+        assert len(results["instruction"]) == 4  # two training phrasings per task
+        for which in ("train", "heldout"):
+            entry = results["instruction_sets"][which]
+            assert sorted(entry["tasks"]) == sorted(tasks)
+            assert entry["tasks"]["PickBlueCube"]["episodes"] == 2 and "is_other_grasped" in entry["tasks"]["PickBlueCube"]["subgoal_rates"]
+        heldout = results["instruction_sets"]["heldout"]["tasks"]["PickBlueCube"]["phrasings"]
+        assert sorted(heldout) == sorted(get_task("PickBlueCube").heldout_instructions)
+        assert "PickBlueCube_success" in (run / "history.csv").read_text()  # in-training evaluation per task
+        out = tmp_path / "eval.json"
+        evaluation = subprocess.run([sys.executable, str(ROOT / "scripts" / "rollout_eval.py"), f"checkpoint={run}",
+                                     "env=PickBlueCube", "instructions=heldout", "episodes=2", f"output={out}", "videos=1",
+                                     "attention_steps=[0]"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+        assert evaluation.returncode == 0, evaluation.stderr[-3000:]
+        report = json.loads(out.read_text())
+        assert report["episodes"] == 2 and report["instructions"] == "heldout"
+        assert sorted(report["tasks"]["PickBlueCube"]["phrasings"]) == sorted(get_task("PickBlueCube").heldout_instructions)
+        assert len(report["videos"]) == 1
+
+    def test_a_task_subset_of_a_suite_is_checked_before_any_work(self, tmp_path):
+        result = bc("env=ColorSuite", "env.tasks=[PickBlueCube,PickCube]", "+experiment=smoke", f"checkpoint_dir={tmp_path}",
+                    f"data.dir={tmp_path / 'data'}", timeout=120)
+        assert result.returncode != 0 and "env.tasks=['PickBlueCube', 'PickCube']: expected some of ColorSuite's tasks" in result.stderr
+        assert not (tmp_path / "data").exists()
 
     def test_an_unknown_env_through_the_script(self, tmp_path):
         """Hydra's own refusal, as a user meets it (the other bad values: TestCheckConfig, in-process)."""
