@@ -134,6 +134,7 @@ class TestDemoAndCorrectionReplay:
 
 
 class TestDAgger:
+    @pytest.mark.slow  # 43 s: two DAgger rounds, interrupted and resumed
     def test_rounds_run_and_resume_with_their_buffer(self, dataset, tmp_path):
         cfg = CorrectionConfig(rounds=2, frames_per_round=12, steps_per_round=2, eval_episodes=0, capacity=100)
         train = TrainConfig(batch_size=4, log_every=1)

@@ -101,6 +101,7 @@ class TestParameterGroups:
 
 
 class TestDataParallel:
+    @pytest.mark.slow  # 43 s: two gloo processes against one
     def test_two_processes_take_the_one_process_steps(self, smoke_cache, tmp_path):
         """2 ranks x 8 rows = 1 rank x 16 rows: the same global batches (same sampler seed on every rank),
         gradients averaged by DDP over the two halves, on rows without padded steps (the worker's note)

@@ -14,6 +14,7 @@ def policy():
 
 
 class TestEvaluate:
+    @pytest.mark.slow  # 37 s: the same episodes twice, once rendering the human view
     def test_same_policy_and_seed_same_episodes_with_or_without_the_human_view(self, policy):
         runs = [evaluate(policy, "PickCube", episodes=1, seed=1000007, record=1, progress=False, human_view=human,
                          env_kwargs=dict(max_episode_steps=12)) for human in (True, False)]
@@ -39,6 +40,7 @@ class TestEvaluate:
         with pytest.raises(ValueError, match="evaluate got an env and num_envs=2"):
             evaluate(policy, "PickCube", episodes=2, env=object(), num_envs=2, progress=False)
 
+    @pytest.mark.slow  # 66 s: one process against two spawned ones
     def test_several_processes_give_the_single_process_results(self, policy):
         kwargs = dict(episodes=3, seed=1000010, record=3, human_view=False, progress=False, env_kwargs=dict(max_episode_steps=6))
         single = evaluate(policy, "PickCube", **kwargs)

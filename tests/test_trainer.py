@@ -23,6 +23,7 @@ def make_trainer(cache, run_dir, *, compressor=None, task="PickCube", device="cp
 
 
 class TestBCTrainer:
+    @pytest.mark.slow  # 37 s (test_overfits_a_fixed_batch keeps learning in the fast tier)
     def test_loss_falls_on_a_small_dataset(self, smoke_cache, tmp_path):
         trainer = make_trainer(smoke_cache, tmp_path, batch_size=32, random_shift=0, lr=1e-3, steps=150)
         losses = [trainer.train_step() for _ in range(120)]

@@ -73,6 +73,7 @@ class TestRolloutEval:
         result = rollout_eval(f"checkpoint={tmp_path}/nope", "episodes=1")
         assert result.returncode != 0 and f"{tmp_path}/nope holds no policy: expected a policy directory" in result.stderr
 
+    @pytest.mark.slow  # 29 s: trains a policy for another action size first
     def test_action_size_mismatch_names_both(self, tmp_path):
         policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=8, proprio_dim=29)
         path = policy.save_pretrained(tmp_path / "bimanual")
