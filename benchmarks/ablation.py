@@ -1,0 +1,155 @@
+"""The paper's ablation table (Tables 2 and 3) measured on the colour suite, one training budget for every row.
+
+    python benchmarks/ablation.py                                   # the six variants at k=16, w=2
+    python benchmarks/ablation.py --variants stc_src no_guidance    # some of them (split a sweep over invocations)
+    python benchmarks/ablation.py --sweep                           # and the k and w sweeps of Table 3 (stc_src)
+    python benchmarks/ablation.py --steps 200 --demos 12 --episodes 4 --tasks PickBlueCube StackRedOnYellow  # a quick look
+
+Each row is ``scripts/bc.py env=ColorSuite compressor=<variant> [compressor.k=K compressor.w=W]`` with the same
+``data.num_demos``, ``train.steps`` and ``eval.episodes`` (per task), in ``<runs>/<row>``. A row whose run wrote
+``results.json`` is read, not retrained; an interrupted one resumes from its last checkpoint (bc.py does), so an
+interrupted sweep continues where it stopped. Every row shares the suite's demo caches (built once).
+
+Columns, as the paper's: success per task and on average (training phrasings), the average on held-out
+paraphrases and its drop, visual tokens per step, MACs per chunk at CPU scale (this policy) and at paper
+scale (the same compressor on the openvla_oft_7b config, tera-MACs as the paper's thop counts), and the
+measured policy latency per chunk of the final evaluation. Writes ``<out>.json`` and ``<out>.md`` (atomically)
+after every row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from crl.envs.tasks import SUITES  # noqa: E402
+from crl.io import write_text_atomic  # noqa: E402
+from crl.modules.factory import load_config_group, policy_config  # noqa: E402
+from crl.modules.flops import count_macs  # noqa: E402
+
+VARIANTS = ("stc_src", "stc_src_film", "no_guidance", "stc_only", "src_only", "none")
+#: Table 3's sweeps on stc_src: k at w=2, w at k=16
+SWEEP = (("stc_src", 8, 2), ("stc_src", 32, 2), ("stc_src", 16, 4), ("stc_src", 16, 8))
+
+
+def row_name(variant: str, k: int, w: int) -> str:
+    return variant if (k, w) == (16, 2) else f"{variant}-k{k}-w{w}"
+
+
+def train_row(variant: str, k: int, w: int, args, run: Path) -> dict:
+    """The row's results.json: read if the run finished, else bc.py trains (or resumes) and evaluates."""
+    results = run / "results.json"
+    if results.is_file():
+        print(f"[ablation] {run.name}: finished earlier, reading {results}", flush=True)
+        return json.loads(results.read_text())
+    overrides = [f"env={args.suite}", f"compressor={variant}", f"compressor.k={k}", f"compressor.w={w}",
+                 f"data.num_demos={args.demos}", f"train.steps={args.steps}", f"eval.episodes={args.episodes}",
+                 f"train.eval_episodes={args.train_eval_episodes}", f"seed={args.seed}", f"checkpoint_dir={run}",
+                 f"data.dir={args.data}", "logger.backend=csv", "eval.instructions=[train,heldout]"]
+    if args.tasks:
+        overrides.append(f"env.tasks=[{','.join(args.tasks)}]")
+    if args.steps < 500:  # a quick look: warm up and checkpoint within the budget
+        overrides += [f"train.warmup_steps={max(1, args.steps // 10)}", f"train.checkpoint_every={max(1, args.steps // 2)}",
+                      f"train.log_every={max(1, args.steps // 10)}", f"train.eval_every={args.steps}"]
+    print(f"[ablation] {run.name}: python scripts/bc.py {' '.join(overrides)}", flush=True)
+    started = time.perf_counter()
+    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "bc.py"), *overrides], cwd=ROOT)
+    if done.returncode != 0:
+        raise SystemExit(f"[ablation] {run.name} failed (exit {done.returncode}); rerun the same command to resume it")
+    print(f"[ablation] {run.name}: {time.perf_counter() - started:.0f} s", flush=True)
+    return json.loads(results.read_text())
+
+
+def paper_scale_tmacs(variant: str, k: int, w: int) -> float:
+    """Tera-MACs per chunk after the vision encoder (the paper's convention, scripts/flops.py) at paper scale."""
+    config = policy_config(load_config_group("model", "openvla_oft_7b"), {**load_config_group("compressor", variant), "k": k, "w": w})
+    macs = count_macs(config)
+    return (macs["total"] - macs["vision"]) / 1e12
+
+
+def summarise(variant: str, k: int, w: int, results: dict) -> dict:
+    from crl.modules import CompressorVLAPolicy
+
+    sets = results["instruction_sets"]
+    policy = CompressorVLAPolicy.from_pretrained(results["checkpoint"])
+    macs = count_macs(policy.config)
+    train, heldout = sets["train"], sets.get("heldout")
+    return {
+        "row": row_name(variant, k, w), "variant": variant, "k": k, "w": w,
+        "success": {task: entry["success_rate"] for task, entry in train["tasks"].items()},
+        "mean_success": train["success_rate"],
+        "heldout_success": heldout["success_rate"] if heldout else None,
+        "heldout_drop": (train["success_rate"] - heldout["success_rate"]) if heldout else None,
+        "visual_tokens": results["visual_tokens"],
+        "cpu_gmacs_per_chunk": macs["total"] / 1e9, "cpu_llm_gmacs_per_chunk": macs["llm"] / 1e9,
+        "paper_tmacs_per_chunk": paper_scale_tmacs(variant, k, w),
+        "latency_ms_per_chunk": results["policy_latency_ms"],
+        "episodes_per_task": next(iter(train["tasks"].values()))["episodes"],
+        "steps": results["steps"], "num_demos": results["num_demos"], "seed": results["config"]["seed"],
+        "wall_s": results["wall_s"], "run": str(Path(results["checkpoint"]).parents[1]),
+    }
+
+
+def markdown(rows: list[dict], budget: str) -> str:
+    tasks = list(rows[0]["success"]) if rows else []
+    head = ["row", *tasks, "mean", "held-out", "drop", "tokens", "CPU GMACs", "paper TMACs", "latency ms"]
+    lines = [f"Budget: {budget}.", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    pct = lambda v: "-" if v is None else f"{100 * v:.0f}%"  # noqa: E731
+    for r in rows:
+        cells = [r["row"], *(pct(r["success"].get(t)) for t in tasks), pct(r["mean_success"]), pct(r["heldout_success"]),
+                 "-" if r["heldout_drop"] is None else f"{100 * r['heldout_drop']:+.0f}", str(r["visual_tokens"]),
+                 f"{r['cpu_gmacs_per_chunk']:.3f}", f"{r['paper_tmacs_per_chunk']:.2f}", f"{r['latency_ms_per_chunk']:.1f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), help=f"some of {list(VARIANTS)} (registered variants)")
+    parser.add_argument("--sweep", action="store_true", help="add Table 3's k and w sweeps of stc_src")
+    parser.add_argument("--suite", default="ColorSuite")
+    parser.add_argument("--tasks", nargs="+", default=None, help="some of the suite's tasks (default: all)")
+    parser.add_argument("--demos", type=int, default=400, help="demos in all, split evenly over the tasks")
+    parser.add_argument("--steps", type=int, default=6000, help="training steps, the same for every row")
+    parser.add_argument("--episodes", type=int, default=50, help="final evaluation episodes per task and phrasing set")
+    parser.add_argument("--train-eval-episodes", type=int, default=0, help="in-training evaluation episodes per task (0: none)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "ablation")
+    parser.add_argument("--data", type=Path, default=ROOT / "data")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "ablation")
+    args = parser.parse_args(argv)
+
+    from crl.modules.variants import VARIANTS as REGISTERED
+
+    unknown = [v for v in args.variants if v not in REGISTERED]
+    if unknown:
+        parser.error(f"--variants {unknown}: expected some of {sorted(REGISTERED)}")
+    if args.suite not in SUITES:
+        parser.error(f"--suite {args.suite!r}: expected one of {sorted(SUITES)}")
+    for name in ("demos", "steps", "episodes"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name}={getattr(args, name)} must be >= 1")
+    rows = [(v, 16, 2) for v in args.variants] + (list(SWEEP) if args.sweep else [])
+    budget = (f"{args.demos} demos over {'the suite' if not args.tasks else ', '.join(args.tasks)}, {args.steps} steps "
+              f"(batch 64), {args.episodes} held-out episodes per task and phrasing set, seed {args.seed}")
+    out = {"budget": budget, "suite": args.suite, "rows": []}
+    for variant, k, w in rows:
+        results = train_row(variant, k, w, args, args.runs / row_name(variant, k, w))
+        out["rows"].append(summarise(variant, k, w, results))
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(args.out.with_suffix(".json"), json.dumps(out, indent=2))
+        write_text_atomic(args.out.with_suffix(".md"), markdown(out["rows"], budget))
+    print(markdown(out["rows"], budget))
+    print(f"wrote {args.out.with_suffix('.json')} and {args.out.with_suffix('.md')}")
+    return out
+
+
+if __name__ == "__main__":
+    main()

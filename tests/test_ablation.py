@@ -1,0 +1,42 @@
+"""benchmarks/ablation.py: every row trained with one budget through bc.py, read back on a second run."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def benchmark():
+    spec = importlib.util.spec_from_file_location("ablation", ROOT / "benchmarks" / "ablation.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bad_arguments_before_any_work(benchmark, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        benchmark.main(["--variants", "stc_src", "nope", "--runs", str(tmp_path / "runs")])
+    assert "--variants ['nope']: expected some of" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        benchmark.main(["--steps", "0", "--runs", str(tmp_path / "runs")])
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.slow  # ~5 minutes: one task's demos, two variants trained 4 steps and evaluated on 2 phrasing sets
+def test_two_rows_then_resume_reads_them(benchmark, tmp_path, capsys):
+    argv = ["--variants", "stc_src", "none", "--tasks", "PickBlueCube", "--demos", "1", "--steps", "4", "--episodes", "2",
+            "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"), "--out", str(tmp_path / "ablation")]
+    out = benchmark.main(argv)
+    rows = {r["row"]: r for r in out["rows"]}
+    assert sorted(rows) == ["none", "stc_src"]
+    assert rows["stc_src"]["visual_tokens"] == 32 and rows["none"]["visual_tokens"] == 64
+    assert rows["stc_src"]["paper_tmacs_per_chunk"] < 0.5 * rows["none"]["paper_tmacs_per_chunk"]
+    assert rows["stc_src"]["heldout_success"] is not None and rows["stc_src"]["episodes_per_task"] == 2
+    assert json.loads((tmp_path / "ablation.json").read_text())["rows"] == json.loads(json.dumps(out["rows"]))
+    assert "| stc_src |" in (tmp_path / "ablation.md").read_text()
+    again = benchmark.main(argv)  # finished rows are read, not retrained
+    assert "finished earlier" in capsys.readouterr().out and again["rows"] == out["rows"]
