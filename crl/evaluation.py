@@ -253,7 +253,8 @@ def evaluate_suite(
     phrasings trained on; ``"heldout"``: paraphrases never trained on, :attr:`TaskSpec.heldout_instructions`)
     in contiguous blocks of seeds from ``seed``, the env giving the policy that phrasing. With
     ``num_envs > 1`` every (task, phrasing) block runs in one pool of spawned simulator processes.
-    Other keyword arguments go to :func:`evaluate` (``stop_on_success``, ``exclude_seeds``, ...).
+    Other keyword arguments go to :func:`evaluate` (``stop_on_success``, ``exclude_seeds``, ...);
+    ``record=N`` records the first N episodes over all blocks.
 
     Returns:
         what :func:`evaluate` returns, each rate the mean over the tasks (``subgoal_rates``: one task's
@@ -273,8 +274,11 @@ def evaluate_suite(
         phrasings = get_task(task).phrasings(instructions)
         bounds = [round(i * episodes / len(phrasings)) for i in range(len(phrasings) + 1)]
         blocks += [(task, text, seed + a, b - a) for text, a, b in zip(phrasings, bounds, bounds[1:]) if b > a]
-    jobs = [dict(task=task, episodes=n, seed=first, env_kwargs={**env_kwargs, "instruction": text}, **kwargs)
-            for task, text, first, n in blocks]
+    to_record, jobs = kwargs.pop("record", 0), []
+    for task, text, first, n in blocks:  # the first ``record`` episodes are recorded, wherever their block runs
+        jobs.append(dict(task=task, episodes=n, seed=first, env_kwargs={**env_kwargs, "instruction": text},
+                         record=min(n, to_record), **kwargs))
+        to_record -= jobs[-1]["record"]
     if num_envs == 1 or len(jobs) == 1:
         parts = [evaluate(policy, progress=False, **job) for job in tqdm(jobs, desc=f"evaluating on {name}")]
     else:
@@ -288,7 +292,7 @@ def evaluate_suite(
                                   desc=f"evaluating on {name} in {min(num_envs, len(jobs))} processes"))
     summary = {}
     for task in tasks:
-        mine = [(text, part) for (name, text, _, _), part in zip(blocks, parts) if name == task]
+        mine = [(text, part) for (block_task, text, _, _), part in zip(blocks, parts) if block_task == task]
         n = sum(part["episodes"] for _, part in mine)
         weighted = lambda key: sum(part[key] * part["episodes"] for _, part in mine) / n  # noqa: E731
         summary[task] = {

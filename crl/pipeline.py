@@ -232,8 +232,7 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path, dist: Distributed | None =
     suite = is_suite(cfg.env.id) or sets != ["train"] or len(task.instructions) > 1
     if suite:  # per task and phrasing set: success on each, and on average
         by_set = {which: evaluate_suite(policy, suite_tasks(cfg), instructions=which, **common) for which in sets}
-        final = by_set[sets[0]]
-        final.update(success_at_end=None, subgoal_rates={}, mean_episode_length=None)
+        final = by_set[sets[0]]  # its rates are the tasks' means; subgoal_rates: a suite's success per task
     else:
         final = evaluate(policy, cfg.env.id, **common)
     write_history_csv(trainer.history, run_dir / "history.csv")
