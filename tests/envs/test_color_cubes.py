@@ -122,3 +122,16 @@ class TestExperts:
                 assert not bool(env._env.unwrapped.evaluate()["is_other_grasped"])
         finally:
             env.close()
+
+
+def test_every_task_and_suite_has_its_env_config():
+    """`env=<Name>` needs configs/env/<Name>.yaml: every registered task and suite has one, naming itself."""
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    root = Path(__file__).resolve().parents[2] / "configs" / "env"
+    for name in [*TASKS, *SUITES]:
+        path = root / f"{name}.yaml"
+        assert path.is_file(), f"no {path}"
+        assert OmegaConf.load(path).id == name

@@ -1,0 +1,16 @@
+# crl's colour task PickGreenCube (crl/envs/color_cubes.py; one of the ColorSuite) on the CPU simulator. Fields are crl.envs.make_env / ManiSkillEnv arguments;
+# null keeps the task's registered setting (crl/envs/tasks.py: instruction, control mode,
+# episode limit, cameras, robot).
+id: PickGreenCube
+num_envs: 1
+obs_mode: rgb
+image_size: 128
+cameras: null
+control_mode: null
+max_episode_steps: null
+robot_uids: null
+camera_views: null  # {camera: {fov: radians, eye: [x,y,z], target: [x,y,z]}}; null: the task's (crl/envs/tasks.py)
+proprio: null       # state entries read, e.g. [qpos, tcp_pose, goal_pos]; null: the task's (crl/envs/tasks.py)
+instruction: null
+reward_mode: null
+ignore_terminations: false
