@@ -6,9 +6,10 @@
     python benchmarks/ablation.py --steps 200 --demos 12 --episodes 4 --tasks PickBlueCube StackRedOnYellow  # a quick look
 
 Each row is ``scripts/bc.py env=ColorSuite compressor=<variant> [compressor.k=K compressor.w=W]`` with the same
-``data.num_demos``, ``train.steps`` and ``eval.episodes`` (per task), in ``<runs>/<row>``. A row whose run wrote
-``results.json`` is read, not retrained; an interrupted one resumes from its last checkpoint (bc.py does), so an
-interrupted sweep continues where it stopped. Every row shares the suite's demo caches (built once).
+``data.num_demos``, ``train.steps`` and ``eval.episodes`` (per task), in ``<runs>/budget-<hash>/<row>`` (the hash
+names the budget, so another budget never reuses these rows). A row whose run wrote ``results.json`` is read, not
+retrained; an interrupted one resumes from its last checkpoint (bc.py does), so an interrupted sweep continues where
+it stopped. Every row shares the suite's demo caches (built once).
 
 Columns, as the paper's: success per task and on average (training phrasings), the average on held-out
 paraphrases and its drop, visual tokens per step, MACs per chunk at CPU scale (this policy) and at paper
@@ -20,6 +21,7 @@ after every row.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import subprocess
 import sys
@@ -41,6 +43,14 @@ SWEEP = (("stc_src", 8, 2), ("stc_src", 32, 2), ("stc_src", 16, 4), ("stc_src", 
 
 def row_name(variant: str, k: int, w: int) -> str:
     return variant if (k, w) == (16, 2) else f"{variant}-k{k}-w{w}"
+
+
+def budget_key(args) -> str:
+    """A short hash of everything the rows share (suite, tasks, demos, steps, episodes, seed): rows live in
+    ``<runs>/<budget>/<row>``, so a run with another budget never reads or resumes these."""
+    fields = {"suite": args.suite, "tasks": args.tasks, "demos": args.demos, "steps": args.steps,
+              "episodes": args.episodes, "train_eval_episodes": args.train_eval_episodes, "seed": args.seed}
+    return hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:8]
 
 
 def train_row(variant: str, k: int, w: int, args, run: Path) -> dict:
@@ -141,7 +151,7 @@ def main(argv=None) -> dict:
               f"(batch 64), {args.episodes} held-out episodes per task and phrasing set, seed {args.seed}")
     out = {"budget": budget, "suite": args.suite, "rows": []}
     for variant, k, w in rows:
-        results = train_row(variant, k, w, args, args.runs / row_name(variant, k, w))
+        results = train_row(variant, k, w, args, args.runs / f"budget-{budget_key(args)}" / row_name(variant, k, w))
         out["rows"].append(summarise(variant, k, w, results))
         args.out.parent.mkdir(parents=True, exist_ok=True)
         write_text_atomic(args.out.with_suffix(".json"), json.dumps(out, indent=2))

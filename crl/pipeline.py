@@ -140,6 +140,9 @@ def demo_specs(cfg: DictConfig) -> list[DemoDatasetSpec]:
     """One demo spec per task of the config's env (a suite: every task, ``data.num_demos`` split
     evenly over them, rounded up). The tasks of one policy must render and act alike."""
     tasks = suite_tasks(cfg)
+    if len(tasks) > 1 and cfg.data.demo_path:
+        raise ValueError(f"data.demo_path={cfg.data.demo_path} with env={cfg.env.id}: one trajectory file cannot be the "
+                         f"demos of {len(tasks)} tasks; a suite's demos come from each task's source")
     per_task = -(-cfg.data.num_demos // len(tasks))
     specs = [demo_spec(cfg, task=task, num_demos=per_task) for task in tasks]
     for spec in specs[1:]:

@@ -218,6 +218,7 @@ class BCTrainer:
                 "history": self.history,
                 "config": asdict(self.cfg),
                 "task": self.task,
+                "tasks": list(self.tasks) if self.tasks is not None else None,
                 "rng": {"torch": torch.get_rng_state(), "python": random.getstate(), "sampler": self.generator.get_state()},
             },
             staging / TRAINER_STATE,
@@ -243,6 +244,9 @@ class BCTrainer:
         state = load_trainer_state(self.last_checkpoint / TRAINER_STATE)
         if state.get("task", self.task) != self.task:
             raise ValueError(f"{self.last_checkpoint} is a checkpoint of task {state['task']}, not {self.task}: use another checkpoint_dir")
+        if state.get("tasks") and self.tasks is not None and tuple(state["tasks"]) != self.tasks:
+            raise ValueError(f"{self.last_checkpoint} was trained on {self.task}'s tasks {state['tasks']}, not {list(self.tasks)} "
+                             "(env.tasks): use another checkpoint_dir")
         self.policy.model.load_state_dict(loaded.state_dict())  # into this run's tensors, on its device
         # the vocabulary the weights were trained with, whatever the default tokenizer is today
         self.policy.model.tokenizer, self.policy.model.instructions = loaded.tokenizer, loaded.instructions

@@ -22,6 +22,7 @@ from crl import keys
 from crl.correction import REPLAY_MODES, CorrectionConfig, DAgger, plot_rounds, write_rounds_csv
 from crl.distributed import resolve_device
 from crl.envs import get_task
+from crl.envs.tasks import get_suite, is_suite
 from crl.evaluation import SUCCESS_REPORTED, evaluate, format_rates
 from crl.io import write_text_atomic
 from crl.loggers import make_logger
@@ -33,6 +34,8 @@ from crl.pipeline import behaviour_cloning, check_config, eval_env_kwargs, load_
 def main(cfg: DictConfig) -> None:
     started = time.perf_counter()
     run_dir = Path(hydra.utils.to_absolute_path(cfg.checkpoint_dir))
+    if is_suite(cfg.env.id):  # before any work
+        raise ValueError(f"env={cfg.env.id} is a suite: correct.py corrects one task at a time (env=<one of {list(get_suite(cfg.env.id))}>)")
     task = get_task(cfg.env.id)
     check_config(cfg, script="correct.py")
     if not cfg.init:  # the BC run it makes first

@@ -68,7 +68,11 @@ def main(cfg: DictConfig) -> None:
                          f"env {tasks[0]} takes {env.action_spec.shape[-1]}-D actions")
     common = dict(episodes=cfg.episodes, seed=cfg.seed, replan_interval=cfg.replan_interval,
                   stop_on_success=not cfg.full_episodes, record=max(cfg.videos, 1))
-    if is_suite(cfg.env.id) or len(phrasings) > 1 or cfg.instructions != "train":
+    if cfg.env.get("instruction") is not None and (is_suite(cfg.env.id) or cfg.instructions != "train"):
+        env.close()
+        raise ValueError(f"env.instruction={cfg.env.instruction!r} gives every episode one instruction: leave instructions="
+                         f"{cfg.instructions} and suites aside (or drop env.instruction to evaluate the task's phrasings)")
+    if cfg.env.get("instruction") is None and (is_suite(cfg.env.id) or len(phrasings) > 1 or cfg.instructions != "train"):
         env.close()  # per task and phrasing, each block its own env
         env_kwargs.pop("instruction", None)
         result = evaluate_suite(policy, tasks if is_suite(cfg.env.id) else cfg.env.id, instructions=cfg.instructions, env_kwargs=env_kwargs,
@@ -104,7 +108,7 @@ def main(cfg: DictConfig) -> None:
                         for i, rec in enumerate(result["recordings"][: cfg.videos])]
     if policy.config.compressor.spec.attention:  # the variant returns attention maps
         first = result["recordings"][0]
-        contrast = cfg.contrast_instruction or next(t.instruction for n, t in TASKS.items() if n != tasks[0])
+        contrast = cfg.contrast_instruction or next(t.instruction for t in TASKS.values() if t.instruction != first.instruction)
         report["attention_maps"] = []
         for step in cfg.attention_steps:
             t = min(step, first.cameras[policy.config.cameras[0]].shape[0] - 1)

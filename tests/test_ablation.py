@@ -40,3 +40,14 @@ def test_two_rows_then_resume_reads_them(benchmark, tmp_path, capsys):
     assert "| stc_src |" in (tmp_path / "ablation.md").read_text()
     again = benchmark.main(argv)  # finished rows are read, not retrained
     assert "finished earlier" in capsys.readouterr().out and again["rows"] == out["rows"]
+    budgets = list((tmp_path / "runs").iterdir())
+    assert len(budgets) == 1 and sorted(p.name for p in budgets[0].iterdir()) == ["none", "stc_src"]
+
+
+def test_another_budget_never_reuses_rows(benchmark):
+    from argparse import Namespace
+
+    budget = dict(suite="ColorSuite", tasks=None, demos=1, steps=4, episodes=50, train_eval_episodes=0, seed=0)
+    assert benchmark.budget_key(Namespace(**budget)) == benchmark.budget_key(Namespace(**budget))
+    for change in (dict(steps=5), dict(demos=2), dict(tasks=["PickBlueCube"]), dict(seed=1)):
+        assert benchmark.budget_key(Namespace(**{**budget, **change})) != benchmark.budget_key(Namespace(**budget)), change

@@ -67,3 +67,36 @@ class TestEvaluate:
         assert policy_env_kwargs(policy, {"max_episode_steps": 3}) == {"proprio": ["qpos", "tcp_pose"], "max_episode_steps": 3}
         result = evaluate(policy, "PickCube", episodes=1, seed=1000003, progress=False, env_kwargs=dict(max_episode_steps=3))
         assert result["episodes"] == 1  # the env built a 16-entry state: the task's 20-entry one fails the policy's size check
+
+
+class TestEvaluateSuite:
+    def test_blocks_seeds_phrasings_and_means(self, monkeypatch):
+        """The arithmetic around evaluate: each task's episodes split over its phrasings in contiguous seed
+        blocks, the env told each phrasing, the first `record` episodes recorded over all blocks, and the
+        per-task and mean rates weighted by episodes. (evaluate itself is exercised with the real simulator above.)"""
+        import crl.evaluation as evaluation
+        from crl.envs import get_task
+
+        calls = []
+
+        def fake(policy, task, *, episodes, seed, env_kwargs, record=0, progress=True, **kwargs):
+            calls.append(dict(task=task, episodes=episodes, seed=seed, instruction=env_kwargs["instruction"], record=record))
+            wins = [s % 2 == 0 for s in range(seed, seed + episodes)] if task == "PickBlueCube" else [False] * episodes
+            return {"success_rate": sum(wins) / episodes, "success_at_end": 0.0, "episodes": episodes, "mean_episode_length": 10.0,
+                    "policy_latency_ms": 1.0, "seeds": list(range(seed, seed + episodes)), "success_per_episode": wins,
+                    "flags_per_episode": [{"success": w} for w in wins], "recordings": [f"rec{seed + i}" for i in range(record)]}
+
+        monkeypatch.setattr(evaluation, "evaluate", fake)
+        policy = type("P", (), {"config": type("C", (), {"camera_views": None, "proprio": None})()})()
+        result = evaluation.evaluate_suite(policy, ["PickBlueCube", "StackRedOnYellow"], episodes=5, instructions="heldout",
+                                           seed=100, record=3)
+        blue = get_task("PickBlueCube").heldout_instructions
+        assert [(c["task"], c["seed"], c["episodes"], c["instruction"]) for c in calls[:2]] == [
+            ("PickBlueCube", 100, 2, blue[0]), ("PickBlueCube", 102, 3, blue[1])]
+        assert [c["record"] for c in calls] == [2, 1, 0, 0] and result["recordings"] == ["rec100", "rec101", "rec102"]
+        assert result["tasks"]["PickBlueCube"]["success_rate"] == 3 / 5  # seeds 100, 102, 104
+        assert result["tasks"]["PickBlueCube"]["phrasings"] == {blue[0]: 0.5, blue[1]: 2 / 3}
+        assert result["success_rate"] == (3 / 5 + 0) / 2 and result["episodes"] == 10
+        assert result["subgoal_rates"] == {"PickBlueCube_success": 3 / 5, "StackRedOnYellow_success": 0.0}
+        with pytest.raises(ValueError, match="episodes=0 must be >= 1"):
+            evaluation.evaluate_suite(policy, "ColorSuite", episodes=0)

@@ -1,7 +1,9 @@
 """The compressor variants: name -> how to build it and how many tokens it makes per image.
 
 Every ablation of the paper (Table 2) is one entry here and one ``configs/compressor/<name>.yaml``;
-a new variant is the same::
+a new variant is the same: a ``register_variant`` call at the end of this module (so every process
+has it: the spawned evaluation workers and ``from_pretrained`` in a new process import this module,
+not your script) and its YAML::
 
     from crl.modules.variants import register_variant
     from crl.modules.compressor import SemanticTaskCompressor, TokenCompressor
@@ -14,7 +16,9 @@ a new variant is the same::
         description="STC without the instruction, no SRC",
     )
 
-then ``python scripts/bc.py compressor=stc_unguided_only`` with a YAML naming it. ``build`` returns a
+then ``python scripts/bc.py compressor=stc_unguided_only`` with ``configs/compressor/stc_unguided_only.yaml``
+naming it (``variant: stc_unguided_only``, ``k``, ``w``, ``num_heads``). A registration made elsewhere
+lives only in the process that made it (the tests register one for the duration of a test). ``build`` returns a
 module called as ``module(patches (B, N, D), grid, L_pooled (B, lang_dim), need_weights)`` that returns
 a :class:`~crl.modules.compressor.CompressorOutput`, or ``None`` for no compression (OpenVLA-OFT's MLP
 projector over every patch).

@@ -165,6 +165,23 @@ class TestCheckConfig:
             check_config(cfg, script="bc.py")
         assert not (tmp_path / "data").exists()
 
+    @pytest.mark.parametrize(
+        "overrides,message",
+        [
+            (["env=ColorSuite", "data.demo_path=/nonexistent/demos.h5"], "one trajectory file cannot be the demos of 6 tasks"),
+            (["eval.instructions=[train,test]"], "eval.instructions=['train', 'test']; expected some of ['train', 'heldout']"),
+            (["eval.instructions=heldout"], "PickCube-v1 has no held-out instructions"),
+            (["env=ColorSuite", "env.tasks=[]"], "env.tasks=[]: expected some of ColorSuite's tasks"),
+        ],
+    )
+    def test_bad_suite_settings(self, overrides, message, tmp_path):
+        from crl.pipeline import check_config
+
+        cfg = compose_bc("+experiment=smoke", *overrides, f"checkpoint_dir={tmp_path}", f"data.dir={tmp_path / 'data'}")
+        with pytest.raises(ValueError, match=re.escape(message)):
+            check_config(cfg, script="bc.py")
+        assert not (tmp_path / "data").exists()
+
     @pytest.mark.parametrize("script", ["bc", "correct"])
     def test_a_checkpoint_dir_under_a_file_before_hydra_makes_its_run_dir(self, script, tmp_path):
         """The configs' Hydra callback, run as Hydra runs it before creating ``<checkpoint_dir>/hydra``."""
