@@ -272,25 +272,22 @@ def color_tasks() -> dict[str, tuple[str, ...]]:
 
 
 def _color_tasks() -> dict[str, TaskSpec]:
+    shared = dict(max_episode_steps=100, camera_views=PICK_CUBE_VIEW, proprio=COLOR_PROPRIO, demo_source="expert")
     tasks = {}
-    for c in COLORS:
-        tasks[f"Pick{_title(c)}Cube"] = TaskSpec(
-            env_id=f"Pick{_title(c)}Cube-v1",
-            instruction=f"pick up the {c} cube and move it to the goal",
-            paraphrases=(f"lift the {c} cube to the goal",),
-            heldout_instructions=(f"grab the {COLOR_SYNONYMS[c]} block and bring it to the target",
-                                  f"to the goal, carry the {c} box"),
-            max_episode_steps=100, camera_views=PICK_CUBE_VIEW, proprio=COLOR_PROPRIO, demo_source="expert",
-        )
-    for a, b in STACK_PAIRS:
-        tasks[f"Stack{_title(a)}On{_title(b)}"] = TaskSpec(
-            env_id=f"Stack{_title(a)}On{_title(b)}-v1",
-            instruction=f"stack the {a} cube on the {b} cube",
-            paraphrases=(f"put the {a} cube on top of the {b} cube",),
-            heldout_instructions=(f"place the {COLOR_SYNONYMS[a]} block onto the {COLOR_SYNONYMS[b]} one",
-                                  f"onto the {b} box, set the {a} box"),
-            max_episode_steps=100, camera_views=PICK_CUBE_VIEW, proprio=COLOR_PROPRIO, demo_source="expert",
-        )
+    for name, named in color_tasks().items():  # one list of names, here and in crl/envs/color_cubes.py
+        if name.startswith("Pick"):
+            (c,) = named
+            phrasings = dict(instruction=f"pick up the {c} cube and move it to the goal",
+                             paraphrases=(f"lift the {c} cube to the goal",),
+                             heldout_instructions=(f"grab the {COLOR_SYNONYMS[c]} block and bring it to the target",
+                                                   f"to the goal, carry the {c} box"))
+        else:
+            a, b = named
+            phrasings = dict(instruction=f"stack the {a} cube on the {b} cube",
+                             paraphrases=(f"put the {a} cube on top of the {b} cube",),
+                             heldout_instructions=(f"place the {COLOR_SYNONYMS[a]} block onto the {COLOR_SYNONYMS[b]} one",
+                                                   f"onto the {b} box, set the {a} box"))
+        tasks[name] = TaskSpec(env_id=f"{name}-v1", **phrasings, **shared)
     return tasks
 
 
