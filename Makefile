@@ -23,8 +23,8 @@ $(STAMP): pyproject.toml
 		echo "[setup] no GPU: installing the CPU build torch==2.13.0 first (so nothing pulls a CUDA build)"; \
 		$(PY) -m pip install -q torch==2.13.0; \
 	fi
-	@echo "[setup] installing crl and its dependencies (pip install -e .[test])"
-	@$(PY) -m pip install -q -e ".[test]"
+	@echo "[setup] installing crl and its dependencies (pip install -e .[test,text])"
+	@$(PY) -m pip install -q -e ".[test,text]"
 	@touch $@
 	@echo "[setup] python environment ready"
 

@@ -87,7 +87,7 @@ def paper_schedule(optimizer: torch.optim.Optimizer, cfg: TrainConfig) -> torch.
 #: field leaves learned tokens and embeddings undecayed (timm's ``no_weight_decay``, nanoGPT)
 NO_DECAY = ("queries", "film", "position", "norm")
 #: the pretrained backbones' modules, which ``optim.backbone_lr`` applies to
-BACKBONES = ("language_model.", "vision_tower.backbones.")
+BACKBONES = ("language_model.", "vision_tower.backbones.", "text_encoder.model.")
 
 
 def parameter_groups(model: torch.nn.Module, *, lr: float, weight_decay: float, backbone_lr: float | None = None) -> list[dict]:

@@ -13,6 +13,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from crl.modules.config import PolicyConfig
+from crl.modules.text import resolve_text_encoder
 from crl.modules.vla import CompressorVLA
 
 __all__ = ["count_macs"]
@@ -32,6 +33,8 @@ def count_macs(config: PolicyConfig, text_tokens: int = 20) -> dict[str, float]:
     """
     config = copy.deepcopy(config)
     config.llm.finetune = config.vision.finetune = "frozen"
+    text_macs = _text_encoder_macs(config, text_tokens) if config.text_encoder.enabled else 0.0
+    config.text_encoder = type(config.text_encoder)()  # the LLM's embeddings in its place: the same token count
     with torch.device("meta"):
         model = CompressorVLA(config)
         size = config.vision.image_size
@@ -45,5 +48,22 @@ def count_macs(config: PolicyConfig, text_tokens: int = 20) -> dict[str, float]:
     macs = {part: sum(by_module.get(f"CompressorVLA.{name}", {}).values()) / 2 for part, name in PARTS.items()}
     macs["total"] = total / 2
     macs["head"] = macs["total"] - sum(macs[p] for p in PARTS)  # action head, proprio projector
+    macs["text_encoder_per_instruction"] = text_macs  # not in total: frozen, it runs once per distinct instruction
     macs["llm_tokens"] = 1 + model.tokens_per_image * len(config.cameras) + (config.proprio_dim > 0) + text_tokens + config.chunk_size * config.action_dim
     return macs
+
+
+def _text_encoder_macs(config: PolicyConfig, text_tokens: int) -> float:
+    """MACs of one pass of a pretrained text encoder over ``text_tokens`` tokens, on random weights
+    of its architecture (on the CPU: its attention-mask code reads values, which meta tensors lack)."""
+    from transformers import AutoConfig
+
+    from crl.modules.text import build_text_model
+
+    text = config.text_encoder
+    hf_config = text.hf_config or AutoConfig.from_pretrained(resolve_text_encoder(text.pretrained)).to_dict()
+    model = build_text_model(None, hf_config).eval()
+    ids = torch.ones(1, text_tokens, dtype=torch.long)
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        model(input_ids=ids, attention_mask=torch.ones_like(ids))
+    return counter.get_total_flops() / 2

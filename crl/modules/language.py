@@ -74,7 +74,8 @@ def load_tokenizer(path: str | None) -> PreTrainedTokenizerBase:
 class InstructionTokenizer:
     """Tokenise a batch of instructions into right-padded ids and a mask, with a per-text cache.
 
-    No special tokens: the policy places BOS itself, at the start of the whole LLM sequence.
+    No special tokens by default: the policy places BOS itself, at the start of the whole LLM
+    sequence; ``special_tokens=True`` for a text encoder that was trained with its own ([CLS] ... [SEP]).
     Instructions repeat (one per task), so each distinct string is tokenised once.
 
     Example:
@@ -83,8 +84,8 @@ class InstructionTokenizer:
         (torch.Size([2, 4]), [4, 2])
     """
 
-    def __init__(self, tokenizer: PreTrainedTokenizerBase, max_tokens: int = 64):
-        self.tokenizer, self.max_tokens = tokenizer, max_tokens
+    def __init__(self, tokenizer: PreTrainedTokenizerBase, max_tokens: int = 64, special_tokens: bool = False):
+        self.tokenizer, self.max_tokens, self.special_tokens = tokenizer, max_tokens, special_tokens
         self._cache: dict[str, list[int]] = {}
 
     def __call__(self, texts: Sequence[str], device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
@@ -102,7 +103,7 @@ class InstructionTokenizer:
             raise ValueError(f"language_instruction must be a non-empty string, got {text!r}")
         if text not in self._cache:
             self._cache[text] = self.tokenizer(
-                text, add_special_tokens=False, truncation=True, max_length=self.max_tokens
+                text, add_special_tokens=self.special_tokens, truncation=True, max_length=self.max_tokens
             )["input_ids"]
         return self._cache[text]
 

@@ -9,7 +9,9 @@ The data flow (paper Fig. 2 on OpenVLA-OFT)::
     language_model (bidirectional among the placeholders, causal elsewhere, as OFT's parallel
     decoding) --> placeholder hidden states --action_head--> normalised chunk (B, chunk, A)   [decode()]
 
-``L_pooled`` is the masked mean of the LLM's own input embeddings of the instruction.
+``L_pooled`` is the masked mean of the LLM's own input embeddings of the instruction, or, with
+``text_encoder.pretrained`` set, of a pretrained sentence encoder's projected token features
+(``crl.modules.text``), which then also are the instruction tokens of the LLM sequence.
 Normalisation statistics (state and action mean/std) are buffers, so they travel with the weights.
 """
 
@@ -29,11 +31,13 @@ from crl.modules.compressor import MLPProjector
 from crl.modules.config import PolicyConfig
 from crl.modules.heads import L1RegressionActionHead, ProprioProjector
 from crl.modules.language import InstructionTokenizer, load_tokenizer, masked_mean
+from crl.modules.text import PretrainedTextEncoder, build_text_model, resolve_text_encoder
 from crl.modules.vision import ConvPatchStem, HFPatchEncoder, VisionTower
 
 __all__ = ["CompressorVLA"]
 
 CONFIG_FILE, WEIGHTS_FILE, TOKENIZER_DIR = "config.json", "model.safetensors", "tokenizer"
+TEXT_TOKENIZER_DIR = "text_tokenizer"  # a pretrained text encoder's own tokenizer, beside the LLM's
 
 
 class CompressorVLA(nn.Module):
@@ -54,11 +58,20 @@ class CompressorVLA(nn.Module):
         self.config = config
         llm_cfg, vis_cfg, comp_cfg = config.llm, config.vision, config.compressor
 
-        self.tokenizer = load_tokenizer(llm_cfg.tokenizer or llm_cfg.pretrained)
-        self.instructions = InstructionTokenizer(self.tokenizer, llm_cfg.max_instruction_tokens)
+        self.tokenizer = load_tokenizer(llm_cfg.tokenizer or llm_cfg.pretrained)  # the LLM's: BOS, and instructions by default
         self.language_model = _build_llm(llm_cfg, len(self.tokenizer), _load_pretrained)
         width = self.language_model.config.hidden_size
         llm_cfg.hf_config = self.language_model.config.to_dict()
+        self.text_encoder, text_cfg = None, config.text_encoder
+        if text_cfg.enabled:
+            model = build_text_model(text_cfg.pretrained if _load_pretrained else None, text_cfg.hf_config)
+            text_cfg.hf_config = {k: v for k, v in model.config.to_dict().items() if k != "_name_or_path"}  # where, not what
+            self.text_encoder = PretrainedTextEncoder(model, width)
+            tokenizer = load_tokenizer(text_cfg.tokenizer or resolve_text_encoder(text_cfg.pretrained))
+            # with the encoder's own special tokens ([CLS] ... [SEP] for BERT), as it was trained
+            self.instructions = InstructionTokenizer(tokenizer, llm_cfg.max_instruction_tokens, special_tokens=True)
+        else:
+            self.instructions = InstructionTokenizer(self.tokenizer, llm_cfg.max_instruction_tokens)
 
         self.vision_tower = _build_vision(vis_cfg, _load_pretrained)
         dim, grid = self.vision_tower.dim, self.vision_tower.grid
@@ -75,6 +88,8 @@ class CompressorVLA(nn.Module):
         self.register_buffer("action_std", torch.ones(config.action_dim))
 
         self.language_model = _apply_finetune(self.language_model, llm_cfg, config, loaded=bool(llm_cfg.pretrained))
+        if self.text_encoder is not None:
+            self.text_encoder.model = _apply_finetune(self.text_encoder.model, text_cfg, config, loaded=True)
         for backbone in self.vision_tower.backbones:
             if isinstance(backbone, HFPatchEncoder):
                 kind = backbone.kind
@@ -90,7 +105,8 @@ class CompressorVLA(nn.Module):
         embeddings (the instruction's ``L_pooled`` for the compressor). Frozen, these are the
         encoder of a token replay buffer."""
         parts = {"vision_tower": self.vision_tower, "multi_modal_projector": self.multi_modal_projector,
-                 "instruction_embeddings": self.language_model.get_input_embeddings()}
+                 "instruction_embeddings": self.text_encoder if self.text_encoder is not None
+                 else self.language_model.get_input_embeddings()}
         if self.compressor is not None:
             parts["compressor"] = self.compressor
         return parts
@@ -99,6 +115,8 @@ class CompressorVLA(nn.Module):
         """What :meth:`decode` runs: the LLM (its input embeddings are shared with the encoder),
         the proprio projector, the action queries and the action head."""
         parts = {"language_model": self.language_model, "action_queries": self.action_queries, "action_head": self.action_head}
+        if self.text_encoder is not None:  # the instruction tokens of the LLM sequence
+            parts["text_encoder"] = self.text_encoder
         if self.proprio_projector is not None:
             parts["proprio_projector"] = self.proprio_projector
         return parts
@@ -108,9 +126,16 @@ class CompressorVLA(nn.Module):
         """Where the weights are: the policy halves move their inputs here (env observations arrive on the CPU)."""
         return self.action_queries.device
 
+    def embed_instruction(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Instruction token embeddings in the LLM width, (B, L) -> (B, L, D): the LLM's input
+        embeddings, or the pretrained text encoder's projected features."""
+        if self.text_encoder is not None:
+            return self.text_encoder(ids, mask)
+        return self.language_model.get_input_embeddings()(ids)
+
     def pooled_instruction(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """``L_pooled``: masked mean of the LLM input embeddings, (B, L) -> (B, D)."""
-        return masked_mean(self.language_model.get_input_embeddings()(ids), mask)
+        """``L_pooled``: masked mean of :meth:`embed_instruction`, (B, L) -> (B, D)."""
+        return masked_mean(self.embed_instruction(ids, mask), mask)
 
     def encode(self, images: dict[str, torch.Tensor], instructions: Sequence[str], need_weights: bool = False):
         """Camera frames + instructions -> compressed visual tokens in the LLM width.
@@ -154,7 +179,8 @@ class CompressorVLA(nn.Module):
             parts.append(self.proprio_projector(self.normalise_state(state)))
         prefix = torch.cat(parts, dim=1)  # (B, P, D)
         actions = self.action_queries.to(prefix.dtype).expand(batch, -1, -1)  # (B, chunk*A, D)
-        sequence = torch.cat([prefix, embed(ids), actions], dim=1)  # (B, P + L + chunk*A, D)
+        text = self.embed_instruction(ids, text_mask).to(prefix.dtype)  # (B, L, D)
+        sequence = torch.cat([prefix, text, actions], dim=1)  # (B, P + L + chunk*A, D)
         valid = torch.cat(
             [torch.ones(batch, prefix.shape[1], dtype=torch.bool, device=device), text_mask,
              torch.ones(batch, actions.shape[1], dtype=torch.bool, device=device)], dim=1
@@ -197,7 +223,8 @@ class CompressorVLA(nn.Module):
     # -- persistence ------------------------------------------------------------------------------
 
     def save_pretrained(self, directory: str | os.PathLike) -> Path:
-        """Write ``config.json``, ``model.safetensors`` and ``tokenizer/`` atomically into ``directory``."""
+        """Write ``config.json``, ``model.safetensors`` and ``tokenizer/`` (and a text encoder's
+        ``text_tokenizer/``) atomically into ``directory``."""
         from safetensors.torch import save_file
 
         directory = Path(directory)
@@ -207,6 +234,8 @@ class CompressorVLA(nn.Module):
         state = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
         save_file(state, str(staging / WEIGHTS_FILE))
         self.tokenizer.save_pretrained(str(staging / TOKENIZER_DIR))
+        if self.text_encoder is not None:
+            self.instructions.tokenizer.save_pretrained(str(staging / TEXT_TOKENIZER_DIR))
         return replace_directory(staging, directory)
 
     @classmethod
@@ -221,11 +250,14 @@ class CompressorVLA(nn.Module):
             config = PolicyConfig.from_dict(json.loads((directory / CONFIG_FILE).read_text()))
         except (json.JSONDecodeError, UnicodeDecodeError, TypeError, ValueError) as error:
             raise ValueError(f"{directory / CONFIG_FILE} is not a Compressor-VLA policy config: {error}") from None
-        for needed in (WEIGHTS_FILE, TOKENIZER_DIR):
+        text = config.text_encoder.enabled
+        for needed in (WEIGHTS_FILE, TOKENIZER_DIR) + ((TEXT_TOKENIZER_DIR,) if text else ()):
             if not (directory / needed).exists():
                 raise FileNotFoundError(f"{directory} is an incomplete policy: {needed} is missing")
         config.llm.tokenizer = str(directory / TOKENIZER_DIR)
         config.llm.pretrained, config.vision.pretrained = None, {}
+        if text:  # rebuilt from its saved hf_config; the weights come from model.safetensors
+            config.text_encoder.tokenizer, config.text_encoder.pretrained = str(directory / TEXT_TOKENIZER_DIR), None
         model = cls(config, _load_pretrained=False)
         try:
             weights = load_file(str(directory / WEIGHTS_FILE))

@@ -1,0 +1,101 @@
+"""Does a held-out paraphrase land near its own task's instructions? ``L_pooled`` of each encoder, side by side.
+
+    python benchmarks/instruction_embeddings.py [--suite ColorSuite] [--checkpoint runs/bc/ColorSuite-stc_src-seed0/policy ...]
+        [--output outputs/benchmarks/instruction_embeddings.json]
+
+For every task of the suite, each held-out paraphrase's ``L_pooled`` (the instruction vector the
+compressor is guided by) is compared by cosine similarity with every training phrasing of every
+task. Printed per encoder:
+- nearest-task accuracy: the fraction of held-out paraphrases whose most similar training phrasing
+  belongs to their own task (chance: 1 / number of tasks);
+- margin: mean over paraphrases of (best similarity to an own-task phrasing) - (best to another task's).
+
+Encoders: the default policy's (random LLM input embeddings of the byte-level tokenizer), the same
+with ``text_encoder.pretrained=all-minilm-l6-v2`` (its projector is random at init, so the raw
+mean-pooled MiniLM features are also shown), and any trained ``--checkpoint`` (what the policy
+actually learnt). This is a property of the embeddings, not a success rate: a policy can still
+ignore a well-placed vector, or act well from a poorly placed one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+
+from crl.envs.tasks import get_suite, get_task  # noqa: E402
+from crl.io import write_text_atomic  # noqa: E402
+from crl.modules.config import PolicyConfig  # noqa: E402
+from crl.modules.language import masked_mean  # noqa: E402
+from crl.modules.vla import CompressorVLA  # noqa: E402
+
+
+def pooled(model: CompressorVLA, texts: list[str], raw: bool = False) -> torch.Tensor:
+    """``L_pooled`` (B, D) of ``texts``; ``raw``: the text encoder's features before its projector."""
+    ids, mask = model.instructions(texts)
+    with torch.no_grad():
+        if raw:
+            return masked_mean(model.text_encoder.features(ids, mask), mask)
+        return model.pooled_instruction(ids, mask)
+
+
+def score(vectors_train: torch.Tensor, train_tasks: list[int], vectors_held: torch.Tensor, held_tasks: list[int]) -> dict:
+    """Nearest-task accuracy and mean margin of held-out vectors against the training ones."""
+    sim = torch.nn.functional.normalize(vectors_held, dim=-1) @ torch.nn.functional.normalize(vectors_train, dim=-1).T  # (H, T)
+    train_tasks_t, held_tasks_t = torch.tensor(train_tasks), torch.tensor(held_tasks)
+    own = held_tasks_t[:, None] == train_tasks_t[None, :]  # (H, T)
+    nearest = train_tasks_t[sim.argmax(-1)]
+    best_own = sim.masked_fill(~own, -2).max(-1).values
+    best_other = sim.masked_fill(own, -2).max(-1).values
+    return {"nearest_task_accuracy": float((nearest == held_tasks_t).float().mean()),
+            "margin": float((best_own - best_other).mean()),
+            "per_paraphrase_correct": (nearest == held_tasks_t).tolist()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--suite", default="ColorSuite")
+    parser.add_argument("--checkpoint", type=Path, nargs="*", default=[], help="trained policy directories (…/policy)")
+    parser.add_argument("--text-encoder", default="all-minilm-l6-v2")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/instruction_embeddings.json"))
+    args = parser.parse_args()
+
+    tasks = [get_task(name) for name in get_suite(args.suite)]
+    train = [(i, text) for i, t in enumerate(tasks) for text in t.phrasings("train")]
+    held = [(i, text) for i, t in enumerate(tasks) for text in t.phrasings("heldout")]
+    if not held:
+        raise ValueError(f"suite {args.suite} has no held-out paraphrases (TaskSpec.heldout_instructions)")
+
+    torch.manual_seed(args.seed)
+    encoders: dict[str, tuple[CompressorVLA, bool]] = {"llm_embeddings (random init)": (CompressorVLA(PolicyConfig()), False)}
+    text_model = CompressorVLA(PolicyConfig(text_encoder={"pretrained": args.text_encoder}))
+    encoders[f"{args.text_encoder} (raw mean-pooled)"] = (text_model, True)
+    encoders[f"{args.text_encoder} (random projector)"] = (text_model, False)
+    for path in args.checkpoint:
+        encoders[f"trained: {path}"] = (CompressorVLA.from_pretrained(path), False)
+
+    rows = []
+    for name, (model, raw) in encoders.items():
+        result = score(pooled(model, [t for _, t in train], raw), [i for i, _ in train],
+                       pooled(model, [t for _, t in held], raw), [i for i, _ in held])
+        rows.append({"encoder": name, **result})
+
+    print(f"\n{args.suite}: {len(held)} held-out paraphrases of {len(tasks)} tasks against {len(train)} training phrasings "
+          f"(chance {1 / len(tasks):.0%})")
+    print(f"{'encoder':<60} {'nearest task':>12} {'margin':>7}")
+    for r in rows:
+        print(f"{r['encoder']:<60} {r['nearest_task_accuracy']:12.0%} {r['margin']:7.3f}")
+    missed = {r["encoder"]: [held[j][1] for j, ok in enumerate(r["per_paraphrase_correct"]) if not ok] for r in rows}
+    write_text_atomic(args.output, json.dumps({"suite": args.suite, "heldout": [t for _, t in held], "rows": rows,
+                                               "missed": missed}, indent=2))
+    print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()
