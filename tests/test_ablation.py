@@ -45,9 +45,14 @@ def test_two_rows_then_resume_reads_them(benchmark, tmp_path, capsys):
 
 
 def test_another_budget_never_reuses_rows(benchmark):
+    import hashlib
+    import json
     from argparse import Namespace
 
-    budget = dict(suite="ColorSuite", tasks=None, demos=1, steps=4, episodes=50, train_eval_episodes=0, seed=0)
+    budget = dict(suite="ColorSuite", tasks=None, demos=1, steps=4, episodes=50, train_eval_episodes=0, seed=0, text_encoder=None)
     assert benchmark.budget_key(Namespace(**budget)) == benchmark.budget_key(Namespace(**budget))
-    for change in (dict(steps=5), dict(demos=2), dict(tasks=["PickBlueCube"]), dict(seed=1)):
+    # rows measured before --text-encoder existed keep their directory: no text_encoder field in the hash
+    before = {k: v for k, v in budget.items() if k != "text_encoder"}
+    assert benchmark.budget_key(Namespace(**budget)) == hashlib.sha1(json.dumps(before, sort_keys=True).encode()).hexdigest()[:8]
+    for change in (dict(steps=5), dict(demos=2), dict(tasks=["PickBlueCube"]), dict(seed=1), dict(text_encoder="all-minilm-l6-v2")):
         assert benchmark.budget_key(Namespace(**{**budget, **change})) != benchmark.budget_key(Namespace(**budget)), change

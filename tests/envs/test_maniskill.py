@@ -10,7 +10,8 @@ from crl.envs import TASKS, ManiSkillEnv, get_task, make_env
 from crl.envs.vulkan import configure_vulkan
 
 IMAGE = 32  # small frames keep the suite fast; the renderer's cost barely depends on size
-SLOW_SPEC_CHECKS = {"PegInsertionSide", "PickRedCube", "PickGreenCube", "PickYellowCube", "StackBlueOnGreen"}
+SLOW_SPEC_CHECKS = {"PegInsertionSide", "PickRedCube", "PickGreenCube", "PickYellowCube", "StackBlueOnGreen",
+                    "StackCube", "TwoRobotStackCube"}
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +43,9 @@ def motion_planned_actions(seed: int) -> list[torch.Tensor]:
 
 
 class TestManiSkillEnv:
-    # in the slow tier: PegInsertionSide (two cameras, wrist-camera arm: 26 s) and the colour tasks beyond one
-    # per family (tests/envs/test_color_cubes.py checks every one's scene)
+    # in the slow tier: PegInsertionSide (two cameras, wrist-camera arm: 26 s), the colour tasks beyond one
+    # per family (tests/envs/test_color_cubes.py checks every one's scene), StackCube (StackRedOnYellow, its
+    # subclass, stays fast) and TwoRobotStackCube (TwoRobotPickCube stays fast: the same two-arm layout)
     @pytest.mark.parametrize("task", [pytest.param(t, marks=pytest.mark.slow) if t in SLOW_SPEC_CHECKS else t for t in sorted(TASKS)])
     def test_check_env_specs_rgb(self, task):
         env = ManiSkillEnv(task, image_size=IMAGE)
