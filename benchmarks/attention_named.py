@@ -1,0 +1,138 @@
+"""Does the compressor look at the cube the instruction names? Attention mass on each cube, per instruction.
+
+    python benchmarks/attention_named.py --checkpoint runs/bc/ColorSuite-stc_src-seed0 [more runs ...]
+        [--scenes 40] [--instructions train|heldout] [--output outputs/benchmarks/attention_named.json]
+
+Scenes are the colour suite's pick tasks at reset (three cubes on the table, seeds from the evaluation
+base, disjoint from the demos), ``--scenes`` of them split over the four tasks. For each scene and each
+cube on the table, the policy is given the instruction naming that cube (``Pick<Colour>Cube``'s first
+phrasing of the set), and the STC map (its k queries' attention averaged over queries) and the SRC map
+(each window's attention over its w x w patches) are read on the same frame. Each cube's mass is
+the map's weight within ``--radius`` pixels of the cube's centre, projected through the camera's
+intrinsics and extrinsics. Printed per checkpoint and map:
+
+- share: the named cube's mass over the three cubes' masses (chance 1/3: a map that ignores the
+  instruction gives every cube the same mass whichever is named);
+- top-1: how often the named cube has the most mass of the three (chance 1/3);
+- change: half the L1 distance between the maps of two instructions on the same frame (0: the
+  instruction changes nothing, as for ``no_guidance``; 1: disjoint maps).
+
+Writes JSON and, per checkpoint, one PNG of the first scene under its three instructions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from itertools import combinations
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+
+from crl import keys  # noqa: E402
+from crl.envs import get_task, make_env  # noqa: E402
+from crl.envs.tasks import color_tasks  # noqa: E402
+from crl.evaluation import EVAL_SEED_BASE, policy_env_kwargs  # noqa: E402
+from crl.io import write_text_atomic  # noqa: E402
+from crl.modules import CompressorVLAPolicy  # noqa: E402
+from crl.pipeline import resolve_policy_dir  # noqa: E402
+from crl.visualize import attention_figure, attention_maps  # noqa: E402
+
+PICK_TASKS = ("PickRedCube", "PickGreenCube", "PickBlueCube", "PickYellowCube")
+
+
+def cube_pixels(env, camera: str) -> dict[str, tuple[float, float]]:
+    """``{colour: (u, v)}`` image coordinates (column, row) of the centres of the cubes on the table."""
+    base = env._env.unwrapped
+    params = base.scene.sensors[camera].get_params()
+    intrinsic, extrinsic = params["intrinsic_cv"][0], params["extrinsic_cv"][0]  # (3, 3), (3, 4): world -> camera (OpenCV)
+    pixels = {}
+    for colour, cube in base.cubes.items():
+        p = cube.pose.p[0]
+        if p[2] < 0:  # parked below the table: not in this scene
+            continue
+        uvw = intrinsic @ (extrinsic @ torch.cat([p, torch.ones(1)]))
+        pixels[colour] = (float(uvw[0] / uvw[2]), float(uvw[1] / uvw[2]))
+    return pixels
+
+
+def mass_near(heat: torch.Tensor, image_size: int, uv: tuple[float, float], radius: float) -> float:
+    """Weight of a patch-grid map (H, W) summing to 1 within ``radius`` pixels of ``uv``."""
+    per_pixel = torch.nn.functional.interpolate(heat[None, None], size=(image_size, image_size), mode="nearest")[0, 0]
+    per_pixel = per_pixel / per_pixel.sum()
+    rows, cols = torch.meshgrid(torch.arange(image_size) + 0.5, torch.arange(image_size) + 0.5, indexing="ij")
+    disk = (cols - uv[0]) ** 2 + (rows - uv[1]) ** 2 <= radius**2
+    return float(per_pixel[disk].sum())
+
+
+def measure(policy: CompressorVLAPolicy, scenes: int, which: str, radius: float, figure: Path | None) -> dict:
+    camera = policy.config.cameras[0]
+    size = policy.config.vision.image_size
+    named = color_tasks()
+    phrase = {named[t][0]: get_task(t).phrasings(which)[0] for t in PICK_TASKS}  # colour -> its pick instruction
+    per_kind: dict[str, dict[str, list[float]]] = {}
+    for t, task in enumerate(PICK_TASKS):
+        env = make_env(task, image_size=size, cameras=[camera], **policy_env_kwargs(policy))
+        try:
+            for index in range(t, scenes, len(PICK_TASKS)):  # scenes split over the tasks, seeds all distinct
+                td = env.reset(seed=EVAL_SEED_BASE + index)
+                frames = {camera: td[(*keys.IMAGE_KEY, camera)]}
+                pixels = cube_pixels(env, camera)
+                colours = sorted(pixels)
+                maps = {c: attention_maps(policy, frames, phrase[c]) for c in colours}
+                for kind in maps[colours[0]]:
+                    stats = per_kind.setdefault(kind, {"share": [], "top1": [], "change": []})
+                    for c in colours:
+                        heat = maps[c][kind][0]
+                        masses = {other: mass_near(heat, size, pixels[other], radius) for other in colours}
+                        total = sum(masses.values())
+                        stats["share"].append(masses[c] / total if total > 0 else 1 / len(colours))
+                        stats["top1"].append(float(max(masses, key=masses.get) == c))
+                    for a, b in combinations(colours, 2):
+                        stats["change"].append(float(0.5 * (maps[a][kind][0] - maps[b][kind][0]).abs().sum()))
+                if figure is not None and index == 0:
+                    attention_figure(policy, frames, [phrase[c] for c in colours], figure,
+                                     title=f"{task} seed {EVAL_SEED_BASE}: the same frame, one instruction per cube")
+        finally:
+            env.close()
+    return {kind: {name: sum(v) / len(v) for name, v in stats.items()} | {"pairs": len(stats["share"])}
+            for kind, stats in per_kind.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", nargs="+", required=True, help="run directories or policy directories")
+    parser.add_argument("--scenes", type=int, default=40)
+    parser.add_argument("--instructions", choices=("train", "heldout"), default="train")
+    parser.add_argument("--radius", type=float, default=4.0, help="pixels around a cube centre (a cube is ~5-7 px at 64 px)")
+    parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/attention_named.json"))
+    args = parser.parse_args()
+    if args.scenes < 1:
+        parser.error(f"--scenes={args.scenes} must be >= 1")
+    torch.set_grad_enabled(False)
+    rows = []
+    for path in args.checkpoint:
+        directory = resolve_policy_dir(path)
+        policy = CompressorVLAPolicy.from_pretrained(directory).eval()
+        if not policy.config.compressor.spec.attention:
+            print(f"{path}: variant {policy.config.compressor.variant} has no attention maps; skipped")
+            continue
+        figure = args.output.with_name(f"{args.output.stem}-{len(rows)}.png")
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        result = measure(policy, args.scenes, args.instructions, args.radius, figure)
+        rows.append({"checkpoint": str(directory), "variant": policy.config.compressor.variant, "figure": str(figure), "maps": result})
+    print(f"\n{args.scenes} scenes, {args.instructions} phrasings, mass within {args.radius} px of each cube (chance share and top-1: 33%)")
+    print(f"{'checkpoint':<50} {'map':>4} {'share':>6} {'top-1':>6} {'change':>7}")
+    for row in rows:
+        for kind, r in row["maps"].items():
+            print(f"{row['checkpoint'][-50:]:<50} {kind:>4} {r['share']:6.0%} {r['top1']:6.0%} {r['change']:7.3f}")
+    write_text_atomic(args.output, json.dumps({"scenes": args.scenes, "instructions": args.instructions,
+                                               "radius_px": args.radius, "rows": rows}, indent=2))
+    print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()
