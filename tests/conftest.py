@@ -1,5 +1,7 @@
+import importlib.util
 import os
 import warnings
+from pathlib import Path
 
 # offline everywhere: nothing in the tests may reach a model hub or wandb's servers
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -7,6 +9,17 @@ os.environ.setdefault("WANDB_MODE", "offline")
 warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
 
 import pytest
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load_benchmark(name: str):
+    """``benchmarks/<name>.py`` as a module (the benchmarks are scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
 
 SMOKE_DEMOS = dict(task="PickCube", num_demos=4, image_size=64, frame_stride=8)  # = configs/experiment/smoke.yaml (expert demos)
 

@@ -1,20 +1,15 @@
 """benchmarks/long_rollout.py: the memory figures come from a real closed loop that runs across resets."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def benchmark():
-    spec = importlib.util.spec_from_file_location("long_rollout", ROOT / "benchmarks" / "long_rollout.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("long_rollout")
 
 
 @pytest.mark.slow  # ~30 s: two simulator builds; the benchmark itself is the 10,000-step run
