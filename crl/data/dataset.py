@@ -178,8 +178,10 @@ def combine_datasets(parts: Sequence[tuple[DemoDataset, Sequence[str]]]) -> Demo
     for name, count in (("state", lambda d: d.data.shape[0]), ("action", lambda d: d.meta["num_steps"])):
         stats.update(_combined_statistics(name, [(count(d), d.stats[f"{name}_mean"], d.stats[f"{name}_std"]) for d, _ in parts]))
     seeds = sorted({s for dataset, _ in parts for s in dataset.seeds})
-    meta = {**first.meta, "tasks": [d.meta.get("task") for d, _ in parts], "num_demos": episodes,
-            "num_frames": data.shape[0], "num_steps": sum(d.meta["num_steps"] for d, _ in parts)}
+    # what every part shares (image size, proprio, stride...); each part's own meta under "parts"
+    shared = {k: v for k, v in first.meta.items() if all(d.meta.get(k) == v for d, _ in parts)}
+    meta = {**shared, "tasks": [d.meta.get("task") for d, _ in parts], "parts": [dict(d.meta) for d, _ in parts],
+            "num_demos": episodes, "num_frames": data.shape[0], "num_steps": sum(d.meta["num_steps"] for d, _ in parts)}
     return DemoDataset(data=data, instruction=instructions[0], stats=stats, seeds=seeds, meta=meta, instructions=instructions)
 
 

@@ -347,6 +347,9 @@ class TestCombineDatasets:
         for name, value in {**state, **action}.items():
             torch.testing.assert_close(combined.stats[name], value, rtol=1e-5, atol=1e-5)
         assert combined.meta["tasks"] == ["pick", "stack"] and combined.meta["num_steps"] == 36 + 30
+        # the meta describes the whole set: shared entries, no first-task-only "task", each part's own meta kept
+        assert "task" not in combined.meta and combined.meta["proprio"] == ["qpos"]
+        assert [m["task"] for m in combined.meta["parts"]] == ["pick", "stack"]
 
     def test_layouts_must_match(self):
         from crl import keys
