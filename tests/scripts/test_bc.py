@@ -44,6 +44,24 @@ class TestBCScript:
         assert "resumed" in again.stdout and "at step 20" in again.stdout
         assert json.loads((run / "results.json").read_text())["steps"] == 25
 
+    @pytest.mark.slow  # ~3 minutes: the smoke run and its resume with a pretrained text encoder (a tiny BERT saved here)
+    def test_smoke_run_with_a_pretrained_text_encoder_resumes(self, smoke_cache, demo_root, tmp_path):
+        from tests.modules.test_text import save_tiny_bert
+
+        bert = save_tiny_bert(tmp_path / "bert")
+        run = tmp_path / "run"
+        common = ("env=PickCube", "+experiment=smoke", f"data.dir={demo_root}", f"checkpoint_dir={run}", "logger.backend=csv",
+                  f"model.text_encoder.pretrained={bert}")
+        result = bc(*common)
+        assert result.returncode == 0, result.stderr[-3000:]
+        assert (run / "last" / "policy" / "text_tokenizer").is_dir()
+        policy = CompressorVLAPolicy.from_pretrained(run / "last" / "policy")  # without the source directory's weights
+        assert policy.model.text_encoder is not None and policy.config.text_encoder.hf_config["hidden_size"] == 32
+        assert json.loads((run / "results.json").read_text())["episodes"] == 2  # evaluated in spawned workers
+        again = bc(*common, "train.steps=25")
+        assert again.returncode == 0, again.stderr[-3000:]
+        assert "resumed" in again.stdout and "at step 20" in again.stdout
+
     @pytest.mark.slow  # ~4-5 minutes each: expert demos, training and evaluation of a two-arm task
     @pytest.mark.parametrize("task,subgoals", [("TwoRobotPickCube", {"is_left_grasped", "is_right_grasped", "is_obj_placed"}),
                                                ("TwoRobotStackCube", {"is_cubeA_on_cubeB", "cubeB_placed"})])
