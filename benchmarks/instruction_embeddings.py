@@ -33,6 +33,7 @@ from crl.io import write_text_atomic  # noqa: E402
 from crl.modules.config import PolicyConfig  # noqa: E402
 from crl.modules.language import masked_mean  # noqa: E402
 from crl.modules.vla import CompressorVLA  # noqa: E402
+from crl.pipeline import resolve_policy_dir  # noqa: E402
 
 
 def pooled(model: CompressorVLA, texts: list[str], raw: bool = False) -> torch.Tensor:
@@ -60,7 +61,7 @@ def score(vectors_train: torch.Tensor, train_tasks: list[int], vectors_held: tor
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--suite", default="ColorSuite")
-    parser.add_argument("--checkpoint", type=Path, nargs="*", default=[], help="trained policy directories (…/policy)")
+    parser.add_argument("--checkpoint", type=Path, nargs="*", default=[], help="trained runs or policy directories")
     parser.add_argument("--text-encoder", default="all-minilm-l6-v2")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/instruction_embeddings.json"))
@@ -78,7 +79,7 @@ def main() -> None:
     encoders[f"{args.text_encoder} (raw mean-pooled)"] = (text_model, True)
     encoders[f"{args.text_encoder} (random projector)"] = (text_model, False)
     for path in args.checkpoint:
-        encoders[f"trained: {path}"] = (CompressorVLA.from_pretrained(path), False)
+        encoders[f"trained: {path}"] = (CompressorVLA.from_pretrained(resolve_policy_dir(path)), False)
 
     rows = []
     for name, (model, raw) in encoders.items():

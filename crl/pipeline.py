@@ -99,7 +99,11 @@ def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
     if cfg.data.num_procs < 1:
         raise ValueError(f"data.num_procs={cfg.data.num_procs} must be >= 1")
     action_dim = 4 * task.num_agents
-    policy_config(cfg.model, cfg.compressor, action_dim=action_dim, cameras=list(spec.cameras))  # k, w, sizes
+    config = policy_config(cfg.model, cfg.compressor, action_dim=action_dim, cameras=list(spec.cameras))  # k, w, sizes
+    if config.text_encoder.pretrained:  # a missing package or directory now, not after the demos are built
+        from crl.modules.text import check_text_encoder
+
+        check_text_encoder(config.text_encoder.pretrained)
     for key in ("episodes", "num_envs"):
         if cfg.eval[key] < 1:
             raise ValueError(f"eval.{key}={cfg.eval[key]} must be >= 1")

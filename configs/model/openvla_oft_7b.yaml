@@ -15,6 +15,10 @@ llm:
   tokenizer: null
   finetune: lora
   hf_config: {vocab_size: 32000, hidden_size: 4096, intermediate_size: 11008, num_hidden_layers: 32, num_attention_heads: 32, num_key_value_heads: 32, max_position_embeddings: 4096}
+text_encoder:          # null: the LLM's own input embeddings of the instruction, as the paper
+  pretrained: null
+  tokenizer: null
+  finetune: frozen
 action_dim: 7
 proprio_dim: 8
 cameras: [agentview, wrist]

@@ -33,7 +33,7 @@ def count_macs(config: PolicyConfig, text_tokens: int = 20) -> dict[str, float]:
     """
     config = copy.deepcopy(config)
     config.llm.finetune = config.vision.finetune = "frozen"
-    text_macs = _text_encoder_macs(config, text_tokens) if config.text_encoder.enabled else 0.0
+    text_macs = _text_encoder_macs(config, text_tokens) if config.text_encoder.enabled else (0.0, 0.0)
     config.text_encoder = type(config.text_encoder)()  # the LLM's embeddings in its place: the same token count
     with torch.device("meta"):
         model = CompressorVLA(config)
@@ -48,14 +48,18 @@ def count_macs(config: PolicyConfig, text_tokens: int = 20) -> dict[str, float]:
     macs = {part: sum(by_module.get(f"CompressorVLA.{name}", {}).values()) / 2 for part, name in PARTS.items()}
     macs["total"] = total / 2
     macs["head"] = macs["total"] - sum(macs[p] for p in PARTS)  # action head, proprio projector
-    macs["text_encoder_per_instruction"] = text_macs  # not in total: frozen, it runs once per distinct instruction
+    # the encoder is not in total: frozen, it runs once per distinct instruction (finetune=full|lora: twice per
+    # training step, for L_pooled and for the LLM's instruction tokens); its projector runs on every pass, twice
+    macs["text_encoder_per_instruction"], macs["text_projector"] = text_macs[0], 2 * text_macs[1]
+    macs["total"] += macs["text_projector"]
     macs["llm_tokens"] = 1 + model.tokens_per_image * len(config.cameras) + (config.proprio_dim > 0) + text_tokens + config.chunk_size * config.action_dim
     return macs
 
 
-def _text_encoder_macs(config: PolicyConfig, text_tokens: int) -> float:
+def _text_encoder_macs(config: PolicyConfig, text_tokens: int) -> tuple[float, float]:
     """MACs of one pass of a pretrained text encoder over ``text_tokens`` tokens, on random weights
-    of its architecture (on the CPU: its attention-mask code reads values, which meta tensors lack)."""
+    of its architecture (on the CPU: its attention-mask code reads values, which meta tensors lack),
+    and of one pass of its projector to the LLM width."""
     from transformers import AutoConfig
 
     from crl.modules.text import build_text_model
@@ -66,4 +70,5 @@ def _text_encoder_macs(config: PolicyConfig, text_tokens: int) -> float:
     ids = torch.ones(1, text_tokens, dtype=torch.long)
     with torch.no_grad(), FlopCounterMode(display=False) as counter:
         model(input_ids=ids, attention_mask=torch.ones_like(ids))
-    return counter.get_total_flops() / 2
+    width = config.llm.hf_config.get("hidden_size", config.llm.hidden_size)
+    return counter.get_total_flops() / 2, float(text_tokens * model.config.hidden_size * width)

@@ -66,8 +66,12 @@ class CompressorVLA(nn.Module):
         if text_cfg.enabled:
             model = build_text_model(text_cfg.pretrained if _load_pretrained else None, text_cfg.hf_config)
             text_cfg.hf_config = {k: v for k, v in model.config.to_dict().items() if k != "_name_or_path"}  # where, not what
-            self.text_encoder = PretrainedTextEncoder(model, width)
-            tokenizer = load_tokenizer(text_cfg.tokenizer or resolve_text_encoder(text_cfg.pretrained))
+            self.text_encoder = PretrainedTextEncoder(model, width, cache=text_cfg.finetune == "frozen")
+            source = text_cfg.tokenizer or (resolve_text_encoder(text_cfg.pretrained) if text_cfg.pretrained else None)
+            if source is None:  # never the LLM's byte-level tokenizer for another model's vocabulary
+                raise ValueError("text_encoder.hf_config without text_encoder.tokenizer: the encoder's own tokenizer is needed "
+                                 "(a saved policy has it in text_tokenizer/)")
+            tokenizer = load_tokenizer(source)
             # with the encoder's own special tokens ([CLS] ... [SEP] for BERT), as it was trained
             self.instructions = InstructionTokenizer(tokenizer, llm_cfg.max_instruction_tokens, special_tokens=True)
         else:

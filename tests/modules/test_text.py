@@ -12,7 +12,7 @@ from crl.modules import CompressorVLAPolicy, PolicyConfig
 from crl.modules.config import TextEncoderConfig
 from crl.modules.flops import count_macs
 from crl.modules.language import masked_mean
-from crl.modules.text import PretrainedTextEncoder, build_text_model, resolve_text_encoder
+from crl.modules.text import PretrainedTextEncoder, build_text_model, check_text_encoder, resolve_text_encoder
 from crl.trainer import parameter_groups
 
 from .test_policy import batch
@@ -79,6 +79,34 @@ class TestPretrainedTextEncoder:
         assert (cached[~mask] == 0).all()
         encoder.load_state_dict(encoder.state_dict())
         assert not encoder._cache  # loading weights forgets features of the old ones
+        encoder.features(ids, mask)
+        encoder.to(torch.float64)
+        assert not encoder._cache  # so does a move or a cast
+
+    def test_a_whole_policy_load_clears_its_cache(self, tiny_bert):
+        model = text_policy(tiny_bert).model
+        model.pooled_instruction(*model.instructions(["pick up the red cube"]))
+        assert len(model.text_encoder._cache) == 1
+        model.load_state_dict(model.state_dict())
+        assert not model.text_encoder._cache
+
+    def test_cached_features_ignore_autocast(self, tiny_bert):
+        model = text_policy(tiny_bert).model
+        ids, mask = model.instructions(["lift the green block"])
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            under = model.text_encoder.features(ids, mask)
+        model.text_encoder._cache.clear()
+        assert under.dtype == torch.float32 and torch.equal(under, model.text_encoder.features(ids, mask))
+
+    def test_the_policy_pickles(self, tiny_bert):
+        """Spawned TorchRL collectors (correct.collectors=2) pickle the policy into their workers."""
+        import pickle
+
+        policy = text_policy(tiny_bert).eval()
+        data = batch(n=2, instruction="pick up the red cube")
+        expected = policy(data.clone())[keys.ACTION_CHUNK_KEY]
+        copy = pickle.loads(pickle.dumps(policy))
+        torch.testing.assert_close(copy(data.clone())[keys.ACTION_CHUNK_KEY], expected)
 
     def test_finetune_full_trains_the_encoder(self, tiny_bert):
         policy = text_policy(tiny_bert, finetune="full")
@@ -86,7 +114,17 @@ class TestPretrainedTextEncoder:
         chunk.abs().mean().backward()
         grad = policy.model.text_encoder.model.embeddings.word_embeddings.weight.grad
         assert grad is not None and grad.abs().sum() > 0
-        assert not policy.model.text_encoder._cache
+        assert not policy.model.text_encoder.cache and not policy.model.text_encoder._cache
+
+    def test_lora_on_the_encoder_trains_adapters_and_reloads(self, tiny_bert, tmp_path):
+        policy = text_policy(tiny_bert, finetune="lora")
+        encoder = policy.model.text_encoder
+        trainable = [n for n, p in encoder.model.named_parameters() if p.requires_grad]
+        assert trainable and all("lora_" in n for n in trainable)
+        policy.eval().save_pretrained(tmp_path / "policy")
+        reloaded = CompressorVLAPolicy.from_pretrained(tmp_path / "policy").eval()
+        data = batch(n=2, instruction="stack the red cube on the blue cube")
+        torch.testing.assert_close(reloaded(data.clone())[keys.ACTION_CHUNK_KEY], policy(data.clone())[keys.ACTION_CHUNK_KEY])
 
     def test_save_and_reload_without_the_source(self, tiny_bert, tmp_path):
         policy = text_policy(tiny_bert).eval()
@@ -117,16 +155,23 @@ class TestPretrainedTextEncoder:
         config.text_encoder = TextEncoderConfig()
         base = count_macs(config)
         assert macs["text_encoder_per_instruction"] > 0 and base["text_encoder_per_instruction"] == 0
-        assert macs["llm_tokens"] == base["llm_tokens"]
+        # every pass adds its projector (20 tokens x 32 -> 128, for L_pooled and the LLM's tokens), not the cached encoder
+        assert macs["total"] - base["total"] == macs["text_projector"] == 2 * 20 * 32 * 128
 
-    def test_bad_settings_are_refused(self, tmp_path):
+    def test_bad_settings_are_refused(self, tiny_bert, tmp_path):
         with pytest.raises(ValueError, match="text_encoder.finetune='auto'"):
             TextEncoderConfig(pretrained="x", finetune="auto")
         with pytest.raises(FileNotFoundError, match="no model directory"):
             build_text_model(str(tmp_path / "missing"), None)
         with pytest.raises(ValueError, match="hf_config"):
             build_text_model(None, {})
+        with pytest.raises(FileNotFoundError, match="no model directory"):
+            check_text_encoder(str(tmp_path))  # a directory, but no model in it
+        hf_config = BertConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64).to_dict()
+        with pytest.raises(ValueError, match="text_encoder.tokenizer"):  # never the LLM's tokenizer for BERT's vocabulary
+            CompressorVLAPolicy(PolicyConfig(action_dim=4, text_encoder={"hf_config": hf_config}))
         assert resolve_text_encoder(str(tmp_path)) == str(tmp_path)
+        assert check_text_encoder(str(tiny_bert)) == str(tiny_bert)
 
     def test_projector_maps_to_the_llm_width(self, tiny_bert):
         encoder = PretrainedTextEncoder(build_text_model(str(tiny_bert), None), width=48)

@@ -52,12 +52,12 @@ class TestBCScript:
         run = tmp_path / "run"
         common = ("env=PickCube", "+experiment=smoke", f"data.dir={demo_root}", f"checkpoint_dir={run}", "logger.backend=csv",
                   f"model.text_encoder.pretrained={bert}")
-        result = bc(*common)
+        result = bc(*common, "eval.num_envs=2")  # the evaluation workers rebuild it from the checkpoint alone
         assert result.returncode == 0, result.stderr[-3000:]
         assert (run / "last" / "policy" / "text_tokenizer").is_dir()
         policy = CompressorVLAPolicy.from_pretrained(run / "last" / "policy")  # without the source directory's weights
         assert policy.model.text_encoder is not None and policy.config.text_encoder.hf_config["hidden_size"] == 32
-        assert json.loads((run / "results.json").read_text())["episodes"] == 2  # evaluated in spawned workers
+        assert json.loads((run / "results.json").read_text())["episodes"] == 2
         again = bc(*common, "train.steps=25")
         assert again.returncode == 0, again.stderr[-3000:]
         assert "resumed" in again.stdout and "at step 20" in again.stdout
