@@ -125,6 +125,7 @@ class TestBCScript:
         assert result.returncode != 0 and "env.tasks=['PickBlueCube', 'PickCube']: expected some of ColorSuite's tasks" in result.stderr
         assert not (tmp_path / "data").exists()
 
+    @pytest.mark.slow  # ~13 s; the in-process refusal of an unknown task: tests/envs/test_maniskill.py
     def test_an_unknown_env_through_the_script(self, tmp_path):
         """Hydra's own refusal, as a user meets it (the other bad values: TestCheckConfig, in-process)."""
         result = bc("+experiment=smoke", "env=PickSphere", f"checkpoint_dir={tmp_path}", f"data.dir={tmp_path / 'data'}", timeout=120)
