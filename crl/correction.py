@@ -17,6 +17,12 @@ Every round ends in one atomic checkpoint (policy, optimizer, scheduler, RNG, th
 buffer and the round reached), so an interrupted run resumes at the last completed round with
 every row collected in completed rounds (a round cut short is collected and trained again).
 
+Under ``torchrun`` every rank collects its share of a round (``frames_per_round / world_size``
+steps, in its own simulators, from its own seeds); the shares are gathered in rank order so that
+every rank extends an identical buffer, then the ranks train data-parallel as in behaviour cloning
+(each on its slice of the same global batch). Rank 0 alone evaluates, logs and checkpoints; a
+restarted job resumes every rank from rank 0's checkpoint and buffer.
+
 What the buffer holds (``replay``):
 
 - ``"images"``: frames, state and targets; the whole policy trains (with random-shift augmentation).
@@ -33,6 +39,7 @@ on the decoder) without touching them.
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from functools import partial
@@ -48,6 +55,7 @@ from tqdm import tqdm
 
 from crl import keys
 from crl.data.dataset import DemoDataset, instruction_ids
+from crl.distributed import Distributed
 from crl.envs import ManiSkillEnv
 from crl.evaluation import format_rates, policy_env_kwargs
 from crl.experts import ExpertLabels, ExpertMixer
@@ -243,6 +251,7 @@ class DAgger:
         run_dir: checkpoints, the buffer, ``rounds.csv`` and ``correction_curve.png``.
         evaluate: ``evaluate(policy, episodes) -> dict`` (``success_rate``, ``subgoal_rates``): on held-out seeds.
         replay: ``"images"`` or ``"tokens"`` (see the module docstring).
+        dist: this process's place in a ``torchrun`` job (see the module docstring).
 
     Example:
         >>> dagger = DAgger(policy, dataset, CorrectionConfig(rounds=2), TrainConfig(), run_dir="runs/c",
@@ -251,16 +260,26 @@ class DAgger:
     """
 
     def __init__(self, policy, dataset: DemoDataset, cfg: CorrectionConfig, train_cfg: TrainConfig, *, run_dir, task: str,
-                 evaluate, logger=None, env_kwargs: dict | None = None, replay: str = "images", device: torch.device | str = "cpu"):
+                 evaluate, logger=None, env_kwargs: dict | None = None, replay: str = "images", device: torch.device | str = "cpu",
+                 dist: Distributed | None = None):
         if replay not in REPLAY_MODES:
             raise ValueError(f"replay={replay!r}; expected one of {list(REPLAY_MODES)}")
+        self.dist = dist or Distributed()
+        shares = cfg.collectors * self.dist.world_size
+        if cfg.frames_per_round % shares:
+            raise ValueError(f"correct.frames_per_round={cfg.frames_per_round} must be divisible by correct.collectors={cfg.collectors} "
+                             f"x {self.dist.world_size} processes = {shares}")
         self.policy, self.cfg, self.task, self.evaluate_fn, self.mode = policy, cfg, task, evaluate, replay
         self.instructions = dataset.instructions
         self.run_dir = Path(run_dir)
         self.env_kwargs = env_kwargs or {}
         if replay == "tokens":  # the encoder is frozen (below): the tokens of a row never go stale
             demos = encode_rows(policy, dataset.data, dataset.instructions)
-            storage = LazyMemmapStorage(cfg.capacity, scratch_dir=self.run_dir / TOKEN_DIR)
+            scratch = self.run_dir / TOKEN_DIR / (f"rank{self.dist.rank}" if self.dist.enabled else "")
+            # scratch space only (a checkpoint holds its own copy of the buffer, loaded on resume), but a
+            # LazyMemmapStorage refuses to write over the files a previous run left in it: cleared first
+            shutil.rmtree(scratch, ignore_errors=True)
+            storage = LazyMemmapStorage(cfg.capacity, scratch_dir=scratch)  # each rank its own files
         else:
             demos, storage = dataset.data, None
         self.replay = DemoAndCorrectionReplay(demos, cfg.capacity, train_cfg.batch_size, seed=cfg.seed, storage=storage)
@@ -272,7 +291,7 @@ class DAgger:
         tokens = replay == "tokens"
         self.trainer = BCTrainer(policy, dataset, train_cfg, run_dir=self.run_dir, task=task, seed=cfg.seed, logger=logger,
                                  buffer=self.replay, normalise=False, loss=ChunkBCLoss(policy.decoder) if tokens else None,
-                                 frozen=policy.encoder if tokens else None, device=device)
+                                 frozen=policy.encoder if tokens else None, device=device, dist=self.dist)
         self.trainer.checkpoint_extras = self._save_round
         self.round = 0
         self.rounds: list[dict] = []
@@ -286,6 +305,7 @@ class DAgger:
 
     def maybe_resume(self) -> bool:
         last = self.trainer.last_checkpoint
+        self.trainer.recover_checkpoint()  # before any rank reads it
         if not last.exists():
             return False
         if not (last / ROUND_FILE).is_file():
@@ -310,12 +330,14 @@ class DAgger:
             self._record(-1, collected=0, expert_share=0.0, collect_s=0.0, train_s=0.0)
         if self.round >= self.cfg.rounds:
             return self.rounds
-        mixer = ExpertMixer(seed=self.cfg.seed + self.round)
+        rank, world = self.dist.rank, self.dist.world_size
+        mixer = ExpertMixer(seed=self.cfg.seed + self.round + 1000 * rank)
         actor = ExpertMixer.chunked_actor(self.policy, mixer, self.trainer.cfg.replan_interval)
-        # correction seeds: from 0 up, far below the evaluation's
-        collector = make_correction_collector(self.task, self.policy, actor, self.env_kwargs, frames_per_batch=self.cfg.frames_per_round,
-                                              total_frames=self.cfg.frames_per_round * (self.cfg.rounds - self.round),
-                                              collectors=self.cfg.collectors, seed=self.cfg.seed + 1000 * self.round)
+        # correction seeds: from 0 up, far below the evaluation's; each rank starts its own sequence
+        share = self.cfg.frames_per_round // world
+        collector = make_correction_collector(self.task, self.policy, actor, self.env_kwargs, frames_per_batch=share,
+                                              total_frames=share * (self.cfg.rounds - self.round),
+                                              collectors=self.cfg.collectors, seed=self.cfg.seed + 1000 * self.round + rank)
         try:
             batches = iter(collector)
             while self.round < self.cfg.rounds:
@@ -328,23 +350,26 @@ class DAgger:
                 rows = correction_rows(batch, self.policy.config.cameras, self.instructions)
                 if self.mode == "tokens":
                     rows = encode_rows(self.policy, rows, self.instructions)
+                rows = self.dist.gather(rows)  # every rank's share, in rank order, on every rank
                 self.replay.extend(rows)
                 collect_s = time.perf_counter() - start
-                expert_share = float(batch.get(keys.EXPERT_ACTED_KEY).float().mean())
+                expert_share = self.dist.mean(float(batch.get(keys.EXPERT_ACTED_KEY).float().mean()))
                 self.round += 1
                 start = time.perf_counter()
                 self.trainer.cfg.steps = self.round * self.cfg.steps_per_round
                 self.trainer.run(save_at_end=False)
                 self._record(self.round - 1, collected=rows.shape[0], expert_share=expert_share, collect_s=collect_s,
                              train_s=time.perf_counter() - start)
-                self.trainer.save_checkpoint()  # the round, atomically: policy, optimizer, RNG, buffer, records
+                if self.dist.is_main:  # the round, atomically: policy, optimizer, RNG, buffer, records
+                    self.trainer.save_checkpoint()
         finally:
             collector.shutdown()
         return self.rounds
 
     def _record(self, round_: int, **info) -> None:
         start = time.perf_counter()
-        result = self.evaluate_fn(self.policy, self.cfg.eval_episodes) if self.cfg.eval_episodes else None
+        evaluates = self.cfg.eval_episodes and self.dist.is_main  # the other ranks wait at the next collective
+        result = self.evaluate_fn(self.policy, self.cfg.eval_episodes) if evaluates else None
         row = {"round": round_ + 1, "beta": self.cfg.beta_at(round_) if round_ >= 0 else None,
                "buffer_corrections": len(self.replay.corrections), "buffer_demos": len(self.replay.demos),
                "step": self.trainer.step, **info, "eval_s": time.perf_counter() - start,
@@ -356,6 +381,8 @@ class DAgger:
             for name in ("success_rate", "buffer_corrections", "expert_share", "collect_s", "train_s"):
                 if isinstance(row.get(name), (int, float)):
                     self.trainer.logger.log_scalar(f"correct/{name}", row[name], step=row["round"])
+        if not self.dist.is_main:
+            return
         tqdm.write(f"[crl.correct] round {row['round']}: "
                    + (f"success {row['success_rate']:.0%} ({format_rates(row['subgoal_rates'])}), " if result else "")
                    + f"{row['buffer_corrections']} correction rows, expert acted {info['expert_share']:.0%}, "

@@ -120,6 +120,20 @@ class Distributed:
         dist.all_reduce(tensor)
         return float(tensor) / self.world_size
 
+    def gather(self, rows):
+        """Every rank's ``rows`` (a TensorDict on the CPU), concatenated in rank order, on every rank:
+        what each rank collected, so that every rank extends its buffer alike (one process: ``rows``).
+
+        Through ``all_gather_object`` (pickled, on gloo and NCCL alike): a round's rows are megabytes,
+        gathered once per round, not per step."""
+        if not self.enabled:
+            return rows
+        import torch.distributed as dist
+
+        parts = [None] * self.world_size
+        dist.all_gather_object(parts, rows)
+        return torch.cat(parts)
+
     def barrier(self) -> None:
         if self.enabled:
             import torch.distributed as dist

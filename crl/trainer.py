@@ -227,13 +227,18 @@ class BCTrainer:
             self.checkpoint_extras(staging)
         return replace_directory(staging, self.last_checkpoint)
 
+    def recover_checkpoint(self) -> None:
+        """Rank 0 completes a save cut off between its two renames and removes saves cut off
+        before them; every rank waits, so that all read the same checkpoint afterwards."""
+        if self.dist.is_main:
+            recover_directory(self.last_checkpoint)
+            for staging in self.run_dir.glob(".ckpt-*"):  # incomplete
+                shutil.rmtree(staging, ignore_errors=True)
+        self.dist.barrier()
+
     def maybe_resume(self) -> bool:
         """Load the last checkpoint of this run directory, if any. True when resumed."""
-        if self.dist.is_main:
-            recover_directory(self.last_checkpoint)  # a save cut off between its two renames
-            for staging in self.run_dir.glob(".ckpt-*"):  # saves cut off before their rename: incomplete
-                shutil.rmtree(staging, ignore_errors=True)
-        self.dist.barrier()  # every rank reads the checkpoint rank 0 recovered
+        self.recover_checkpoint()
         if not (self.last_checkpoint / TRAINER_STATE).is_file():
             return False
         loaded = CompressorVLA.from_pretrained(self.last_checkpoint / "policy")

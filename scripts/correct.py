@@ -1,12 +1,14 @@
 """Closed-loop correction (DAgger) of a behaviour-cloned policy, through a TorchRL collector.
 
     python scripts/correct.py env=StackCube [init=runs/bc/<run>] [correct.rounds=4] [buffer.capacity=N]
+    torchrun --nproc_per_node=2 scripts/correct.py env=StackCube      # every rank collects its share, trains data-parallel
 
 Without init= it first runs the BC defaults (scripts/bc.py's run, in bc_dir). Each round collects
 with the policy beta-mixed with the privileged expert, labels every visited state with the
 expert's chunk, trains on demos + labels, evaluates on held-out seeds, and checkpoints (policy,
 optimizer, buffer, round) atomically: rerunning resumes after the last completed round. Ends with
-eval.episodes held-out episodes; writes results.json, rounds.csv and correction_curve.png.
+eval.episodes held-out episodes; writes results.json, rounds.csv and correction_curve.png. Under
+torchrun, rank 0 alone evaluates, logs and checkpoints (see crl.correction).
 """
 
 import json
@@ -20,7 +22,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from crl import keys
 from crl.correction import REPLAY_MODES, CorrectionConfig, DAgger, plot_rounds, write_rounds_csv
-from crl.distributed import resolve_device
+from crl.distributed import Distributed, resolve_device
 from crl.envs import get_task
 from crl.envs.tasks import get_suite, is_suite
 from crl.evaluation import SUCCESS_REPORTED, evaluate, format_rates
@@ -36,26 +38,38 @@ def main(cfg: DictConfig) -> None:
     run_dir = Path(hydra.utils.to_absolute_path(cfg.checkpoint_dir))
     if is_suite(cfg.env.id):  # before any work
         raise ValueError(f"env={cfg.env.id} is a suite: correct.py corrects one task at a time (env=<one of {list(get_suite(cfg.env.id))}>)")
-    task = get_task(cfg.env.id)
+    get_task(cfg.env.id)  # an unknown env fails here, naming the known ones
     check_config(cfg, script="correct.py")
     if not cfg.init:  # the BC run it makes first
         check_config(OmegaConf.merge(cfg, {"checkpoint_dir": cfg.bc_dir}), script="correct.py")
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
-        raise RuntimeError("scripts/correct.py runs in one process so far (its rounds collect, label and extend one buffer): "
-                           "run it without torchrun; train the BC stage under torchrun with scripts/bc.py and pass init=")
     if cfg.replay not in REPLAY_MODES:
         raise ValueError(f"replay={cfg.replay!r}; expected one of {list(REPLAY_MODES)}")
     # checked now, before any demo or training; the corrections' share of the capacity is known once the demos are
     correct_cfg = CorrectionConfig(**OmegaConf.to_container(cfg.correct), capacity=cfg.buffer.capacity, seed=cfg.seed)
     train_cfg = train_config(cfg)
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    if cfg.correct.frames_per_round % (cfg.correct.collectors * world_size):  # before the BC stage, not after it
+        raise ValueError(f"correct.frames_per_round={cfg.correct.frames_per_round} must be divisible by correct.collectors="
+                         f"{cfg.correct.collectors} x {world_size} processes")
+    dist = Distributed.from_environment(cfg.device)  # one process, or this rank of a torchrun job
+    try:
+        correct(cfg, run_dir, correct_cfg, train_cfg, dist, started)
+    finally:
+        dist.close()
 
+
+def correct(cfg: DictConfig, run_dir: Path, correct_cfg: CorrectionConfig, train_cfg, dist: Distributed, started: float) -> None:
+    task = get_task(cfg.env.id)
     if cfg.init:
         init = resolve_policy_dir(hydra.utils.to_absolute_path(cfg.init))
     else:
         print(f"[crl.correct] no init=: behaviour cloning first, in {cfg.bc_dir}", flush=True)
-        init = Path(behaviour_cloning(cfg, Path(hydra.utils.to_absolute_path(cfg.bc_dir)))["checkpoint"])
+        bc_dir = Path(hydra.utils.to_absolute_path(cfg.bc_dir))
+        behaviour_cloning(cfg, bc_dir, dist)
+        dist.barrier()  # the other ranks wait for rank 0's final evaluation of the BC stage
+        init = resolve_policy_dir(bc_dir)
     bc_done = time.perf_counter()
-    spec, dataset = load_demos(cfg)
+    spec, dataset = load_demos(cfg, dist)
     policy = CompressorVLAPolicy.from_pretrained(init)
     action_dim, proprio_dim = dataset.data[keys.ACTION_CHUNK_KEY].shape[-1], dataset.data[keys.STATE_KEY].shape[-1]
     if (policy.config.action_dim, policy.config.proprio_dim) != (action_dim, proprio_dim) or list(policy.config.cameras) != list(spec.cameras):
@@ -72,12 +86,15 @@ def main(cfg: DictConfig) -> None:
         return evaluate(p, cfg.env.id, episodes=episodes, seed=cfg.eval.seed, replan_interval=cfg.train.replan_interval,
                         exclude_seeds=dataset.seeds, stop_on_success=True, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
 
-    logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project)
+    logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project) if dist.is_main else None
     dagger = DAgger(policy, dataset, correct_cfg, train_cfg, run_dir=run_dir, task=cfg.env.id, evaluate=held_out,
-                    logger=logger, env_kwargs=env_kwargs, replay=cfg.replay, device=resolve_device(cfg.device))
+                    logger=logger, env_kwargs=env_kwargs, replay=cfg.replay,
+                    device=resolve_device(cfg.device, local_rank=dist.local_rank), dist=dist)
     dagger.maybe_resume()
     rounds = dagger.run()
     correct_done = time.perf_counter()
+    if not dist.is_main:  # it collected its shares and trained; rank 0 evaluates and reports
+        return
     write_rounds_csv(rounds, run_dir / "rounds.csv")
     plot_rounds(rounds, run_dir / "correction_curve.png")
 
@@ -86,7 +103,7 @@ def main(cfg: DictConfig) -> None:
                      stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
     results = {
         "task": cfg.env.id, "instruction": task.instruction, "compressor": cfg.compressor.variant, "init": str(init),
-        "replay": cfg.replay, "success_rate": final["success_rate"], "success": SUCCESS_REPORTED,
+        "replay": cfg.replay, "processes": dist.world_size, "success_rate": final["success_rate"], "success": SUCCESS_REPORTED,
         "success_at_end": final["success_at_end"] if cfg.eval.full_episodes else None, "episodes": final["episodes"],
         "subgoal_rates": final["subgoal_rates"], "mean_episode_length": final["mean_episode_length"],
         "eval_seeds": [final["seeds"][0], final["seeds"][-1]], "rounds": rounds,

@@ -1,6 +1,7 @@
 """DAgger on the real simulator: expert labels through a TorchRL collector, beta-mixing, the demo +
 correction buffer, rounds that resume with their buffer, and the script's refusals."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -9,15 +10,17 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
-from torchrl.data import LazyMemmapStorage
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
 
 from crl import keys
 from crl.correction import CorrectionConfig, DAgger, DemoAndCorrectionReplay, correction_rows, make_correction_env
 from crl.data.dataset import load_demo_dataset
+from crl.distributed import Distributed
 from crl.envs import get_task
 from crl.experts import ExpertMixer
 from crl.modules.factory import load_config_group, policy_from_config
 from crl.trainer import TrainConfig
+from tests.test_distributed import torchrun
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -173,12 +176,22 @@ class TestDAgger:
         assert changed and changed <= decoder - embeddings and not changed & encoder_only
         assert "action_head.net.1.weight" in changed
 
+        resumed = DAgger(smoke_policy(dataset), dataset, cfg, TrainConfig(batch_size=4), run_dir=tmp_path, task="PickCube",
+                         evaluate=None, replay="tokens")  # over the memory-mapped files the first run left
+        assert resumed.maybe_resume() and len(resumed.replay.corrections) == 12
+
         images = DAgger(smoke_policy(dataset), dataset, cfg, TrainConfig(batch_size=4), run_dir=tmp_path, task="PickCube",
                         evaluate=None)
         with pytest.raises(ValueError, match="holds a replay=tokens buffer; this run asks for replay=images"):
             images.maybe_resume()
         with pytest.raises(ValueError, match=r"replay='pixels'; expected one of \['images', 'tokens'\]"):
             DAgger(policy, dataset, cfg, TrainConfig(), run_dir=tmp_path, task="PickCube", evaluate=None, replay="pixels")
+
+    def test_frames_are_shared_between_processes_and_their_collectors(self, dataset, tmp_path):
+        cfg = CorrectionConfig(rounds=1, frames_per_round=12, collectors=2, steps_per_round=1, eval_episodes=0)
+        with pytest.raises(ValueError, match=r"frames_per_round=12 must be divisible by correct.collectors=2 x 4 processes = 8"):
+            DAgger(smoke_policy(dataset), dataset, cfg, TrainConfig(batch_size=4), run_dir=tmp_path, task="PickCube",
+                   evaluate=None, dist=Distributed(rank=0, world_size=4))
 
     def test_config_errors(self):
         with pytest.raises(ValueError, match="correct.rounds=0 must be >= 1"):
@@ -206,3 +219,28 @@ class TestCorrectScript:
         result = correct(*common, "buffer.capacity=5", f"init={tmp_path / 'pick'}")
         assert result.returncode != 0 and f"buffer.capacity=5 must exceed the {len(dataset.data)} demo rows" in result.stderr
         assert not (tmp_path / "run" / "last").exists()
+
+
+class TestCorrectUnderTorchrun:
+    @pytest.mark.slow  # ~3 minutes: two gloo processes, each with its simulator and labeller, run twice
+    def test_two_processes_collect_a_share_each_and_resume(self, dataset, smoke_cache, demo_root, tmp_path):
+        smoke_policy(dataset).save_pretrained(tmp_path / "pick")
+        run = tmp_path / "run"
+        args = ["scripts/correct.py", "+experiment=smoke", "logger.backend=csv", f"data.dir={demo_root}", f"checkpoint_dir={run}",
+                f"init={tmp_path / 'pick'}", "replay=tokens", "correct.frames_per_round=12", "correct.steps_per_round=2",
+                "correct.eval_episodes=0", "eval.episodes=1", "optim.batch_size=8"]
+        first = torchrun(2, *args, "correct.rounds=2")
+        assert first.returncode == 0, first.stderr[-3000:]
+        results = json.loads((run / "results.json").read_text())
+        assert results["processes"] == 2 and results["correction_rows"] == 24 and len(results["rounds"]) == 2
+        assert (run / "token_buffer" / "rank0").is_dir() and (run / "token_buffer" / "rank1").is_dir()  # no shared scratch files
+        # each round's 12 rows: 6 from rank 0's simulator, then 6 from rank 1's, another scene from its own seed
+        rows = ReplayBuffer(storage=LazyTensorStorage(results["config"]["buffer"]["capacity"] - results["demo_rows"]))
+        rows.loads(run / "last" / "corrections")
+        tokens = rows.storage[:24][keys.VISUAL_TOKENS_KEY]
+        assert not torch.allclose(tokens[0], tokens[6]) and not torch.allclose(tokens[12], tokens[18])
+
+        again = torchrun(2, *args, "correct.rounds=3")
+        assert again.returncode == 0, again.stderr[-3000:]
+        assert "resumed after round 2 with 24 correction rows" in again.stdout
+        assert json.loads((run / "results.json").read_text())["correction_rows"] == 36
