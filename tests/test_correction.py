@@ -244,3 +244,25 @@ class TestCorrectUnderTorchrun:
         assert again.returncode == 0, again.stderr[-3000:]
         assert "resumed after round 2 with 24 correction rows" in again.stdout
         assert json.loads((run / "results.json").read_text())["correction_rows"] == 36
+
+
+class TestCorrectionBenchmark:
+    @pytest.mark.slow  # ~5 minutes: a smoke BC run, one token-replay round, and BC alone for as long
+    def test_arms_run_read_back_and_bc_longer_matches_the_correction_time(self, smoke_cache, demo_root, tmp_path):
+        args = [sys.executable, str(ROOT / "benchmarks" / "correction.py"), "--env", "PickCube", "--bc", str(tmp_path / "bc"),
+                "--arms", "tokens", "bc_longer", "--rounds", "1", "--frames-per-round", "12", "--steps-per-round", "2",
+                "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"),
+                "--round-episodes", "0", "--set", "+experiment=smoke", f"data.dir={demo_root}"]
+        first = subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=ROOT)
+        assert first.returncode == 0, first.stderr[-3000:]
+        out = json.loads((tmp_path / "out.json").read_text())
+        rows = {r["arm"]: r for r in out["rows"]}
+        assert list(rows) == ["bc", "tokens", "bc_longer"]
+        assert rows["tokens"]["replay"] == "tokens" and rows["tokens"]["correction_rows"] == 12
+        assert rows["bc"]["eval_seeds"] == rows["tokens"]["eval_seeds"] == rows["bc_longer"]["eval_seeds"]  # the same seeds
+        extra = round(rows["tokens"]["wall_s"]["correct"] * rows["bc"]["train_steps_per_s"])
+        assert rows["bc_longer"]["steps"] == rows["bc"]["steps"] + extra and extra > 0
+        assert "| tokens |" in (tmp_path / "out.md").read_text()
+
+        again = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=ROOT)
+        assert again.returncode == 0 and again.stdout.count("finished earlier") == 3  # every arm read, none retrained

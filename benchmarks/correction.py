@@ -1,0 +1,159 @@
+"""Does correction beat more behaviour cloning, and do compressed tokens correct as well as frames?
+
+    python benchmarks/correction.py --env StackCube                        # BC, DAgger (tokens and images), BC alone for as long
+    python benchmarks/correction.py --env StackCube --arms tokens images   # some arms (split the benchmark over invocations)
+    python benchmarks/correction.py --env PickCube --bc runs/bc/PickCube-stc_src-seed0 --rounds 2
+
+The arms, every one evaluated on the same held-out seeds (``eval.episodes`` from ``eval.seed``, the
+demos' seeds excluded), success once per episode:
+
+- ``bc``: ``scripts/bc.py env=<env>`` (its default run; ``--bc DIR`` reads or resumes that run instead),
+  always read or made: every other arm starts from it;
+- ``tokens`` / ``images``: ``scripts/correct.py env=<env> init=<the bc run> replay=<mode> correct.rounds=R``;
+- ``bc_longer``: behaviour cloning alone given the same total wall time as the slower correction arm: a
+  fresh ``scripts/bc.py`` run (same demos, same schedule shape) of ``steps + correction wall time x the BC
+  run's training steps/s`` steps. It is sized from the correction arms' measured wall time, so it runs last.
+
+Each arm lives in ``<runs>/<env>-<budget hash>/<arm>`` (the hash names the rounds, frames and steps per
+round, seed and the BC run), is read if it finished (``results.json``) and resumed by its script if it
+was interrupted, so rerunning the same command continues. Writes ``<out>.json`` and ``<out>.md``
+(atomically) after every arm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from crl.io import write_text_atomic  # noqa: E402
+
+ARMS = ("bc", "tokens", "images", "bc_longer")
+
+
+def budget_key(args, bc_run: Path) -> str:
+    fields = {"env": args.env, "rounds": args.rounds, "frames": args.frames_per_round, "steps": args.steps_per_round,
+              "seed": args.seed, "bc": str(bc_run.resolve()), "set": args.set,
+              "round_episodes": args.round_episodes}
+    return hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:8]
+
+
+def run_script(script: str, overrides: list[str], results: Path, name: str) -> dict:
+    """``results`` if the run finished earlier, else the script trains (or resumes) and evaluates."""
+    if results.is_file():
+        print(f"[correction] {name}: finished earlier, reading {results}", flush=True)
+        return json.loads(results.read_text())
+    print(f"[correction] {name}: python scripts/{script} {' '.join(overrides)}", flush=True)
+    done = subprocess.run([sys.executable, str(ROOT / "scripts" / script), *overrides], cwd=ROOT)
+    if done.returncode != 0:
+        raise SystemExit(f"[correction] {name} failed (exit {done.returncode}); rerun the same command to resume it")
+    return json.loads(results.read_text())
+
+
+def bc_training_rate(results: dict) -> float:
+    """The BC run's training steps per second (its training phase: steps and in-training evaluations)."""
+    return results["steps"] / results["wall_s"]["train"]
+
+
+def summarise(arm: str, results: dict) -> dict:
+    wall = results["wall_s"]
+    row = {"arm": arm, "success_rate": results["success_rate"], "success": results["success"], "episodes": results["episodes"],
+           "subgoal_rates": results["subgoal_rates"], "eval_seeds": results["eval_seeds"],
+           "mean_episode_length": results["mean_episode_length"], "wall_s": wall, "checkpoint": results["checkpoint"]}
+    if "rounds" in results:  # a correction arm: its rounds, its buffer
+        row.update(replay=results["replay"], rounds=[{k: r.get(k) for k in ("round", "success_rate", "buffer_corrections",
+                                                                           "expert_share", "collect_s", "train_s", "eval_s", "wall_s")}
+                                                     for r in results["rounds"]],
+                   correction_rows=results["correction_rows"], bytes_per_row=results["bytes_per_row"],
+                   steps=results["rounds"][-1]["step"] if results["rounds"] else None)
+    else:
+        row.update(steps=results["steps"], train_steps_per_s=bc_training_rate(results))
+    return row
+
+
+def markdown(rows: list[dict], budget: str) -> str:
+    lines = [f"Budget: {budget}.", "", "| arm | held-out success | subgoals | training steps | wall time (min) |", "|---|---|---|---|---|"]
+    for r in rows:
+        subgoals = ", ".join(f"{k} {100 * v:.0f}%" for k, v in r["subgoal_rates"].items() if k != "success")
+        wall = r["wall_s"]
+        if "rounds" in r:
+            split = f"correction {wall['correct'] / 60:.1f} + eval {wall['eval'] / 60:.1f}"
+        else:
+            split = f"data {wall['data'] / 60:.1f} + train {wall['train'] / 60:.1f} + eval {wall['eval'] / 60:.1f}"
+        lines.append(f"| {r['arm']} | {100 * r['success_rate']:.0f}% ({r['episodes']} episodes) | {subgoals} | "
+                     f"{r['steps']} | {split} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--env", default="StackCube", help="a task with an expert (PickCube, StackCube, PushCube, the two-arm tasks)")
+    parser.add_argument("--arms", nargs="+", default=list(ARMS), help=f"some of {list(ARMS)}")
+    parser.add_argument("--bc", type=Path, default=None, help="the BC run to correct (default: runs/bc/<env>-stc_src-seed<seed>)")
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--frames-per-round", type=int, default=1000)
+    parser.add_argument("--steps-per-round", type=int, default=1000)
+    parser.add_argument("--round-episodes", type=int, default=20, help="held-out episodes after each round (correct.eval_episodes)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="Hydra overrides given to every script (e.g. eval.episodes=50; part of the budget's hash)")
+    parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "correction")
+    parser.add_argument("--out", type=Path, default=None, help="default: benchmarks/results/correction-<env>")
+    args = parser.parse_args(argv)
+
+    from crl.envs import get_task
+
+    get_task(args.env)  # an unknown task fails here, naming the known ones
+    unknown = [a for a in args.arms if a not in ARMS]
+    if unknown:
+        parser.error(f"--arms {unknown}: expected some of {list(ARMS)}")
+    for name in ("rounds", "frames_per_round", "steps_per_round"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
+    bc_run = (args.bc or ROOT / "runs" / "bc" / f"{args.env}-stc_src-seed{args.seed}").resolve()
+    runs = args.runs / f"{args.env}-{budget_key(args, bc_run)}"
+    out_path = args.out or ROOT / "benchmarks" / "results" / f"correction-{args.env}"
+    budget = (f"{args.env}: BC from {bc_run}, then {args.rounds} DAgger round(s) of {args.frames_per_round} labelled steps and "
+              f"{args.steps_per_round} training steps each, seed {args.seed}")
+    common = [f"env={args.env}", f"seed={args.seed}", "logger.backend=csv", *args.set]
+    out, arms = {"budget": budget, "env": args.env, "rows": []}, {}
+
+    def record(arm: str, results: dict) -> None:
+        arms[arm] = results
+        out["rows"].append(summarise(arm, results))
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(out_path.with_suffix(".json"), json.dumps(out, indent=2))
+        write_text_atomic(out_path.with_suffix(".md"), markdown(out["rows"], budget))
+
+    # the BC run is every other arm's starting point (and bc_longer's yardstick): always read or made
+    record("bc", run_script("bc.py", [*common, f"checkpoint_dir={bc_run}"], bc_run / "results.json", "bc"))
+    for mode in ("tokens", "images"):
+        if mode in args.arms:
+            run = runs / mode
+            record(mode, run_script("correct.py", [*common, f"init={bc_run}", f"replay={mode}", f"correct.rounds={args.rounds}",
+                                                   f"correct.frames_per_round={args.frames_per_round}",
+                                                   f"correct.steps_per_round={args.steps_per_round}",
+                                                   f"correct.eval_episodes={args.round_episodes}", f"checkpoint_dir={run}"],
+                                    run / "results.json", mode))
+    if "bc_longer" in args.arms:
+        corrected = [arms[m] for m in ("tokens", "images") if m in arms]
+        if not corrected:
+            parser.error("--arms bc_longer needs a correction arm to match (tokens or images, run now or earlier)")
+        extra_s = max(r["wall_s"]["correct"] for r in corrected)  # the slower correction phase
+        steps = arms["bc"]["steps"] + round(extra_s * bc_training_rate(arms["bc"]))
+        run = runs / f"bc_longer-{steps}"
+        record("bc_longer", run_script("bc.py", [*common, f"train.steps={steps}", f"checkpoint_dir={run}"], run / "results.json",
+                                       f"bc_longer ({steps} steps: the BC run's plus {extra_s / 60:.1f} min at its rate)"))
+    print(markdown(out["rows"], budget))
+    print(f"wrote {out_path.with_suffix('.json')} and {out_path.with_suffix('.md')}")
+    return out
+
+
+if __name__ == "__main__":
+    main()
