@@ -69,6 +69,8 @@ __all__ = ["CorrectionConfig", "DemoAndCorrectionReplay", "correction_rows", "ro
 
 ROUND_FILE, BUFFER_DIR, TOKEN_DIR = "correction.json", "corrections", "token_buffer"
 REPLAY_MODES = ("images", "tokens")
+FSDP_REFUSED = ("train.strategy=fsdp: the correction rounds evaluate and checkpoint on rank 0 alone, which a sharded policy "
+                "cannot do; run them with train.strategy=ddp (the BC stage can be sharded: scripts/bc.py, then init=)")
 
 
 @dataclass
@@ -265,6 +267,8 @@ class DAgger:
         if replay not in REPLAY_MODES:
             raise ValueError(f"replay={replay!r}; expected one of {list(REPLAY_MODES)}")
         self.dist = dist or Distributed()
+        if self.dist.enabled and train_cfg.strategy == "fsdp":
+            raise ValueError(FSDP_REFUSED)
         shares = cfg.collectors * self.dist.world_size
         if cfg.frames_per_round % shares:
             raise ValueError(f"correct.frames_per_round={cfg.frames_per_round} must be divisible by correct.collectors={cfg.collectors} "

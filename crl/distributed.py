@@ -10,6 +10,14 @@ seeded alike on every rank) and trains on its own contiguous slice of it (:meth:
 the idea of ``torch.utils.data.DistributedSampler`` applied to a sampler that draws with
 replacement. DDP averages the slices' gradients, so N processes take the step one process takes
 on the whole batch.
+
+Two strategies (``train.strategy``): ``ddp`` (each rank holds the whole policy; gradients
+all-reduced) and ``fsdp`` (PyTorch's ``fully_shard``: each transformer block of the LLM, the
+vision towers and the text encoder is one unit, the rest of the policy the root; each rank holds
+1/N of every parameter, gradient and AdamW moment, and all-gathers a unit's weights for its forward
+and backward). Under ``fsdp`` a checkpoint gathers the full weights and optimizer state to rank 0
+(:func:`full_state_dicts`), so ``from_pretrained`` loads it unchanged and any number of processes
+resumes it.
 """
 
 from __future__ import annotations
@@ -20,10 +28,57 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["resolve_device", "PRECISIONS", "autocast", "Distributed"]
+__all__ = ["resolve_device", "PRECISIONS", "STRATEGIES", "autocast", "Distributed", "transformer_blocks", "fully_shard_policy",
+           "full_state_dicts", "load_full_state_dicts"]
 
 #: ``train.precision`` values: full fp32, or bf16 autocast (weights and optimizer state stay fp32)
 PRECISIONS = ("fp32", "bf16")
+#: ``train.strategy`` values under torchrun (one process trains the whole policy either way)
+STRATEGIES = ("ddp", "fsdp")
+
+
+def transformer_blocks(module: torch.nn.Module) -> list[torch.nn.Module]:
+    """The repeated blocks of every transformers model inside ``module``: the classes each model
+    names in ``_no_split_modules`` (e.g. ``LlamaDecoderLayer``), which is how Hugging Face's own
+    FSDP integration picks its units."""
+    names: set[str] = set()
+    for sub in module.modules():
+        names.update(getattr(sub, "_no_split_modules", None) or ())
+    return [sub for sub in module.modules() if type(sub).__name__ in names]
+
+
+def fully_shard_policy(policy: torch.nn.Module) -> int:
+    """Shard ``policy`` in place with ``fully_shard``: every transformer block a unit, the policy
+    the root (what the loss calls, so the root's weights are gathered for each forward). Returns
+    the number of blocks. Build the loss after this: TorchRL losses keep references to the
+    parameters they are given, and sharding replaces them."""
+    from torch.distributed.fsdp import fully_shard
+
+    blocks = transformer_blocks(policy)
+    for block in blocks:
+        fully_shard(block)
+    fully_shard(policy)
+    return len(blocks)
+
+
+def full_state_dicts(model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> tuple[dict, dict]:
+    """The full (unsharded) weights and optimizer state of a sharded ``model``, on the CPU: a
+    collective, every rank calls it; the optimizer state is keyed by parameter name."""
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict, get_optimizer_state_dict
+
+    options = StateDictOptions(full_state_dict=True, cpu_offload=True)
+    return get_model_state_dict(model, options=options), get_optimizer_state_dict(model, optimizer, options=options)
+
+
+def load_full_state_dicts(model: torch.nn.Module, optimizer: torch.optim.Optimizer, weights: dict, optimizer_state: dict | None) -> None:
+    """Load full weights (and optimizer state, as :func:`full_state_dicts` gives it) into a sharded
+    ``model`` and its optimizer: each rank keeps its shard."""
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, set_model_state_dict, set_optimizer_state_dict
+
+    options = StateDictOptions(full_state_dict=True)
+    set_model_state_dict(model, weights, options=options)
+    if optimizer_state is not None:
+        set_optimizer_state_dict(model, optimizer, optimizer_state, options=options)
 
 
 def resolve_device(name: str, *, local_rank: int = 0) -> torch.device:

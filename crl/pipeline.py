@@ -25,6 +25,7 @@ from crl.envs.tasks import INSTRUCTION_SETS, get_suite, is_suite
 from crl.evaluation import SUCCESS_REPORTED, evaluate, evaluate_suite
 from crl.io import write_text_atomic
 from crl.loggers import make_logger
+from crl.modules import CompressorVLAPolicy
 from crl.modules.factory import policy_from_config
 from crl.trainer import BCTrainer, TrainConfig, plot_history, write_history_csv
 
@@ -231,6 +232,8 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path, dist: Distributed | None =
     train_done = time.perf_counter()
     if not dist.is_main:
         return None
+    if trainer.fsdp:  # rank 0 holds a shard: it evaluates the full weights of the final checkpoint
+        policy = CompressorVLAPolicy.from_pretrained(trainer.last_checkpoint / "policy").to(device)
 
     common = dict(episodes=cfg.eval.episodes, seed=cfg.eval.seed, replan_interval=cfg.train.replan_interval,
                   exclude_seeds=dataset.seeds, stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs,
@@ -253,6 +256,7 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path, dist: Distributed | None =
         "mean_episode_length": final["mean_episode_length"], "policy_latency_ms": final["policy_latency_ms"],
         "eval_seeds": [final["seeds"][0], final["seeds"][-1]], "num_demos": dataset.meta.get("num_demos", len(dataset.seeds)), "data_source": spec.source,
         "train_frames": dataset.data.shape[0], "steps": trainer.step, "device": str(device), "processes": dist.world_size,
+        "strategy": train_cfg.strategy if dist.enabled else None,
         "wall_s": {"data": data_done - started, "train": train_done - data_done, "eval": time.perf_counter() - train_done,
                    "total": time.perf_counter() - started},
         "checkpoint": str(trainer.last_checkpoint / "policy"), "config": OmegaConf.to_container(cfg, resolve=True),

@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from crl import keys
 from crl.data.dataset import DemoDataset
-from crl.distributed import PRECISIONS, Distributed, autocast
+from crl.distributed import PRECISIONS, STRATEGIES, Distributed, autocast, full_state_dicts, fully_shard_policy, load_full_state_dicts
 from crl.envs.tasks import is_suite
 from crl.evaluation import EVAL_SEED_BASE, evaluate, evaluate_suite, format_rates
 from crl.io import recover_directory, replace_directory
@@ -57,6 +57,7 @@ class TrainConfig:
     replan_interval: int | None = None
     precision: str = "fp32"  # or "bf16": autocast for the forward and loss (the 7B config's)
     backbone_lr: float | None = None  # the pretrained vision tower's and LLM's rate (under LoRA); None: lr
+    strategy: str = "ddp"  # under torchrun: ddp (whole policy per rank) or fsdp (sharded; crl.distributed)
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "log_every", "eval_every", "checkpoint_every"):
@@ -68,6 +69,8 @@ class TrainConfig:
             raise ValueError(f"optim.backbone_lr={self.backbone_lr} must be positive (or null: optim.lr)")
         if self.precision not in PRECISIONS:
             raise ValueError(f"train.precision={self.precision!r}; expected one of {list(PRECISIONS)}")
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"train.strategy={self.strategy!r}; expected one of {list(STRATEGIES)}")
 
 
 def paper_schedule(optimizer: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
@@ -156,8 +159,12 @@ class BCTrainer:
         device: where the policy, the batches and the loss live (the simulators of evaluation
             stay on the CPU; the policy moves their observations).
         dist: this process's place in a ``torchrun`` job (:class:`~crl.distributed.Distributed`):
-            the loss runs under ``DistributedDataParallel``, each rank trains on its slice of the
-            global batch, and only rank 0 logs, evaluates and checkpoints.
+            the loss runs under ``DistributedDataParallel`` (or, with ``cfg.strategy="fsdp"``, the
+            policy is sharded with ``fully_shard``), each rank trains on its slice of the global
+            batch, and only rank 0 logs, evaluates and writes checkpoints. Under ``fsdp`` every
+            rank takes part in a checkpoint or an evaluation (the full weights are gathered to rank
+            0, which evaluates an unsharded copy), and a custom ``loss`` is refused: it would hold
+            the parameters that sharding replaces.
 
     Attributes:
         checkpoint_extras: ``None`` or a callable given each checkpoint's staging directory before
@@ -183,9 +190,18 @@ class BCTrainer:
         self.frozen = frozen
         if frozen is not None:
             frozen.requires_grad_(False)
+        self.fsdp = self.dist.enabled and cfg.strategy == "fsdp"
+        if self.fsdp:
+            if loss is not None:
+                raise ValueError("train.strategy=fsdp shards the policy before its loss is built, and a loss given ready-made "
+                                 "holds the unsharded parameters (replay=tokens' decoder loss is one): use train.strategy=ddp")
+            blocks = fully_shard_policy(policy)
+            if self.dist.is_main:
+                print(f"[crl.train] fsdp: {blocks} transformer blocks and the policy's root sharded over {self.dist.world_size} "
+                      "processes", flush=True)
         self.loss = (loss if loss is not None else ChunkBCLoss(policy)).to(self.device)
         self.step_loss = self.loss  # what train_step calls: the loss itself, or its DDP wrapper
-        if self.dist.enabled:
+        if self.dist.enabled and not self.fsdp:
             from torch.nn.parallel import DistributedDataParallel
 
             # broadcasts rank 0's weights at construction; all-reduces (averages) gradients in backward
@@ -207,13 +223,20 @@ class BCTrainer:
     def last_checkpoint(self) -> Path:
         return self.run_dir / LAST
 
-    def save_checkpoint(self) -> Path:
+    def save_checkpoint(self) -> Path | None:
+        """Write ``last/`` atomically; returns it. Under ``fsdp`` a collective (every rank calls
+        it; rank 0 writes the gathered full state; the others get ``None``)."""
+        weights, optimizer_state = full_state_dicts(self.policy.model, self.optimizer) if self.fsdp else (None, None)
+        if not self.dist.is_main:
+            return None
         staging = Path(tempfile.mkdtemp(prefix=".ckpt-", dir=self.run_dir))
-        self.policy.save_pretrained(staging / "policy")
+        self.policy.model.save_pretrained(staging / "policy", state_dict=weights)
         torch.save(
             {
                 "step": self.step,
-                "optimizer": self.optimizer.state_dict(),
+                # keyed by parameter index (one process, ddp) or by parameter name (fsdp's full state)
+                "optimizer": optimizer_state if self.fsdp else self.optimizer.state_dict(),
+                "optimizer_format": "names" if self.fsdp else "indices",
                 "scheduler": self.scheduler.state_dict(),
                 "history": self.history,
                 "config": asdict(self.cfg),
@@ -252,7 +275,13 @@ class BCTrainer:
         if state.get("tasks") and self.tasks is not None and tuple(state["tasks"]) != self.tasks:
             raise ValueError(f"{self.last_checkpoint} was trained on {self.task}'s tasks {state['tasks']}, not {list(self.tasks)} "
                              "(env.tasks): use another checkpoint_dir")
-        self.policy.model.load_state_dict(loaded.state_dict())  # into this run's tensors, on its device
+        saved_format, format_ = state.get("optimizer_format", "indices"), "names" if self.fsdp else "indices"
+        if saved_format != format_:
+            raise ValueError(f"{self.last_checkpoint} was written {'under train.strategy=fsdp' if saved_format == 'names' else 'without fsdp'}"
+                             f" and this run {'shards' if self.fsdp else 'does not shard'} the policy: resume with the same "
+                             "train.strategy (or start another checkpoint_dir from its policy, init=)")
+        if not self.fsdp:
+            self.policy.model.load_state_dict(loaded.state_dict())  # into this run's tensors, on its device
         # the vocabulary the weights were trained with, whatever the default tokenizer is today
         self.policy.model.tokenizer, self.policy.model.instructions = loaded.tokenizer, loaded.instructions
         saved_groups, groups = len(state["optimizer"]["param_groups"]), len(self.optimizer.param_groups)
@@ -260,7 +289,10 @@ class BCTrainer:
             raise ValueError(f"{self.last_checkpoint} holds an optimizer with {saved_groups} parameter group(s); this run has {groups} "
                              "(no weight decay on biases, norms, queries and FiLM; optim.backbone_lr): resume it with the crl "
                              "version that wrote it, or start another checkpoint_dir from its policy")
-        self.optimizer.load_state_dict(state["optimizer"])
+        if self.fsdp:  # each rank keeps its shard of the full weights and moments
+            load_full_state_dicts(self.policy.model, self.optimizer, loaded.state_dict(), state["optimizer"])
+        else:
+            self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step, self.history = state["step"], state["history"]
         torch.set_rng_state(state["rng"]["torch"])
@@ -296,16 +328,31 @@ class BCTrainer:
         self.step += 1
         return self.dist.mean(loss.item())
 
-    def evaluate(self, episodes: int, *, stop_on_success: bool, seed: int = EVAL_SEED_BASE) -> dict:
+    def evaluation_policy(self) -> CompressorVLAPolicy | None:
+        """The policy evaluation runs: this one, or under ``fsdp`` an unsharded copy on rank 0 (a
+        collective: the full weights are gathered, written and read back; ``None`` elsewhere)."""
+        if not self.fsdp:
+            return self.policy
+        weights, _ = full_state_dicts(self.policy.model, self.optimizer)
+        if not self.dist.is_main:
+            return None
+        with tempfile.TemporaryDirectory(prefix=".eval-", dir=self.run_dir) as tmp:
+            self.policy.model.save_pretrained(Path(tmp) / "policy", state_dict=weights)
+            copy = CompressorVLAPolicy.from_pretrained(Path(tmp) / "policy")
+        return copy.to(self.device)
+
+    def evaluate(self, episodes: int, *, stop_on_success: bool, seed: int = EVAL_SEED_BASE,
+                 policy: CompressorVLAPolicy | None = None) -> dict:
+        policy = policy if policy is not None else self.policy
         if is_suite(self.task):  # every task of the suite, ``episodes`` each
             result = evaluate_suite(
-                self.policy, self.tasks or self.task, episodes=episodes, seed=seed, replan_interval=self.cfg.replan_interval,
+                policy, self.tasks or self.task, episodes=episodes, seed=seed, replan_interval=self.cfg.replan_interval,
                 stop_on_success=stop_on_success, exclude_seeds=self.dataset.seeds, env_kwargs=self.env_kwargs,
                 num_envs=self.eval_processes,
             )
             return {**result, "subgoal_rates": {f"{name}_success": t["success_rate"] for name, t in result["tasks"].items()}}
         return evaluate(
-            self.policy, self.task, episodes=episodes, seed=seed, replan_interval=self.cfg.replan_interval,
+            policy, self.task, episodes=episodes, seed=seed, replan_interval=self.cfg.replan_interval,
             stop_on_success=stop_on_success, exclude_seeds=self.dataset.seeds, env_kwargs=self.env_kwargs,
             num_envs=self.eval_processes,
         )
@@ -338,15 +385,17 @@ class BCTrainer:
                     self.log(row)
                     bar.set_postfix(loss=f"{row['loss_bc']:.4f}")
                     losses, tick = [], time.perf_counter()
-                if main and self.cfg.eval_episodes and (self.step % self.cfg.eval_every == 0 or self.step == self.cfg.steps):
-                    result = self.evaluate(self.cfg.eval_episodes, stop_on_success=True)
+                evaluates = self.cfg.eval_episodes and (self.step % self.cfg.eval_every == 0 or self.step == self.cfg.steps)
+                policy = self.evaluation_policy() if evaluates and (main or self.fsdp) else None  # fsdp: every rank gathers
+                if main and evaluates:
+                    result = self.evaluate(self.cfg.eval_episodes, stop_on_success=True, policy=policy)
                     subgoals = {k: v for k, v in result["subgoal_rates"].items() if k != "success"}
                     self.log({"step": self.step, "eval_success": result["success_rate"],
                               **{f"eval_{k}": v for k, v in subgoals.items()}})
                     bar.write(f"[crl.train] step {self.step}: success {result['success_rate']:.0%} over {result['episodes']} "
                               f"episodes" + (f" (reached: {format_rates(subgoals)})" if subgoals else ""))
                     tick = time.perf_counter()
-                if main and (self.step % self.cfg.checkpoint_every == 0 or (save_at_end and self.step == self.cfg.steps)):
+                if (main or self.fsdp) and (self.step % self.cfg.checkpoint_every == 0 or (save_at_end and self.step == self.cfg.steps)):
                     self.save_checkpoint()
         return {"start_step": start_step, "steps": self.step, "history": self.history}
 

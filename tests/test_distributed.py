@@ -15,6 +15,7 @@ import torch
 from crl import keys
 from crl.distributed import Distributed, resolve_device
 from crl.modules.factory import load_config_group, policy_from_config
+from crl.modules.vla import CompressorVLA
 from crl.trainer import parameter_groups
 from tests.test_trainer import make_trainer
 
@@ -101,26 +102,29 @@ class TestParameterGroups:
 
 
 class TestDataParallel:
-    @pytest.mark.slow  # 43 s: two gloo processes against one
+    @pytest.mark.slow  # ~65 s: two gloo processes (ddp, then fsdp) against one
     def test_two_processes_take_the_one_process_steps(self, smoke_cache, tmp_path):
         """2 ranks x 8 rows = 1 rank x 16 rows: the same global batches (same sampler seed on every rank),
-        gradients averaged by DDP over the two halves, on rows without padded steps (the worker's note)
-        so the two halves' mean losses average to the whole batch's exactly. What remains is float
-        summation order (one sum of 16 rows against two of 8, then gloo's all-reduce), amplified by
-        15 AdamW steps: agreement to 1e-3 relative; a rank training on its own data (or no all-reduce)
-        departs by several percent within a few steps."""
+        gradients averaged over the two halves (DDP's all-reduce, or FSDP's reduce-scatter onto each
+        rank's shard), on rows without padded steps (the worker's note) so the two halves' mean losses
+        average to the whole batch's exactly. What remains is float summation order (one sum of 16 rows
+        against two of 8, then gloo's collectives), amplified by 15 AdamW steps: agreement to 1e-3
+        relative; a rank training on its own data (or no gradient reduction) departs by several percent
+        within a few steps."""
         runs = {}
-        for nproc in (1, 2):
-            out = tmp_path / f"losses{nproc}.json"
-            result = torchrun(nproc, "tests/ddp_worker.py", smoke_cache, out, 15, 16)
+        for nproc, strategy in ((1, "ddp"), (2, "ddp"), (2, "fsdp")):
+            out = tmp_path / f"losses{nproc}{strategy}.json"
+            result = torchrun(nproc, "tests/ddp_worker.py", smoke_cache, out, 15, 16, strategy)
             assert result.returncode == 0, result.stderr[-3000:]
-            runs[nproc] = json.loads(out.read_text())
-        one, two = runs[1], runs[2]
-        assert two["world_size"] == 2 and len(two["losses"]) == 15
-        assert two["losses"][0] == pytest.approx(one["losses"][0], rel=1e-5)  # same weights, same first batch
-        assert two["losses"] == pytest.approx(one["losses"], rel=1e-3)
-        assert two["weight_norm"] == pytest.approx(one["weight_norm"], rel=1e-4)
+            runs[nproc, strategy] = json.loads(out.read_text())
+        one = runs[1, "ddp"]
         assert one["losses"][-1] < one["losses"][0]  # it trains: a flat curve would agree trivially
+        for strategy in ("ddp", "fsdp"):
+            two = runs[2, strategy]
+            assert two["world_size"] == 2 and len(two["losses"]) == 15 and two["sharded"] == (strategy == "fsdp")
+            assert two["losses"][0] == pytest.approx(one["losses"][0], rel=1e-5), strategy  # same weights, same first batch
+            assert two["losses"] == pytest.approx(one["losses"], rel=1e-3), strategy
+            assert two["weight_norm"] == pytest.approx(one["weight_norm"], rel=1e-4), strategy
 
     def test_one_process_splits_nothing(self):
         dist = Distributed()
@@ -159,3 +163,28 @@ class TestDataParallel:
         results = json.loads((run / "results.json").read_text())
         assert results["steps"] == saved + 5 and results["processes"] == 2
         shutil.rmtree(run, ignore_errors=True)
+
+
+class TestFullySharded:
+    @pytest.mark.slow  # ~2.5 minutes: three torchrun jobs of scripts/bc.py
+    def test_bc_py_shards_checkpoints_full_weights_evaluates_and_resumes(self, smoke_cache, demo_root, tmp_path):
+        run = tmp_path / "run"
+        args = ["scripts/bc.py", "+experiment=smoke", f"data.dir={demo_root}", f"checkpoint_dir={run}", "logger.backend=csv",
+                "train.strategy=fsdp", "train.checkpoint_every=5", "train.eval_every=10", "eval.episodes=1", "optim.batch_size=8"]
+        first = torchrun(2, *args, "train.steps=10")
+        assert first.returncode == 0, first.stderr[-3000:]
+        assert "fsdp: 2 transformer blocks and the policy's root sharded over 2 processes" in first.stdout
+        assert "[crl.train] step 10: success" in first.stdout  # in-training evaluation of the gathered copy
+        results = json.loads((run / "results.json").read_text())
+        assert results["strategy"] == "fsdp" and results["processes"] == 2 and results["steps"] == 10
+        saved = CompressorVLA.from_pretrained(run / "last" / "policy")  # the full weights, loadable as any policy
+        assert all(not isinstance(t, torch.distributed.tensor.DTensor) for t in saved.state_dict().values())
+        state = torch.load(run / "last" / "trainer.pt", weights_only=True)
+        assert state["optimizer_format"] == "names" and any("action_head" in name for name in state["optimizer"]["state"])
+
+        again = torchrun(2, *args, "train.steps=15")
+        assert again.returncode == 0, again.stderr[-3000:]
+        assert "at step 10" in again.stdout and json.loads((run / "results.json").read_text())["steps"] == 15
+
+        unsharded = torchrun(2, *[a for a in args if a != "train.strategy=fsdp"], "train.steps=20")
+        assert unsharded.returncode != 0 and "was written under train.strategy=fsdp and this run does not shard" in unsharded.stderr

@@ -226,16 +226,17 @@ class CompressorVLA(nn.Module):
 
     # -- persistence ------------------------------------------------------------------------------
 
-    def save_pretrained(self, directory: str | os.PathLike) -> Path:
+    def save_pretrained(self, directory: str | os.PathLike, *, state_dict: dict | None = None) -> Path:
         """Write ``config.json``, ``model.safetensors`` and ``tokenizer/`` (and a text encoder's
-        ``text_tokenizer/``) atomically into ``directory``."""
+        ``text_tokenizer/``) atomically into ``directory``. ``state_dict``: the weights to write
+        instead of this module's own (the full weights gathered from a sharded copy)."""
         from safetensors.torch import save_file
 
         directory = Path(directory)
         directory.parent.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
         (staging / CONFIG_FILE).write_text(json.dumps(self.config.to_dict(), indent=2))
-        state = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
+        state = {k: v.detach().contiguous() for k, v in (state_dict if state_dict is not None else self.state_dict()).items()}
         save_file(state, str(staging / WEIGHTS_FILE))
         self.tokenizer.save_pretrained(str(staging / TOKENIZER_DIR))
         if self.text_encoder is not None:
