@@ -57,8 +57,21 @@ def run_script(script: str, overrides: list[str], results: Path, name: str) -> d
 
 
 def bc_training_rate(results: dict) -> float:
-    """The BC run's training steps per second (its training phase: steps and in-training evaluations)."""
-    return results["steps"] / results["wall_s"]["train"]
+    """The BC run's training steps per second: the median of the rates it logged every
+    ``train.log_every`` steps (``history.csv``), robust to a resume (``wall_s`` counts the last
+    session only) and to a pause; in-training evaluations are not in it."""
+    import csv
+    import statistics
+
+    with open(Path(results["checkpoint"]).parents[1] / "history.csv") as f:
+        rates = [float(row["steps_per_s"]) for row in csv.DictReader(f) if row.get("steps_per_s")]
+    return statistics.median(rates)
+
+
+def correction_wall_s(results: dict) -> float:
+    """The correction phase's wall time over every session of the run (DAgger keeps it cumulative
+    across resumes; ``wall_s.correct`` counts the last session only)."""
+    return results["rounds"][-1]["wall_s"] if results["rounds"] else results["wall_s"]["correct"]
 
 
 def summarise(arm: str, results: dict) -> dict:
@@ -67,7 +80,7 @@ def summarise(arm: str, results: dict) -> dict:
            "subgoal_rates": results["subgoal_rates"], "eval_seeds": results["eval_seeds"],
            "mean_episode_length": results["mean_episode_length"], "wall_s": wall, "checkpoint": results["checkpoint"]}
     if "rounds" in results:  # a correction arm: its rounds, its buffer
-        row.update(replay=results["replay"], rounds=[{k: r.get(k) for k in ("round", "success_rate", "buffer_corrections",
+        row.update(replay=results["replay"], correction_wall_s=correction_wall_s(results), rounds=[{k: r.get(k) for k in ("round", "success_rate", "buffer_corrections",
                                                                            "expert_share", "collect_s", "train_s", "eval_s", "wall_s")}
                                                      for r in results["rounds"]],
                    correction_rows=results["correction_rows"], bytes_per_row=results["bytes_per_row"],
@@ -78,16 +91,17 @@ def summarise(arm: str, results: dict) -> dict:
 
 
 def markdown(rows: list[dict], budget: str) -> str:
-    lines = [f"Budget: {budget}.", "", "| arm | held-out success | subgoals | training steps | wall time (min) |", "|---|---|---|---|---|"]
+    bc_steps = next((r["steps"] for r in rows if r["arm"] == "bc"), None)
+    lines = [f"Budget: {budget}.", "", "| arm | held-out success | subgoals | training steps (BC + correction) | wall time (min) |",
+             "|---|---|---|---|---|"]
     for r in rows:
         subgoals = ", ".join(f"{k} {100 * v:.0f}%" for k, v in r["subgoal_rates"].items() if k != "success")
         wall = r["wall_s"]
         if "rounds" in r:
-            split = f"correction {wall['correct'] / 60:.1f} + eval {wall['eval'] / 60:.1f}"
+            split, steps = f"correction {r['correction_wall_s'] / 60:.1f} + eval {wall['eval'] / 60:.1f}", f"{bc_steps} + {r['steps']}"
         else:
-            split = f"data {wall['data'] / 60:.1f} + train {wall['train'] / 60:.1f} + eval {wall['eval'] / 60:.1f}"
-        lines.append(f"| {r['arm']} | {100 * r['success_rate']:.0f}% ({r['episodes']} episodes) | {subgoals} | "
-                     f"{r['steps']} | {split} |")
+            split, steps = f"data {wall['data'] / 60:.1f} + train {wall['train'] / 60:.1f} + eval {wall['eval'] / 60:.1f}", str(r["steps"])
+        lines.append(f"| {r['arm']} | {100 * r['success_rate']:.0f}% ({r['episodes']} episodes) | {subgoals} | {steps} | {split} |")
     return "\n".join(lines) + "\n"
 
 
@@ -133,9 +147,9 @@ def main(argv=None) -> dict:
 
     # the BC run is every other arm's starting point (and bc_longer's yardstick): always read or made
     record("bc", run_script("bc.py", [*common, f"checkpoint_dir={bc_run}"], bc_run / "results.json", "bc"))
-    for mode in ("tokens", "images"):
-        if mode in args.arms:
-            run = runs / mode
+    for mode in ("tokens", "images"):  # an arm finished in an earlier invocation is read too (bc_longer matches it)
+        run = runs / mode
+        if mode in args.arms or (run / "results.json").is_file():
             record(mode, run_script("correct.py", [*common, f"init={bc_run}", f"replay={mode}", f"correct.rounds={args.rounds}",
                                                    f"correct.frames_per_round={args.frames_per_round}",
                                                    f"correct.steps_per_round={args.steps_per_round}",
@@ -145,7 +159,7 @@ def main(argv=None) -> dict:
         corrected = [arms[m] for m in ("tokens", "images") if m in arms]
         if not corrected:
             parser.error("--arms bc_longer needs a correction arm to match (tokens or images, run now or earlier)")
-        extra_s = max(r["wall_s"]["correct"] for r in corrected)  # the slower correction phase
+        extra_s = max(correction_wall_s(r) for r in corrected)  # the slower correction phase
         steps = arms["bc"]["steps"] + round(extra_s * bc_training_rate(arms["bc"]))
         run = runs / f"bc_longer-{steps}"
         record("bc_longer", run_script("bc.py", [*common, f"train.steps={steps}", f"checkpoint_dir={run}"], run / "results.json",

@@ -16,8 +16,8 @@ all-reduced) and ``fsdp`` (PyTorch's ``fully_shard``: each transformer block of 
 vision towers and the text encoder is one unit, the rest of the policy the root; each rank holds
 1/N of every parameter, gradient and AdamW moment, and all-gathers a unit's weights for its forward
 and backward). Under ``fsdp`` a checkpoint gathers the full weights and optimizer state to rank 0
-(:func:`full_state_dicts`), so ``from_pretrained`` loads it unchanged and any number of processes
-resumes it.
+(:func:`full_state_dicts`), so ``from_pretrained`` loads it unchanged and a job of any number of
+fsdp processes resumes it (a run without fsdp refuses it: its optimizer state is keyed by name).
 """
 
 from __future__ import annotations
@@ -55,19 +55,20 @@ def fully_shard_policy(policy: torch.nn.Module) -> int:
     from torch.distributed.fsdp import fully_shard
 
     blocks = transformer_blocks(policy)
-    for block in blocks:
+    for block in reversed(blocks):  # innermost first, should a block class ever contain another
         fully_shard(block)
     fully_shard(policy)
     return len(blocks)
 
 
-def full_state_dicts(model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> tuple[dict, dict]:
-    """The full (unsharded) weights and optimizer state of a sharded ``model``, on the CPU: a
-    collective, every rank calls it; the optimizer state is keyed by parameter name."""
+def full_state_dicts(model: torch.nn.Module, optimizer: torch.optim.Optimizer | None = None) -> tuple[dict, dict | None]:
+    """The full (unsharded) weights and, given ``optimizer``, its state (keyed by parameter name) of
+    a sharded ``model``, on the CPU of rank 0 (empty elsewhere): a collective, every rank calls it."""
     from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict, get_optimizer_state_dict
 
     options = StateDictOptions(full_state_dict=True, cpu_offload=True)
-    return get_model_state_dict(model, options=options), get_optimizer_state_dict(model, optimizer, options=options)
+    weights = get_model_state_dict(model, options=options)
+    return weights, get_optimizer_state_dict(model, optimizer, options=options) if optimizer is not None else None
 
 
 def load_full_state_dicts(model: torch.nn.Module, optimizer: torch.optim.Optimizer, weights: dict, optimizer_state: dict | None) -> None:

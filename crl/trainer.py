@@ -186,11 +186,12 @@ class BCTrainer:
         self.logger = logger
         if normalise:
             policy.model.set_normalization(**dataset.stats)
-        policy.to(self.device)
+        self.fsdp = self.dist.enabled and cfg.strategy == "fsdp"
+        if not self.fsdp:  # fully_shard moves each rank's shards to its device instead: never the whole policy there
+            policy.to(self.device)
         self.frozen = frozen
         if frozen is not None:
             frozen.requires_grad_(False)
-        self.fsdp = self.dist.enabled and cfg.strategy == "fsdp"
         if self.fsdp:
             if loss is not None:
                 raise ValueError("train.strategy=fsdp shards the policy before its loss is built, and a loss given ready-made "
@@ -278,8 +279,9 @@ class BCTrainer:
         saved_format, format_ = state.get("optimizer_format", "indices"), "names" if self.fsdp else "indices"
         if saved_format != format_:
             raise ValueError(f"{self.last_checkpoint} was written {'under train.strategy=fsdp' if saved_format == 'names' else 'without fsdp'}"
-                             f" and this run {'shards' if self.fsdp else 'does not shard'} the policy: resume with the same "
-                             "train.strategy (or start another checkpoint_dir from its policy, init=)")
+                             f" and this run {'shards' if self.fsdp else 'does not shard'} the policy (fsdp shards only under "
+                             "torchrun with 2 or more processes): resume it the way it was written, or start another "
+                             "checkpoint_dir from its policy (init=)")
         if not self.fsdp:
             self.policy.model.load_state_dict(loaded.state_dict())  # into this run's tensors, on its device
         # the vocabulary the weights were trained with, whatever the default tokenizer is today
@@ -333,7 +335,7 @@ class BCTrainer:
         collective: the full weights are gathered, written and read back; ``None`` elsewhere)."""
         if not self.fsdp:
             return self.policy
-        weights, _ = full_state_dicts(self.policy.model, self.optimizer)
+        weights, _ = full_state_dicts(self.policy.model)  # the weights only: the moments stay sharded
         if not self.dist.is_main:
             return None
         with tempfile.TemporaryDirectory(prefix=".eval-", dir=self.run_dir) as tmp:
@@ -389,6 +391,7 @@ class BCTrainer:
                 policy = self.evaluation_policy() if evaluates and (main or self.fsdp) else None  # fsdp: every rank gathers
                 if main and evaluates:
                     result = self.evaluate(self.cfg.eval_episodes, stop_on_success=True, policy=policy)
+                    del policy  # fsdp: the unsharded copy, freed before training goes on
                     subgoals = {k: v for k, v in result["subgoal_rates"].items() if k != "success"}
                     self.log({"step": self.step, "eval_success": result["success_rate"],
                               **{f"eval_{k}": v for k, v in subgoals.items()}})

@@ -18,6 +18,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import hydra
+import torch
 from omegaconf import DictConfig, OmegaConf
 
 from crl import keys
@@ -73,6 +74,7 @@ def correct(cfg: DictConfig, run_dir: Path, correct_cfg: CorrectionConfig, train
     bc_done = time.perf_counter()
     spec, dataset = load_demos(cfg, dist)
     policy = CompressorVLAPolicy.from_pretrained(init)
+    torch.manual_seed(cfg.seed)  # every rank's sampler (the buffers draw from torch's generator): the same global batches
     action_dim, proprio_dim = dataset.data[keys.ACTION_CHUNK_KEY].shape[-1], dataset.data[keys.STATE_KEY].shape[-1]
     if (policy.config.action_dim, policy.config.proprio_dim) != (action_dim, proprio_dim) or list(policy.config.cameras) != list(spec.cameras):
         raise ValueError(f"init={init} is a policy for {policy.config.action_dim}-D actions, {policy.config.proprio_dim}-D state "

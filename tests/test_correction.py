@@ -260,7 +260,7 @@ class TestCorrectionBenchmark:
         assert list(rows) == ["bc", "tokens", "bc_longer"]
         assert rows["tokens"]["replay"] == "tokens" and rows["tokens"]["correction_rows"] == 12
         assert rows["bc"]["eval_seeds"] == rows["tokens"]["eval_seeds"] == rows["bc_longer"]["eval_seeds"]  # the same seeds
-        extra = round(rows["tokens"]["wall_s"]["correct"] * rows["bc"]["train_steps_per_s"])
+        extra = round(rows["tokens"]["rounds"][-1]["wall_s"] * rows["bc"]["train_steps_per_s"])  # cumulative over resumes
         assert rows["bc_longer"]["steps"] == rows["bc"]["steps"] + extra and extra > 0
         assert "| tokens |" in (tmp_path / "out.md").read_text()
 

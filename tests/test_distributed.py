@@ -177,8 +177,9 @@ class TestFullySharded:
         assert "[crl.train] step 10: success" in first.stdout  # in-training evaluation of the gathered copy
         results = json.loads((run / "results.json").read_text())
         assert results["strategy"] == "fsdp" and results["processes"] == 2 and results["steps"] == 10
-        saved = CompressorVLA.from_pretrained(run / "last" / "policy")  # the full weights, loadable as any policy
-        assert all(not isinstance(t, torch.distributed.tensor.DTensor) for t in saved.state_dict().values())
+        # the full weights, loadable as any policy: from_pretrained loads strictly, so a rank's shard would be refused
+        saved = CompressorVLA.from_pretrained(run / "last" / "policy")
+        assert sum(t.numel() for t in saved.state_dict().values()) > 0
         state = torch.load(run / "last" / "trainer.pt", weights_only=True)
         assert state["optimizer_format"] == "names" and any("action_head" in name for name in state["optimizer"]["state"])
 
