@@ -101,6 +101,16 @@ class CorrectionConfig:
         if self.frames_per_round % self.collectors:
             raise ValueError(f"correct.frames_per_round={self.frames_per_round} must be divisible by correct.collectors={self.collectors}")
 
+    def check_processes(self, world_size: int, strategy: str) -> None:
+        """Refuse what a job of ``world_size`` torchrun processes cannot run: fsdp (see
+        :data:`FSDP_REFUSED`), or a round that does not split evenly over every process's collectors."""
+        if world_size > 1 and strategy == "fsdp":
+            raise ValueError(FSDP_REFUSED)
+        shares = self.collectors * world_size
+        if self.frames_per_round % shares:
+            raise ValueError(f"correct.frames_per_round={self.frames_per_round} must be divisible by correct.collectors={self.collectors} "
+                             f"x {world_size} processes = {shares}")
+
     def beta_at(self, round_: int) -> float:
         return self.beta * self.beta_decay**round_
 
@@ -267,12 +277,7 @@ class DAgger:
         if replay not in REPLAY_MODES:
             raise ValueError(f"replay={replay!r}; expected one of {list(REPLAY_MODES)}")
         self.dist = dist or Distributed()
-        if self.dist.enabled and train_cfg.strategy == "fsdp":
-            raise ValueError(FSDP_REFUSED)
-        shares = cfg.collectors * self.dist.world_size
-        if cfg.frames_per_round % shares:
-            raise ValueError(f"correct.frames_per_round={cfg.frames_per_round} must be divisible by correct.collectors={cfg.collectors} "
-                             f"x {self.dist.world_size} processes = {shares}")
+        cfg.check_processes(self.dist.world_size, train_cfg.strategy)
         self.policy, self.cfg, self.task, self.evaluate_fn, self.mode = policy, cfg, task, evaluate, replay
         self.instructions = dataset.instructions
         self.run_dir = Path(run_dir)

@@ -227,7 +227,8 @@ class BCTrainer:
     def save_checkpoint(self) -> Path | None:
         """Write ``last/`` atomically; returns it. Under ``fsdp`` a collective (every rank calls
         it; rank 0 writes the gathered full state; the others get ``None``)."""
-        weights, optimizer_state = full_state_dicts(self.policy.model, self.optimizer) if self.fsdp else (None, None)
+        # keyed by parameter index (one process, ddp) or by parameter name (fsdp's gathered full state)
+        weights, optimizer_state = full_state_dicts(self.policy.model, self.optimizer) if self.fsdp else (None, self.optimizer.state_dict())
         if not self.dist.is_main:
             return None
         staging = Path(tempfile.mkdtemp(prefix=".ckpt-", dir=self.run_dir))
@@ -235,8 +236,7 @@ class BCTrainer:
         torch.save(
             {
                 "step": self.step,
-                # keyed by parameter index (one process, ddp) or by parameter name (fsdp's full state)
-                "optimizer": optimizer_state if self.fsdp else self.optimizer.state_dict(),
+                "optimizer": optimizer_state,
                 "optimizer_format": "names" if self.fsdp else "indices",
                 "scheduler": self.scheduler.state_dict(),
                 "history": self.history,

@@ -22,7 +22,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from crl import keys
-from crl.correction import FSDP_REFUSED, REPLAY_MODES, CorrectionConfig, DAgger, plot_rounds, write_rounds_csv
+from crl.correction import REPLAY_MODES, CorrectionConfig, DAgger, plot_rounds, write_rounds_csv
 from crl.distributed import Distributed, resolve_device
 from crl.envs import get_task
 from crl.envs.tasks import get_suite, is_suite
@@ -48,12 +48,7 @@ def main(cfg: DictConfig) -> None:
     # checked now, before any demo or training; the corrections' share of the capacity is known once the demos are
     correct_cfg = CorrectionConfig(**OmegaConf.to_container(cfg.correct), capacity=cfg.buffer.capacity, seed=cfg.seed)
     train_cfg = train_config(cfg)
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    if world_size > 1 and cfg.train.strategy == "fsdp":  # before the BC stage, not after it
-        raise ValueError(FSDP_REFUSED)
-    if cfg.correct.frames_per_round % (cfg.correct.collectors * world_size):  # before the BC stage, not after it
-        raise ValueError(f"correct.frames_per_round={cfg.correct.frames_per_round} must be divisible by correct.collectors="
-                         f"{cfg.correct.collectors} x {world_size} processes")
+    correct_cfg.check_processes(int(os.environ.get("WORLD_SIZE", "1")), train_cfg.strategy)  # before the BC stage, not after it
     dist = Distributed.from_environment(cfg.device)  # one process, or this rank of a torchrun job
     try:
         correct(cfg, run_dir, correct_cfg, train_cfg, dist, started)
