@@ -11,8 +11,10 @@ demos' seeds excluded), success once per episode:
   always read or made: every other arm starts from it;
 - ``tokens`` / ``images``: ``scripts/correct.py env=<env> init=<the bc run> replay=<mode> correct.rounds=R``;
 - ``bc_longer``: behaviour cloning alone given the same total wall time as the slower correction arm: a
-  fresh ``scripts/bc.py`` run (same demos, same schedule shape) of ``steps + correction wall time x the BC
-  run's training steps/s`` steps. It is sized from the correction arms' measured wall time, so it runs last.
+  fresh ``scripts/bc.py`` run (same demos, same schedule shape) of ``steps + correction time x the BC
+  run's training steps/s`` steps, where the correction time is its rounds' measured collection and
+  evaluation plus its training steps at its median logged rate (a quiet machine's time: another job on
+  the cores for a while, or a pause, does not enlarge it). It is sized from the correction arms, so it runs last.
 
 Each arm lives in ``<runs>/<env>-<budget hash>/<arm>`` (the hash names the rounds, frames and steps per
 round, seed and the BC run), is read if it finished (``results.json``) and resumed by its script if it
@@ -56,15 +58,23 @@ def run_script(script: str, overrides: list[str], results: Path, name: str) -> d
     return json.loads(results.read_text())
 
 
-def bc_training_rate(results: dict) -> float:
-    """The BC run's training steps per second: the median of the rates it logged every
-    ``train.log_every`` steps (``history.csv``), robust to a resume (``wall_s`` counts the last
-    session only) and to a pause; in-training evaluations are not in it."""
+def training_rate(results: dict) -> float:
+    """A run's training steps per second: the median of the rates it logged every ``train.log_every``
+    steps (a BC run's ``history.csv``, a correction run's CSV logger), robust to a resume (``wall_s``
+    counts the last session only), to a pause and to another job sharing the cores for a while;
+    evaluations are not in it."""
     import csv
     import statistics
 
-    with open(Path(results["checkpoint"]).parents[1] / "history.csv") as f:
-        rates = [float(row["steps_per_s"]) for row in csv.DictReader(f) if row.get("steps_per_s")]
+    run = Path(results["checkpoint"]).parents[1]
+    if (run / "history.csv").is_file():
+        with open(run / "history.csv") as f:
+            rates = [float(row["steps_per_s"]) for row in csv.DictReader(f) if row.get("steps_per_s")]
+    else:
+        rates = [float(line.split(",")[1]) for path in sorted(run.glob("csv/*/scalars/steps_per_s.csv"))
+                 for line in path.read_text().split()]
+    if not rates:
+        raise FileNotFoundError(f"{run} has no logged training rate (history.csv or csv/*/scalars/steps_per_s.csv)")
     return statistics.median(rates)
 
 
@@ -74,19 +84,34 @@ def correction_wall_s(results: dict) -> float:
     return results["rounds"][-1]["wall_s"] if results["rounds"] else results["wall_s"]["correct"]
 
 
+def correction_budget_s(results: dict) -> float:
+    """What the correction phase costs on a quiet machine: every round's collection and evaluation
+    as measured, and its training steps at the run's median logged rate (so minutes in which
+    another job shared the cores, or the run was paused, do not enlarge ``bc_longer``)."""
+    rounds = results["rounds"]
+    if not rounds:
+        return results["wall_s"]["correct"]
+    measured = sum(r.get("collect_s", 0.0) + r.get("eval_s", 0.0) for r in rounds)
+    try:
+        return measured + rounds[-1]["step"] / training_rate(results)
+    except FileNotFoundError:  # fewer steps than train.log_every: no rate logged, the training as measured
+        return measured + sum(r.get("train_s", 0.0) for r in rounds)
+
+
 def summarise(arm: str, results: dict) -> dict:
     wall = results["wall_s"]
     row = {"arm": arm, "success_rate": results["success_rate"], "success": results["success"], "episodes": results["episodes"],
            "subgoal_rates": results["subgoal_rates"], "eval_seeds": results["eval_seeds"],
            "mean_episode_length": results["mean_episode_length"], "wall_s": wall, "checkpoint": results["checkpoint"]}
     if "rounds" in results:  # a correction arm: its rounds, its buffer
-        row.update(replay=results["replay"], correction_wall_s=correction_wall_s(results), rounds=[{k: r.get(k) for k in ("round", "success_rate", "buffer_corrections",
+        row.update(replay=results["replay"], correction_wall_s=correction_wall_s(results),
+                   correction_budget_s=correction_budget_s(results), rounds=[{k: r.get(k) for k in ("round", "success_rate", "buffer_corrections",
                                                                            "expert_share", "collect_s", "train_s", "eval_s", "wall_s")}
                                                      for r in results["rounds"]],
                    correction_rows=results["correction_rows"], bytes_per_row=results["bytes_per_row"],
                    steps=results["rounds"][-1]["step"] if results["rounds"] else None)
     else:
-        row.update(steps=results["steps"], train_steps_per_s=bc_training_rate(results))
+        row.update(steps=results["steps"], train_steps_per_s=training_rate(results))
     return row
 
 
@@ -98,7 +123,9 @@ def markdown(rows: list[dict], budget: str) -> str:
         subgoals = ", ".join(f"{k} {100 * v:.0f}%" for k, v in r["subgoal_rates"].items() if k != "success")
         wall = r["wall_s"]
         if "rounds" in r:
-            split, steps = f"correction {r['correction_wall_s'] / 60:.1f} + eval {wall['eval'] / 60:.1f}", f"{bc_steps} + {r['steps']}"
+            split = (f"correction {r['correction_wall_s'] / 60:.1f} (on a quiet machine {r['correction_budget_s'] / 60:.1f}) "
+                     f"+ eval {wall['eval'] / 60:.1f}")
+            steps = f"{bc_steps} + {r['steps']}"
         else:
             split, steps = f"data {wall['data'] / 60:.1f} + train {wall['train'] / 60:.1f} + eval {wall['eval'] / 60:.1f}", str(r["steps"])
         lines.append(f"| {r['arm']} | {100 * r['success_rate']:.0f}% ({r['episodes']} episodes) | {subgoals} | {steps} | {split} |")
@@ -159,8 +186,8 @@ def main(argv=None) -> dict:
         corrected = [arms[m] for m in ("tokens", "images") if m in arms]
         if not corrected:
             parser.error("--arms bc_longer needs a correction arm to match (tokens or images, run now or earlier)")
-        extra_s = max(correction_wall_s(r) for r in corrected)  # the slower correction phase
-        steps = arms["bc"]["steps"] + round(extra_s * bc_training_rate(arms["bc"]))
+        extra_s = max(correction_budget_s(r) for r in corrected)  # the slower correction phase
+        steps = arms["bc"]["steps"] + round(extra_s * training_rate(arms["bc"]))
         run = runs / f"bc_longer-{steps}"
         record("bc_longer", run_script("bc.py", [*common, f"train.steps={steps}", f"checkpoint_dir={run}"], run / "results.json",
                                        f"bc_longer ({steps} steps: the BC run's plus {extra_s / 60:.1f} min at its rate)"))
