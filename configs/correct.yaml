@@ -18,7 +18,8 @@ correct:
   beta: 0.5               # probability that a chunk is the expert's in round 0, x beta_decay per round
   beta_decay: 0.5
   eval_episodes: 20       # held-out episodes after each round (seeds from eval.seed)
-  lr: 1e-4                # constant during correction
+  lr: 1e-4                # constant during correction (after the warm-up)
+  warmup_steps: 0         # linear from 10% of lr over round 1's first steps (a fresh optimizer); 0: none
   collectors: 1           # simulator processes per round (TorchRL MultiSyncCollector when > 1; ~1.2 GB each)
 buffer:
   capacity: 100000        # rows kept, demos included (the demos are never evicted; the oldest corrections are)

@@ -84,7 +84,8 @@ class CorrectionConfig:
     beta_decay: float = 0.5  # ... times this per round: beta_r = beta * beta_decay**r
     capacity: int = 100_000  # correction rows kept (oldest evicted first); the demos are always kept
     eval_episodes: int = 20
-    lr: float = 1e-4  # constant: a fine-tuning rate, a tenth of BC's peak... ten times its final
+    lr: float = 1e-4  # constant after the warm-up: a fifth of BC's peak (5e-4), twice its final rate
+    warmup_steps: int = 0  # linear from 10% of lr over the first steps of round 1 (the optimizer starts fresh)
     seed: int = 0
     collectors: int = 1  # simulator processes collecting each round (TorchRL's MultiSyncCollector when > 1)
 
@@ -98,6 +99,9 @@ class CorrectionConfig:
             raise ValueError(f"correct.beta={self.beta} and correct.beta_decay={self.beta_decay} must be in [0, 1]")
         if self.lr <= 0:
             raise ValueError(f"correct.lr={self.lr} must be positive")
+        if not 0 <= self.warmup_steps <= self.rounds * self.steps_per_round:
+            raise ValueError(f"correct.warmup_steps={self.warmup_steps} must be in [0, rounds x steps_per_round = "
+                             f"{self.rounds * self.steps_per_round}]")
         if self.frames_per_round % self.collectors:
             raise ValueError(f"correct.frames_per_round={self.frames_per_round} must be divisible by correct.collectors={self.collectors}")
 
@@ -294,7 +298,7 @@ class DAgger:
         self.replay = DemoAndCorrectionReplay(demos, cfg.capacity, train_cfg.batch_size, seed=cfg.seed, storage=storage)
         self.bytes_per_row = row_bytes(demos.select(*self.replay.keys)[:1])
         steps = cfg.rounds * cfg.steps_per_round
-        train_cfg = TrainConfig(**{**asdict(train_cfg), "steps": steps, "lr": cfg.lr, "warmup_steps": 0, "decay_at": 1.0,
+        train_cfg = TrainConfig(**{**asdict(train_cfg), "steps": steps, "lr": cfg.lr, "warmup_steps": cfg.warmup_steps, "decay_at": 1.0,
                                    "eval_every": steps + 1, "eval_episodes": 0,
                                    "checkpoint_every": steps + 1})  # evaluation and checkpoints: per round, here
         tokens = replay == "tokens"
