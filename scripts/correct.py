@@ -25,6 +25,7 @@ from crl import keys
 from crl.correction import REPLAY_MODES, CorrectionConfig, DAgger, plot_rounds, write_rounds_csv
 from crl.distributed import Distributed, resolve_device
 from crl.envs import get_task
+from crl.experts import check_expert
 from crl.envs.tasks import get_suite, is_suite
 from crl.evaluation import SUCCESS_REPORTED, evaluate, format_rates
 from crl.io import write_text_atomic
@@ -39,7 +40,9 @@ def main(cfg: DictConfig) -> None:
     run_dir = Path(hydra.utils.to_absolute_path(cfg.checkpoint_dir))
     if is_suite(cfg.env.id):  # before any work
         raise ValueError(f"env={cfg.env.id} is a suite: correct.py corrects one task at a time (env=<one of {list(get_suite(cfg.env.id))}>)")
-    get_task(cfg.env.id)  # an unknown env fails here, naming the known ones
+    task = get_task(cfg.env.id)  # an unknown env fails here, naming the known ones
+    # the expert labels every state: checked before the BC stage, not after it
+    check_expert(task.env_id, cfg.env.control_mode or task.control_mode, what=f"correct.py env={cfg.env.id}", labels=True)
     check_config(cfg, script="correct.py")
     if not cfg.init:  # the BC run it makes first
         check_config(OmegaConf.merge(cfg, {"checkpoint_dir": cfg.bc_dir}), script="correct.py")

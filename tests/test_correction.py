@@ -198,6 +198,8 @@ class TestDAgger:
             CorrectionConfig(rounds=0)
         with pytest.raises(ValueError, match=r"correct.beta=2.0 and correct.beta_decay=0.5 must be in \[0, 1\]"):
             CorrectionConfig(beta=2.0)
+        with pytest.raises(ValueError, match=r"correct.warmup_steps=5 must be in \[0, rounds x steps_per_round = 4\]"):
+            CorrectionConfig(rounds=2, steps_per_round=2, warmup_steps=5)
 
 
 def correct(*overrides, timeout=300):
@@ -213,6 +215,8 @@ class TestCorrectScript:
         common = [f"data.dir={demo_root}", f"checkpoint_dir={tmp_path / 'run'}"]
         result = correct(*common, f"init={tmp_path / 'two_arms'}")
         assert result.returncode != 0 and "is a policy for 8-D actions" in result.stderr and "was it trained on another task?" in result.stderr
+        result = correct(*common, "env=PegInsertionSide")  # no init=: refused before its BC stage
+        assert result.returncode != 0 and "correct.py env=PegInsertionSide: the PegInsertionSide-v1 expert cannot label states" in result.stderr
         result = correct(*common, "replay=frames", f"init={tmp_path / 'two_arms'}")
         assert result.returncode != 0 and "replay='frames'; expected one of ['images', 'tokens']" in result.stderr
         smoke_policy(dataset).save_pretrained(tmp_path / "pick")
@@ -250,7 +254,7 @@ class TestCorrectionBenchmark:
     @pytest.mark.slow  # ~5 minutes: a smoke BC run, one token-replay round, and BC alone for as long
     def test_arms_run_read_back_and_bc_longer_matches_the_correction_time(self, smoke_cache, demo_root, tmp_path):
         args = [sys.executable, str(ROOT / "benchmarks" / "correction.py"), "--env", "PickCube", "--bc", str(tmp_path / "bc"),
-                "--arms", "tokens", "bc_longer", "--rounds", "1", "--frames-per-round", "12", "--steps-per-round", "2",
+                "--arms", "tokens", "bc_longer", "--rounds", "1", "--frames-per-round", "12", "--steps-per-round", "5",
                 "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"),
                 "--round-episodes", "0", "--set", "+experiment=smoke", f"data.dir={demo_root}"]
         first = subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=ROOT)
@@ -260,7 +264,13 @@ class TestCorrectionBenchmark:
         assert list(rows) == ["bc", "tokens", "bc_longer"]
         assert rows["tokens"]["replay"] == "tokens" and rows["tokens"]["correction_rows"] == 12
         assert rows["bc"]["eval_seeds"] == rows["tokens"]["eval_seeds"] == rows["bc_longer"]["eval_seeds"]  # the same seeds
-        extra = round(rows["tokens"]["rounds"][-1]["wall_s"] * rows["bc"]["train_steps_per_s"])  # cumulative over resumes
+        # the correction's time on a quiet machine: its collection and evaluations as measured, its 5 training
+        # steps at its logged rate (one log: train.log_every=5)
+        rounds = rows["tokens"]["rounds"]
+        rate = float((tmp_path / "runs").glob("PickCube-*/tokens/csv/*/scalars/steps_per_s.csv").__next__().read_text().split(",")[1])
+        budget = sum(r["collect_s"] + r["eval_s"] for r in rounds) + 5 / rate
+        assert rows["tokens"]["correction_budget_s"] == pytest.approx(budget)
+        extra = round(budget * rows["bc"]["train_steps_per_s"])
         assert rows["bc_longer"]["steps"] == rows["bc"]["steps"] + extra and extra > 0
         assert "| tokens |" in (tmp_path / "out.md").read_text()
 

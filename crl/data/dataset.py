@@ -72,22 +72,20 @@ class DemoDatasetSpec:
         if self.source == "expert":
             if self.demo_path is not None:
                 raise ValueError("data.source=expert generates its demos: leave data.demo_path unset (or use data.source=planner)")
-            from crl.experts import EXPERT_CONTROL_MODE, EXPERTS
+            from crl.experts import check_expert
 
-            if task.env_id not in EXPERTS:
-                raise ValueError(f"data.source=expert: no scripted expert for {self.task}; experts exist for {sorted(EXPERTS)}")
-            if self.control_mode != EXPERT_CONTROL_MODE:
-                raise ValueError(f"data.source=expert: the experts act in {EXPERT_CONTROL_MODE}, not control_mode={self.control_mode}")
+            check_expert(task.env_id, self.control_mode)
         if self.demo_path is not None:
             _check_trajectory_file(Path(self.demo_path))
 
     def _default_source(self, task) -> str:
         """The task's demo source, or the planner where the expert cannot make these demos: your own
-        file is planner-style data (converted, never re-generated), and the experts act in one
+        file is planner-style data (converted, never re-generated), and each expert acts in one
         control mode only."""
-        from crl.experts import EXPERT_CONTROL_MODE
+        from crl.experts import EXPERTS
 
-        if self.demo_path or task.demo_source == "planner" or self.control_mode == EXPERT_CONTROL_MODE:
+        expert = EXPERTS.get(task.env_id)
+        if self.demo_path or task.demo_source == "planner" or (expert is not None and self.control_mode == expert.control_mode):
             return "planner" if self.demo_path else task.demo_source
         return "planner"
 

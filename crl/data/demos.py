@@ -107,14 +107,9 @@ def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int =
 
     from mani_skill.trajectory.merge_trajectory import merge_trajectories
 
-    from crl.experts import EXPERT_CONTROL_MODE, has_expert
+    from crl.experts import check_expert
 
-    if not has_expert(task.env_id):
-        from crl.experts import EXPERTS
-
-        raise ValueError(f"data.source=expert: no scripted expert for {task.env_id}; experts exist for {sorted(EXPERTS)}")
-    if task.control_mode != EXPERT_CONTROL_MODE:
-        raise ValueError(f"data.source=expert: the experts act in {EXPERT_CONTROL_MODE}, not env.control_mode={task.control_mode}")
+    check_expert(task.env_id, task.control_mode)
     if num_demos < 1:
         raise ValueError(f"num_demos={num_demos} must be >= 1")
     out_dir = Path(out_dir)

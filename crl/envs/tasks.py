@@ -221,6 +221,7 @@ TASKS: dict[str, TaskSpec] = {
         # conversion of the motion-planned demos to pd_ee_delta_pos failed for 6 of 6 (4 of 6
         # converted to pd_ee_delta_pose)
         control_mode="pd_ee_delta_pose",
+        demo_source="expert",  # crl/experts/peg.py acts in pd_ee_delta_pose itself: no conversion to fail
     ),
     "TwoRobotPickCube": TaskSpec(
         # ManiSkill's TwoRobotPickCube-v1 with the goal observed (crl/envs/registered.py): from pixels

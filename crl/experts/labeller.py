@@ -14,7 +14,7 @@ from tensordict import TensorDict
 
 from crl import keys
 from crl.envs.tasks import TaskSpec, get_task
-from crl.experts.registry import make_expert
+from crl.experts.registry import check_expert, make_expert
 
 __all__ = ["ExpertLabeller"]
 
@@ -47,6 +47,8 @@ class ExpertLabeller:
             raise ValueError(f"chunk_size={chunk_size} must be >= 1")
         self.task = task if isinstance(task, TaskSpec) else get_task(task)
         self.chunk_size = chunk_size
+        if expert is None:
+            check_expert(self.task.env_id, labels=True, what="ExpertLabeller")
         self.expert = expert if expert is not None else make_expert(self.task.env_id)
         # no episode limit in the copy: a label must never be cut by the copy's own time limit
         self._copy = ManiSkillEnv(self.task, obs_mode="state", max_episode_steps=10**9, **env_overrides)

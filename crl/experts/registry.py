@@ -6,13 +6,15 @@ from typing import Callable
 
 from crl.experts.bimanual import TwoRobotPickCubeExpert, TwoRobotStackCubeExpert
 from crl.experts.panda import PickCubeExpert, PushCubeExpert, StackCubeExpert
+from crl.experts.peg import PegInsertionSideExpert
 
-__all__ = ["EXPERTS", "make_expert", "has_expert"]
+__all__ = ["EXPERTS", "make_expert", "has_expert", "check_expert"]
 
 #: ManiSkill task id -> expert class; an expert maps a ManiSkill env to its next flat action
 EXPERTS: dict[str, Callable[..., Callable]] = {
     env_id: cls
-    for cls in (PickCubeExpert, StackCubeExpert, PushCubeExpert, TwoRobotPickCubeExpert, TwoRobotStackCubeExpert)
+    for cls in (PickCubeExpert, StackCubeExpert, PushCubeExpert, PegInsertionSideExpert, TwoRobotPickCubeExpert,
+                TwoRobotStackCubeExpert)
     for env_id in cls.env_ids
 }
 
@@ -30,3 +32,15 @@ def make_expert(env_id: str, **kwargs) -> Callable:
     if env_id not in EXPERTS:
         raise ValueError(f"no scripted expert for {env_id}; experts exist for {sorted(EXPERTS)}")
     return EXPERTS[env_id](**kwargs)
+
+
+def check_expert(env_id: str, control_mode: str | None = None, what: str = "data.source=expert", *, labels: bool = False) -> None:
+    """Raise, naming what is missing, unless an expert solves ``env_id`` (acting in ``control_mode``,
+    where given; and, with ``labels``, able to label states on a state-only copy, as DAgger needs)."""
+    if env_id not in EXPERTS:
+        raise ValueError(f"{what}: no scripted expert for {env_id}; experts exist for {sorted(EXPERTS)}")
+    expert = EXPERTS[env_id]
+    if control_mode is not None and expert.control_mode != control_mode:
+        raise ValueError(f"{what}: the {env_id} expert acts in {expert.control_mode}, not control_mode={control_mode}")
+    if labels and expert.no_labels:
+        raise ValueError(f"{what}: the {env_id} expert cannot label states on a state-only copy of the scene: {expert.no_labels}")

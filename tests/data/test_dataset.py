@@ -218,16 +218,17 @@ class TestExpertDemos:
     def test_the_default_source_falls_back_to_the_planner_where_the_expert_cannot_act(self):
         assert DemoDatasetSpec(**SMOKE_DEMOS).source == "expert"
         assert DemoDatasetSpec(**{**SMOKE_DEMOS, "control_mode": "pd_ee_delta_pose"}).source == "planner"
-        assert DemoDatasetSpec(task="PegInsertionSide", num_demos=1, image_size=64).source == "planner"
+        assert DemoDatasetSpec(task="PegInsertionSide", num_demos=1, image_size=64).source == "expert"
+        assert DemoDatasetSpec(task="PegInsertionSide", num_demos=1, image_size=64, control_mode="pd_ee_delta_pos").source == "planner"
 
 
 class TestBadInput:
     def test_bad_source(self):
         with pytest.raises(ValueError, match=r"data.source='teleop' is not a demo source; expected one of \['planner', 'expert'\]"):
             DemoDatasetSpec(task="PickCube", num_demos=1, image_size=64, source="teleop")
-        with pytest.raises(ValueError, match="data.source=expert: no scripted expert for PegInsertionSide"):
-            DemoDatasetSpec(task="PegInsertionSide", num_demos=1, image_size=64, source="expert")
-        with pytest.raises(ValueError, match="the experts act in pd_ee_delta_pos, not control_mode=pd_joint_delta_pos"):
+        with pytest.raises(ValueError, match="data.source=expert: the PegInsertionSide-v1 expert acts in pd_ee_delta_pose, not control_mode=pd_ee_delta_pos"):
+            DemoDatasetSpec(task="PegInsertionSide", num_demos=1, image_size=64, source="expert", control_mode="pd_ee_delta_pos")
+        with pytest.raises(ValueError, match="the PickCube-v1 expert acts in pd_ee_delta_pos, not control_mode=pd_joint_delta_pos"):
             DemoDatasetSpec(task="PickCube", num_demos=1, image_size=64, source="expert", control_mode="pd_joint_delta_pos")
 
     def test_unknown_task(self):

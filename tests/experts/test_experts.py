@@ -6,9 +6,9 @@ import torch
 
 from crl import keys
 from crl.envs import ManiSkillEnv
-from crl.experts import EXPERTS, ExpertLabeller, PickCubeExpert, make_expert
+from crl.experts import EXPERTS, ExpertLabeller, PickCubeExpert, check_expert, make_expert
 
-TASKS = ["PickCube", "StackCube", "PushCube"]
+TASKS = ["PickCube", "StackCube", "PushCube", "PegInsertionSide"]
 
 
 def run_expert(env, expert, seed, random_steps=0, generator=None):
@@ -17,7 +17,7 @@ def run_expert(env, expert, seed, random_steps=0, generator=None):
     td = env.reset()
     for t in range(env.task.max_episode_steps):
         random = t < random_steps
-        action = torch.rand(4, generator=generator) * 2 - 1 if random else expert(env._env)
+        action = torch.rand(env.action_spec.shape, generator=generator) * 2 - 1 if random else expert(env._env)
         td = env.step(td.set(keys.ACTION_KEY, action))["next"]
         if not random and td[keys.SUCCESS_KEY].item():
             return True, t + 1
@@ -52,21 +52,26 @@ class TestPandaExperts:
         env.set_seed(1_000_003)
         td = env.reset()
         for _ in range(20):
-            td = env.step(td.set(keys.ACTION_KEY, torch.rand(4, generator=generator) * 2 - 1))["next"]
+            td = env.step(td.set(keys.ACTION_KEY, torch.rand(env.action_spec.shape, generator=generator) * 2 - 1))["next"]
             assert not td[keys.SUCCESS_KEY].item()
 
-    def test_every_task_but_pegs_has_an_expert(self):
+    def test_every_task_has_an_expert_in_its_control_mode(self):
         from crl.envs import TASKS
 
         from crl.envs.tasks import color_tasks
 
-        assert sorted(EXPERTS) == sorted(["PickCube-v1", "PushCube-v1", "StackCube-v1", "TwoRobotPickCube-v1",
+        assert sorted(EXPERTS) == sorted(["PickCube-v1", "PushCube-v1", "StackCube-v1", "PegInsertionSide-v1", "TwoRobotPickCube-v1",
                                           "TwoRobotPickCubeGoal-v1", "TwoRobotStackCube-v1", *(f"{n}-v1" for n in color_tasks())])
-        assert [name for name, task in TASKS.items() if task.env_id not in EXPERTS] == ["PegInsertionSide"]
+        assert {name: task.control_mode for name, task in TASKS.items() if EXPERTS[task.env_id].control_mode != task.control_mode} == {}
 
     def test_bad_arguments(self):
-        with pytest.raises(ValueError, match="no scripted expert for PegInsertionSide-v1; experts exist for"):
-            make_expert("PegInsertionSide-v1")
+        with pytest.raises(ValueError, match="no scripted expert for PlugCharger-v1; experts exist for"):
+            make_expert("PlugCharger-v1")
+        with pytest.raises(ValueError, match="the PegInsertionSide-v1 expert acts in pd_ee_delta_pose, not control_mode=pd_ee_delta_pos"):
+            check_expert("PegInsertionSide-v1", "pd_ee_delta_pos")
+        # its peg and box are rebuilt with new sizes at every reset: a state-only copy cannot be the same scene
+        with pytest.raises(ValueError, match="ExpertLabeller: the PegInsertionSide-v1 expert cannot label states on a state-only copy"):
+            ExpertLabeller("PegInsertionSide", chunk_size=4)
         with pytest.raises(ValueError, match=r"gain=0 must be in \(0, 2\]"):
             PickCubeExpert(gain=0)
         env = ManiSkillEnv("PushCube", obs_mode="state")
