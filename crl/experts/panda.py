@@ -15,6 +15,7 @@ down as they arrive, as a proportional controller does.
 from __future__ import annotations
 
 import torch
+from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 
 from crl.envs.tasks import color_tasks
 
@@ -74,16 +75,24 @@ class PandaExpert:
 
     def holding(self, base, obj, size: float = 0.04) -> bool:
         """Whether the fingers hold ``obj`` (a cube ``size`` wide), judged from poses and finger
-        positions alone: its centre at the TCP and the fingers closed onto it, not on nothing.
+        positions alone: its centre between the fingers (in the TCP's frame: within half the
+        gripper's opening along the closing axis, within the cube's half-size plus a finger pad's
+        ~1 cm along the other two) and the fingers closed onto it, not on nothing.
 
         ManiSkill's ``is_grasping`` reads contact forces, which a physics step computes and
         ``set_state_dict`` does not restore, so an expert asked about a copied state would see the
-        copy's stale contacts; geometry is part of the state.
+        copy's stale contacts; geometry is part of the state. A ball of ``size / 2`` around the TCP
+        (the test before) called 61 of 284 grasped steps of the StackCube BC policy (12 episodes,
+        ``is_grasping`` true) "not holding": it pinches the cube 2.3 cm off its centre along the
+        fingers' width, and a label there said "let go and grasp again".
         """
-        near = torch.linalg.norm(obj.pose.p[0].float() - self.tcp(base)) < size / 2
+        width = self.gripper_width(base)
+        tcp = base.agent.tcp.pose
+        local = quaternion_to_matrix(tcp.q[0].float()).T @ (obj.pose.p[0].float() - tcp.p[0].float())  # x, y (closing), z (approach)
+        between = abs(float(local[1])) < width / 2 and abs(float(local[0])) < size / 2 + 0.01 and abs(float(local[2])) < size / 2 + 0.01
         # a cube turned about z is held across its width (0.04) up to its diagonal (0.057); fully
         # open is 0.08, closed on nothing under 0.01
-        return bool(near) and 0.01 < self.gripper_width(base) < 1.5 * size
+        return between and 0.01 < width < 1.5 * size
 
     # -- acting ------------------------------------------------------------------------------------
 
