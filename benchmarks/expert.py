@@ -6,7 +6,7 @@ steps count against it). Success is counted once per episode, after the take-ove
 the expert's episode length, simulated seconds per episode (render-free) and, from
 ``expert_demos``, seconds per recorded demo. Runs the (task, t) jobs in ``--procs`` processes.
 
-    python benchmarks/expert.py [--tasks PickCube StackCube PushCube] [--episodes 100] [--takeover 0 20 40]
+    python benchmarks/expert.py [--tasks PickCube StackCube PushCube PegInsertionSide] [--episodes 100] [--takeover 0 20 40]
                                 [--output outputs/benchmarks/expert.json]
 """
 
@@ -74,7 +74,7 @@ def demo_cost(task: str, demos: int, procs: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--tasks", nargs="+", default=["PickCube", "StackCube", "PushCube"])
+    parser.add_argument("--tasks", nargs="+", default=["PickCube", "StackCube", "PushCube", "PegInsertionSide"])
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--takeover", type=int, nargs="+", default=[0, 20, 40])
     parser.add_argument("--demos", type=int, default=50, help="demos recorded to time seconds per demo (0: skip)")
@@ -88,11 +88,11 @@ def main() -> None:
     with mp.get_context("spawn").Pool(args.procs) as pool:
         rows = pool.map(takeover_job, jobs)
     costs = {task: demo_cost(task, args.demos, args.procs) for task in args.tasks} if args.demos else {}
-    print(f"{'task':<10} {'take-over':>9} {'success':>8} {'expert steps':>12} {'s/episode':>9} {'s/demo':>7}")
+    print(f"{'task':<16} {'take-over':>9} {'success':>8} {'expert steps':>12} {'s/episode':>9} {'s/demo':>7}")
     for row in rows:
         row["s_per_demo"] = costs.get(row["task"])
         demo = f"{row['s_per_demo']:.3f}" if row["s_per_demo"] is not None and row["takeover"] == 0 else ""
-        print(f"{row['task']:<10} {row['takeover']:>9} {row['success_rate']:>8.0%} {row['mean_expert_steps']:>12.1f} "
+        print(f"{row['task']:<16} {row['takeover']:>9} {row['success_rate']:>8.0%} {row['mean_expert_steps']:>12.1f} "
               f"{row['s_per_episode']:>9.3f} {demo:>7}")
     result = {"episodes": args.episodes, "first_seed": EVAL_SEED_BASE, "procs": args.procs, "demos_timed": args.demos,
               "random_takeover": "uniform actions in [-1, 1] for the first t steps", "rows": rows}

@@ -98,7 +98,7 @@ class PegInsertionSideExpert(PandaExpert):
             depth = pre_insert
         target_peg = base.box_hole_pose * Pose.create_from_pq(p=[depth - half_length, 0, 0])
         action = self.move_pose(tcp, target_peg * (peg.inv() * tcp), CLOSED, gain=self.carry_gain)
-        action[:6] += self.sag(base)
+        action[:6] = torch.clamp(action[:6] + self.sag(base), -1.0, 1.0)
         return action
 
     # -- the grasp ---------------------------------------------------------------------------------
@@ -111,6 +111,7 @@ class PegInsertionSideExpert(PandaExpert):
         return inside and 0.005 < self.gripper_width(base) < 2 * radius + 0.003
 
     def grasp(self, base, tcp: Pose, peg: Pose, half_length: float, radius: float) -> torch.Tensor:
+        """Turned to point down with the fingers across the peg: above its tail's grasp point, down, close."""
         rotation = quaternion_to_matrix(peg.q[0].float())
         along, across = rotation[:, 0], rotation[:, 1]  # the peg's axis (head at +x) and its side
         # the tail's half, far enough from the head that the fingers stay clear of the box at the end
