@@ -242,7 +242,7 @@ def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int) -> Pa
         raise RuntimeError(f"no demo of {spec.demo_path or spec.task} converted to {spec.control_mode}")
 
     start = time.perf_counter()
-    frames, episodes, state_layout = _render(converted, chosen, spec, num_procs)
+    frames, episodes, state_layout = _render(converted, chosen, seeds, spec, num_procs)
     timings["render_s"] = time.perf_counter() - start
     frames.memmap(work / FRAMES_DIR)
     episodes.memmap(work / EPISODES_DIR)
@@ -453,11 +453,18 @@ def _init_worker(spec_fields: dict) -> None:
                         robot_uids=spec.robot_uids, camera_views=spec.camera_views)
 
 
-def _render_episode(job: tuple[str, str, int]) -> dict:
-    """Frames, proprio and actions of one converted trajectory, rendered at its recorded states."""
+def _render_episode(job: tuple[str, str, int, int]) -> dict:
+    """Frames, proprio and actions of one converted trajectory, rendered at its recorded states.
+
+    The renderer is first reset with the episode's seed: a task may draw at reset what no state
+    dict holds (PegInsertionSide builds a peg and a box of new sizes, with the hole elsewhere in
+    the box, at every reset), and without it those frames showed the renderer's own scene.
+    """
     import h5py
 
-    path, traj, stride = job
+    path, traj, stride, seed = job
+    _ENV.set_seed(seed)
+    _ENV.reset()
     with h5py.File(path, "r") as f:
         group = f[traj]
         actions = torch.from_numpy(group["actions"][:]).float()  # (T, A)
@@ -495,8 +502,9 @@ def _match_robot_names(env_states: dict, env) -> dict:
     return env_states
 
 
-def _render(converted: Path, trajs: list[str], spec: DemoDatasetSpec, num_procs: int) -> tuple[TensorDict, TensorDict, list]:
-    jobs = [(str(converted), t, spec.frame_stride) for t in trajs]
+def _render(converted: Path, trajs: list[str], seeds: dict[str, int], spec: DemoDatasetSpec,
+            num_procs: int) -> tuple[TensorDict, TensorDict, list]:
+    jobs = [(str(converted), t, spec.frame_stride, seeds[t]) for t in trajs]
     ctx = mp.get_context("spawn")
     results = []
     with ctx.Pool(max(1, num_procs), initializer=_init_worker, initargs=(asdict(spec),)) as pool:

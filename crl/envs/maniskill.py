@@ -27,6 +27,7 @@ from torchrl.envs import EnvBase, ParallelEnv
 from torchrl.envs.common import _EnvWrapper
 
 from crl import keys
+from crl.envs.subgoals import SUBGOALS
 from crl.envs.tasks import TaskSpec, get_task
 from crl.envs.vulkan import configure_vulkan
 
@@ -228,6 +229,9 @@ class ManiSkillWrapper(_EnvWrapper):
         obs, reward, terminated, truncated, info = self._env.step(self._to_maniskill_action(action))
         success = _as_flag(info.get("success", False))
         self._note_flags(info)
+        subgoals = SUBGOALS.get(getattr(self._env.unwrapped.spec, "id", None))
+        if subgoals is not None:
+            self._note_flags(subgoals(self._env.unwrapped))
         terminated = torch.zeros(1, dtype=torch.bool) if self.ignore_terminations else _as_flag(terminated)
         truncated = _as_flag(truncated)
         out = self._read_obs(obs)

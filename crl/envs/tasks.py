@@ -59,6 +59,14 @@ TWO_ROBOT_PICK_CUBE_VIEW = {"base_camera": {"fov": 0.6, "eye": [0.3, -0.07, 0.6]
 #: 39-48 here, 20-26 and 21-29 in TWO_ROBOT_VIEW, whose upper half is the wall behind the table.
 TWO_ROBOT_STACK_CUBE_VIEW = {"base_camera": {"fov": 0.7, "eye": [0.3, -0.02, 0.6], "target": [0.0, -0.02, 0.02]}}
 
+#: PegInsertionSide's base camera in front of the table, looking back at the robot from 0.8 m. ManiSkill's
+#: (at y = -0.3, looking along the hole's axis from above the peg's spawn area, fov 90 degrees) has the
+#: peg under the camera or out of the frame on some seeds (1,000,000, 1,000,002 at reset) and the box ~12 px
+#: wide at 64 px; from here the peg's whole spawn area (centres x -0.1..0.1, y -0.3..0) and the box's face with
+#: the hole (y 0.075..0.315, up to 0.25 m high) project within 0.9 of the half-width, the arm in view.
+#: The hole's axis runs across the image: the insertion's height error shows, its depth error does not.
+PEG_INSERTION_VIEW = {"base_camera": {"fov": 1.15, "eye": [0.6, -0.03, 0.55], "target": [0.0, -0.03, 0.1]}}
+
 
 def normalise_camera_views(views: Mapping[str, Mapping] | None, cameras) -> dict:
     """``views`` checked and in one canonical form (floats, lists), so equal views compare and
@@ -214,9 +222,15 @@ TASKS: dict[str, TaskSpec] = {
     "PegInsertionSide": TaskSpec(
         env_id="PegInsertionSide-v1",
         instruction="pick up the peg and insert its orange end into the hole in the box",
-        max_episode_steps=300,
-        cameras=("base_camera", "hand_camera"),
-        robot_uids="panda_wristcam",
+        # the expert's episodes take 72 steps on average, 105 at most on seeds 1,000,000-1,000,004;
+        # ManiSkill's baselines use 300, and a failing episode ran all of them
+        max_episode_steps=150,
+        # ManiSkill registers panda_wristcam only; its hand camera costs 270 ms per step on the CPU
+        # renderer (389 against 116 ms per step with the base camera alone, 40 without rendering),
+        # which would make a 100-episode evaluation of a failing policy ~30 min
+        robot_uids="panda",
+        camera_views=PEG_INSERTION_VIEW,
+        proprio=("qpos", "tcp_pose"),  # no qvel, as PickCube; rgb mode has no peg or hole pose
         # the peg must be turned to the hole: position-only control cannot, and ManiSkill's
         # conversion of the motion-planned demos to pd_ee_delta_pos failed for 6 of 6 (4 of 6
         # converted to pd_ee_delta_pose)

@@ -362,3 +362,40 @@ class TestCombineDatasets:
             combine_datasets([(a, ["a"]), (b, ["b"])])
         with pytest.raises(ValueError, match="must be a non-empty list"):
             combine_datasets([(a, "pick it")])
+
+
+@pytest.mark.slow  # ~100 s (its expert's demos: 4 s each, plus two process pools); the fix it guards is in _render_episode
+class TestPegInsertionSideDemos:
+    """PegInsertionSide builds a peg and a box of new sizes at every reset (not in any state dict): its
+    frames must be rendered in the scene of the demo's own seed, not in the renderer's."""
+
+    @pytest.fixture(scope="class")
+    def peg_cache(self, demo_root):
+        spec = DemoDatasetSpec(task="PegInsertionSide", num_demos=2, image_size=32, frame_stride=16)
+        assert spec.source == "expert" and spec.control_mode == "pd_ee_delta_pose"
+        return build_demo_dataset(spec, demo_root)
+
+    def test_frames_show_the_demos_own_scene_and_its_actions_succeed(self, peg_cache):
+        from crl.envs import ManiSkillEnv
+
+        ds = load_demo_dataset(peg_cache, chunk_size=8)
+        episodes = TensorDict.load_memmap(peg_cache / "episodes")
+        assert ds.seeds == [0, 1]
+        env = ManiSkillEnv("PegInsertionSide", image_size=32)
+        try:
+            # the renderer's own scene is seed 0's (its first reset): seed 1's peg and box differ from it
+            for episode in (1, 0):
+                first = ds.data[(ds.data["episode"] == episode).nonzero()[0, 0]]
+                env.set_seed(ds.seeds[episode])
+                live = env.reset()
+                assert torch.equal(live[(*keys.IMAGE_KEY, "base_camera")], first[(*keys.IMAGE_KEY, "base_camera")])
+        finally:
+            env.close()
+        env = ManiSkillEnv("PegInsertionSide", obs_mode="state")  # the replay needs no frames
+        try:
+            length = int(episodes["length"][1])
+            success = replay_success(env, ds.seeds[1], episodes[keys.ACTION_KEY][1, :length])
+        finally:
+            env.close()
+        assert success[-1] and not any(success[:-1])
+        assert ds.data[keys.STATE_KEY].shape[-1] == 9 + 9 + 7  # every cached entry: qpos, qvel, tcp_pose

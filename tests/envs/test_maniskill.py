@@ -112,7 +112,7 @@ class TestManiSkillEnv:
     def test_default_limits_are_the_baselines(self):
         assert get_task("PickCube").max_episode_steps == 100  # registered 50 is shorter than the demos
         assert get_task("StackCube").max_episode_steps == 100  # its expert's demos take ~45 steps
-        assert get_task("PegInsertionSide").max_episode_steps == 300
+        assert get_task("PegInsertionSide").max_episode_steps == 150  # its expert: 72 steps on average, 105 at most of 5
 
     def test_same_seed_same_scene(self, pick_cube):
         pick_cube.set_seed(123)
