@@ -1,6 +1,6 @@
 """Does correction beat more behaviour cloning, and do compressed tokens correct as well as frames?
 
-    python benchmarks/correction.py --env StackCube                        # BC, DAgger (tokens and images), BC alone for as long
+    python benchmarks/correction.py --env StackCube                        # BC, DAgger (tokens, images), BC continued, BC alone for as long
     python benchmarks/correction.py --env StackCube --arms tokens images   # some arms (split the benchmark over invocations)
     python benchmarks/correction.py --env PickCube --bc runs/bc/PickCube-stc_src-seed0 --rounds 2
 
@@ -10,6 +10,10 @@ demos' seeds excluded), success once per episode:
 - ``bc``: ``scripts/bc.py env=<env>`` (its default run; ``--bc DIR`` reads or resumes that run instead),
   always read or made: every other arm starts from it;
 - ``tokens`` / ``images``: ``scripts/correct.py env=<env> init=<the bc run> replay=<mode> correct.rounds=R``;
+- ``bc_continued``: the same rounds with ``correct.frames_per_round=0`` and ``replay=images``: the BC
+  checkpoint trained as many steps on the demos alone, at the correction's rate and schedule, evaluated as
+  often. The correction arms' baseline: continuing from BC's final iterate can lose ground by itself
+  (StackCube: 65% -> 53% after 1,000 such steps), and that is not correction's doing;
 - ``bc_longer``: behaviour cloning alone given the same total wall time as the slower correction arm: a
   fresh ``scripts/bc.py`` run (same demos, same schedule shape) of ``steps + correction time x the BC
   run's training steps/s`` steps, where the correction time is its rounds' measured collection and
@@ -36,7 +40,7 @@ sys.path.insert(0, str(ROOT))
 
 from crl.io import write_text_atomic  # noqa: E402
 
-ARMS = ("bc", "tokens", "images", "bc_longer")
+ARMS = ("bc", "tokens", "images", "bc_continued", "bc_longer")
 
 
 def budget_key(args, bc_run: Path) -> str:
@@ -174,14 +178,16 @@ def main(argv=None) -> dict:
 
     # the BC run is every other arm's starting point (and bc_longer's yardstick): always read or made
     record("bc", run_script("bc.py", [*common, f"checkpoint_dir={bc_run}"], bc_run / "results.json", "bc"))
-    for mode in ("tokens", "images"):  # an arm finished in an earlier invocation is read too (bc_longer matches it)
-        run = runs / mode
-        if mode in args.arms or (run / "results.json").is_file():
-            record(mode, run_script("correct.py", [*common, f"init={bc_run}", f"replay={mode}", f"correct.rounds={args.rounds}",
-                                                   f"correct.frames_per_round={args.frames_per_round}",
-                                                   f"correct.steps_per_round={args.steps_per_round}",
-                                                   f"correct.eval_episodes={args.round_episodes}", f"checkpoint_dir={run}"],
-                                    run / "results.json", mode))
+    # an arm finished in an earlier invocation is read too (bc_longer matches the correction arms)
+    for arm, mode, frames in (("tokens", "tokens", args.frames_per_round), ("images", "images", args.frames_per_round),
+                              ("bc_continued", "images", 0)):
+        run = runs / arm
+        if arm in args.arms or (run / "results.json").is_file():
+            record(arm, run_script("correct.py", [*common, f"init={bc_run}", f"replay={mode}", f"correct.rounds={args.rounds}",
+                                                  f"correct.frames_per_round={frames}",
+                                                  f"correct.steps_per_round={args.steps_per_round}",
+                                                  f"correct.eval_episodes={args.round_episodes}", f"checkpoint_dir={run}"],
+                                   run / "results.json", arm))
     if "bc_longer" in args.arms:
         corrected = [arms[m] for m in ("tokens", "images") if m in arms]
         if not corrected:

@@ -13,7 +13,8 @@ replay: images          # what the buffer stores and what trains: images (frames
 
 correct:
   rounds: 4
-  frames_per_round: 1000  # env steps collected and labelled by the expert each round (~10 steps/s here)
+  frames_per_round: 1000  # env steps collected and labelled by the expert each round (~10 steps/s here);
+                         # 0: none, every round trains on the demos alone (the control for continued training)
   steps_per_round: 1000   # training steps on demos + corrections after each collection
   beta: 0.5               # probability that a chunk is the expert's in round 0, x beta_decay per round
   beta_decay: 0.5

@@ -78,7 +78,7 @@ class CorrectionConfig:
     """``correct.*`` in ``configs/correct.yaml``."""
 
     rounds: int = 4
-    frames_per_round: int = 1000  # env steps collected (and labelled) per round
+    frames_per_round: int = 1000  # env steps collected (and labelled) per round; 0: none (the demos alone: the control)
     steps_per_round: int = 1000  # training steps after each collection
     beta: float = 0.5  # probability that the expert acts in round 0 ...
     beta_decay: float = 0.5  # ... times this per round: beta_r = beta * beta_decay**r
@@ -90,9 +90,11 @@ class CorrectionConfig:
     collectors: int = 1  # simulator processes collecting each round (TorchRL's MultiSyncCollector when > 1)
 
     def __post_init__(self):
-        for name in ("rounds", "frames_per_round", "steps_per_round", "capacity", "collectors"):
+        for name in ("rounds", "steps_per_round", "capacity", "collectors"):
             if getattr(self, name) < 1:
                 raise ValueError(f"correct.{name}={getattr(self, name)} must be >= 1")
+        if self.frames_per_round < 0:
+            raise ValueError(f"correct.frames_per_round={self.frames_per_round} must be >= 0 (0: train on the demos alone)")
         if self.eval_episodes < 0:
             raise ValueError(f"correct.eval_episodes={self.eval_episodes} must be >= 0")
         if not 0.0 <= self.beta <= 1.0 or not 0.0 <= self.beta_decay <= 1.0:
@@ -156,10 +158,14 @@ class DemoAndCorrectionReplay:
         return torch.cat(parts) if len(parts) > 1 else parts[0]
 
     def dumps(self, path: Path) -> None:
-        self.corrections.dumps(path)
+        if len(self.corrections):
+            self.corrections.dumps(path)
+        else:  # nothing collected yet (correct.frames_per_round=0): TorchRL cannot save an empty storage
+            Path(path).mkdir(parents=True, exist_ok=True)
 
     def loads(self, path: Path) -> None:
-        self.corrections.loads(path)
+        if any(Path(path).iterdir()):
+            self.corrections.loads(path)
 
 
 def correction_rows(batch: TensorDictBase, cameras, instructions: Sequence[str] | None = None) -> TensorDictBase:
@@ -348,35 +354,42 @@ class DAgger:
         actor = ExpertMixer.chunked_actor(self.policy, mixer, self.trainer.cfg.replan_interval)
         # correction seeds: from 0 up, far below the evaluation's; each rank starts its own sequence
         share = self.cfg.frames_per_round // world
+        # frames_per_round=0: no collector, every round trains on the demos alone (the same steps, rate and
+        # evaluations as a correction run: what continued training does without correction data)
         collector = make_correction_collector(self.task, self.policy, actor, self.env_kwargs, frames_per_batch=share,
                                               total_frames=share * (self.cfg.rounds - self.round),
-                                              collectors=self.cfg.collectors, seed=self.cfg.seed + 1000 * self.round + rank)
+                                              collectors=self.cfg.collectors,
+                                              seed=self.cfg.seed + 1000 * self.round + rank) if share else None
         try:
-            batches = iter(collector)
+            batches = iter(collector) if collector is not None else None
             while self.round < self.cfg.rounds:
                 mixer.beta = self.cfg.beta_at(self.round)
                 self.policy.eval()
-                if self.cfg.collectors > 1:  # the workers' copies: this round's weights and beta
-                    collector.update_policy_weights_()
                 start = time.perf_counter()
-                batch = next(batches)
-                rows = correction_rows(batch, self.policy.config.cameras, self.instructions)
-                if self.mode == "tokens":
-                    rows = encode_rows(self.policy, rows, self.instructions)
-                rows = self.dist.gather(rows)  # every rank's share, in rank order, on every rank
-                self.replay.extend(rows)
+                collected, expert_share = 0, 0.0
+                if collector is not None:
+                    if self.cfg.collectors > 1:  # the workers' copies: this round's weights and beta
+                        collector.update_policy_weights_()
+                    batch = next(batches)
+                    rows = correction_rows(batch, self.policy.config.cameras, self.instructions)
+                    if self.mode == "tokens":
+                        rows = encode_rows(self.policy, rows, self.instructions)
+                    rows = self.dist.gather(rows)  # every rank's share, in rank order, on every rank
+                    self.replay.extend(rows)
+                    collected = rows.shape[0]
+                    expert_share = self.dist.mean(float(batch.get(keys.EXPERT_ACTED_KEY).float().mean()))
                 collect_s = time.perf_counter() - start
-                expert_share = self.dist.mean(float(batch.get(keys.EXPERT_ACTED_KEY).float().mean()))
                 self.round += 1
                 start = time.perf_counter()
                 self.trainer.cfg.steps = self.round * self.cfg.steps_per_round
                 self.trainer.run(save_at_end=False)
-                self._record(self.round - 1, collected=rows.shape[0], expert_share=expert_share, collect_s=collect_s,
+                self._record(self.round - 1, collected=collected, expert_share=expert_share, collect_s=collect_s,
                              train_s=time.perf_counter() - start)
                 if self.dist.is_main:  # the round, atomically: policy, optimizer, RNG, buffer, records
                     self.trainer.save_checkpoint()
         finally:
-            collector.shutdown()
+            if collector is not None:
+                collector.shutdown()
         return self.rounds
 
     def _record(self, round_: int, **info) -> None:

@@ -41,8 +41,10 @@ def main(cfg: DictConfig) -> None:
     if is_suite(cfg.env.id):  # before any work
         raise ValueError(f"env={cfg.env.id} is a suite: correct.py corrects one task at a time (env=<one of {list(get_suite(cfg.env.id))}>)")
     task = get_task(cfg.env.id)  # an unknown env fails here, naming the known ones
-    # the expert labels every state: checked before the BC stage, not after it
-    check_expert(task.env_id, cfg.env.control_mode or task.control_mode, what=f"correct.py env={cfg.env.id}", labels=True)
+    # the expert labels every state: checked before the BC stage, not after it (none are collected with
+    # correct.frames_per_round=0, the demos-only control)
+    if cfg.correct.frames_per_round:
+        check_expert(task.env_id, cfg.env.control_mode or task.control_mode, what=f"correct.py env={cfg.env.id}", labels=True)
     check_config(cfg, script="correct.py")
     if not cfg.init:  # the BC run it makes first
         check_config(OmegaConf.merge(cfg, {"checkpoint_dir": cfg.bc_dir}), script="correct.py")

@@ -187,6 +187,20 @@ class TestDAgger:
         with pytest.raises(ValueError, match=r"replay='pixels'; expected one of \['images', 'tokens'\]"):
             DAgger(policy, dataset, cfg, TrainConfig(), run_dir=tmp_path, task="PickCube", evaluate=None, replay="pixels")
 
+    def test_no_frames_per_round_trains_on_the_demos_alone(self, dataset, tmp_path):
+        """``frames_per_round=0``: the control for continued training (same rounds, steps and records, no collector)."""
+        cfg = CorrectionConfig(rounds=2, frames_per_round=0, steps_per_round=2, eval_episodes=0, capacity=100)
+        dagger = DAgger(smoke_policy(dataset), dataset, cfg, TrainConfig(batch_size=4, log_every=1), run_dir=tmp_path,
+                        task="PickCube", evaluate=None)
+        rounds = dagger.run()
+        assert [(r["round"], r["collected"], r["buffer_corrections"], r["step"]) for r in rounds] == [(1, 0, 0, 2), (2, 0, 0, 4)]
+        assert len(dagger.replay.corrections) == 0 and dagger.trainer.step == 4
+        cfg3 = CorrectionConfig(rounds=3, frames_per_round=0, steps_per_round=2, eval_episodes=0, capacity=100)
+        again = DAgger(smoke_policy(dataset), dataset, cfg3, TrainConfig(batch_size=4, log_every=1), run_dir=tmp_path,
+                       task="PickCube", evaluate=None)
+        assert again.maybe_resume() and again.round == 2 and len(again.replay.corrections) == 0  # an empty buffer resumes
+        assert [r["round"] for r in again.run()] == [1, 2, 3] and again.trainer.step == 6
+
     def test_frames_are_shared_between_processes_and_their_collectors(self, dataset, tmp_path):
         cfg = CorrectionConfig(rounds=1, frames_per_round=12, collectors=2, steps_per_round=1, eval_episodes=0)
         with pytest.raises(ValueError, match=r"frames_per_round=12 must be divisible by correct.collectors=2 x 4 processes = 8"):
@@ -196,6 +210,8 @@ class TestDAgger:
     def test_config_errors(self):
         with pytest.raises(ValueError, match="correct.rounds=0 must be >= 1"):
             CorrectionConfig(rounds=0)
+        with pytest.raises(ValueError, match=r"correct.frames_per_round=-1 must be >= 0 \(0: train on the demos alone\)"):
+            CorrectionConfig(frames_per_round=-1)
         with pytest.raises(ValueError, match=r"correct.beta=2.0 and correct.beta_decay=0.5 must be in \[0, 1\]"):
             CorrectionConfig(beta=2.0)
         with pytest.raises(ValueError, match=r"correct.warmup_steps=5 must be in \[0, rounds x steps_per_round = 4\]"):
@@ -251,19 +267,21 @@ class TestCorrectUnderTorchrun:
 
 
 class TestCorrectionBenchmark:
-    @pytest.mark.slow  # ~5 minutes: a smoke BC run, one token-replay round, and BC alone for as long
+    @pytest.mark.slow  # ~6 minutes: a smoke BC run, one token-replay round, the demos-only control, BC alone for as long
     def test_arms_run_read_back_and_bc_longer_matches_the_correction_time(self, smoke_cache, demo_root, tmp_path):
         args = [sys.executable, str(ROOT / "benchmarks" / "correction.py"), "--env", "PickCube", "--bc", str(tmp_path / "bc"),
-                "--arms", "tokens", "bc_longer", "--rounds", "1", "--frames-per-round", "12", "--steps-per-round", "5",
+                "--arms", "tokens", "bc_continued", "bc_longer", "--rounds", "1", "--frames-per-round", "12", "--steps-per-round", "5",
                 "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"),
                 "--round-episodes", "0", "--set", "+experiment=smoke", f"data.dir={demo_root}"]
         first = subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=ROOT)
         assert first.returncode == 0, first.stderr[-3000:]
         out = json.loads((tmp_path / "out.json").read_text())
         rows = {r["arm"]: r for r in out["rows"]}
-        assert list(rows) == ["bc", "tokens", "bc_longer"]
+        assert list(rows) == ["bc", "tokens", "bc_continued", "bc_longer"]
         assert rows["tokens"]["replay"] == "tokens" and rows["tokens"]["correction_rows"] == 12
-        assert rows["bc"]["eval_seeds"] == rows["tokens"]["eval_seeds"] == rows["bc_longer"]["eval_seeds"]  # the same seeds
+        # the control: the same rounds and steps, no correction rows
+        assert rows["bc_continued"]["correction_rows"] == 0 and rows["bc_continued"]["steps"] == rows["tokens"]["steps"] == 5
+        assert {r["eval_seeds"] == rows["bc"]["eval_seeds"] for r in rows.values()} == {True}  # the same seeds
         # the correction's time on a quiet machine: its collection and evaluations as measured, its 5 training
         # steps at its logged rate (one log: train.log_every=5)
         rounds = rows["tokens"]["rounds"]
@@ -275,4 +293,4 @@ class TestCorrectionBenchmark:
         assert "| tokens |" in (tmp_path / "out.md").read_text()
 
         again = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=ROOT)
-        assert again.returncode == 0 and again.stdout.count("finished earlier") == 3  # every arm read, none retrained
+        assert again.returncode == 0 and again.stdout.count("finished earlier") == 4  # every arm read, none retrained

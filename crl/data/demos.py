@@ -26,6 +26,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from tqdm import tqdm
+
 from crl.envs.tasks import TaskSpec
 from crl.envs.vulkan import configure_vulkan
 
@@ -95,6 +97,10 @@ def demo_seeds(traj_path: Path) -> dict[str, int]:
     return {f"traj_{ep['episode_id']}": int(ep["episode_seed"]) for ep in meta["episodes"] if ep.get("success", True)}
 
 
+#: seeds per worker job of :func:`expert_demos` (one progress update each)
+SEEDS_PER_JOB = 20
+
+
 def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int = 2, first_seed: int = 0) -> Path:
     """Record ``num_demos`` successful episodes of the task's scripted expert; returns the ``.h5`` path.
 
@@ -115,18 +121,25 @@ def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int =
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     num_procs = max(1, min(num_procs, num_demos))
-    parts, solved, next_seed = [], [], first_seed
+    parts, solved, next_seed, named = [], [], first_seed, 0
     with mp.get_context("spawn").Pool(num_procs) as pool:
         while len(solved) < num_demos:  # a few seeds more than needed; another pass if the expert failed more
             wanted = num_demos - len(solved)
             count = wanted + max(2, math.ceil(0.05 * wanted))
-            bounds = [next_seed + round(i * count / num_procs) for i in range(num_procs + 1)]
-            jobs = [(task, list(range(a, b)), str(out_dir), f"part{len(parts) + i}") for i, (a, b) in enumerate(zip(bounds, bounds[1:]))]
+            # jobs of ~SEEDS_PER_JOB seeds, so the progress bar moves (PegInsertionSide: ~4 s per seed; each job makes its env, ~1 s)
+            num_jobs = max(num_procs, math.ceil(count / SEEDS_PER_JOB))
+            bounds = [next_seed + round(i * count / num_jobs) for i in range(num_jobs + 1)]
+            jobs = [(task, list(range(a, b)), str(out_dir), f"part{named + i}") for i, (a, b) in enumerate(zip(bounds, bounds[1:]))]
+            named += len(jobs)
             print(f"[crl.data] expert demos: seeds {next_seed}..{next_seed + count - 1} of {task.env_id} "
                   f"in {num_procs} processes", flush=True)
-            for path, kept in pool.imap(_record_expert, jobs):  # in seed order
-                parts.append(path)
-                solved += kept
+            with tqdm(total=count, desc=f"{task.env_id} expert episodes", unit="seed") as bar:
+                for (path, kept), job in zip(pool.imap(_record_expert, jobs), jobs):  # in seed order
+                    if kept:  # a job whose every episode failed recorded none
+                        parts.append(path)
+                    solved += kept
+                    bar.update(len(job[1]))
+                    bar.set_postfix(solved=len(solved))
             next_seed += count
             if len(solved) < 0.5 * (next_seed - first_seed):
                 raise RuntimeError(f"the {task.env_id} expert solved only {len(solved)} of {next_seed - first_seed} seeds")
