@@ -113,6 +113,8 @@ class ManiSkillWrapper(_EnvWrapper):
 
     def _make_specs(self, env) -> None:
         base = env.unwrapped
+        # crl's extra subgoal flags for this task (crl.envs.subgoals), looked up once, not every step
+        self._subgoals = SUBGOALS.get(getattr(base.spec, "id", None))
         if base.num_envs != 1:
             raise ValueError(
                 f"ManiSkillWrapper hosts one simulator, got num_envs={base.num_envs}; "
@@ -229,9 +231,8 @@ class ManiSkillWrapper(_EnvWrapper):
         obs, reward, terminated, truncated, info = self._env.step(self._to_maniskill_action(action))
         success = _as_flag(info.get("success", False))
         self._note_flags(info)
-        subgoals = SUBGOALS.get(getattr(self._env.unwrapped.spec, "id", None))
-        if subgoals is not None:
-            self._note_flags(subgoals(self._env.unwrapped))
+        if self._subgoals is not None:
+            self._note_flags(self._subgoals(self._env.unwrapped))
         terminated = torch.zeros(1, dtype=torch.bool) if self.ignore_terminations else _as_flag(terminated)
         truncated = _as_flag(truncated)
         out = self._read_obs(obs)

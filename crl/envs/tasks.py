@@ -222,8 +222,9 @@ TASKS: dict[str, TaskSpec] = {
     "PegInsertionSide": TaskSpec(
         env_id="PegInsertionSide-v1",
         instruction="pick up the peg and insert its orange end into the hole in the box",
-        # the expert's episodes take 72 steps on average, 105 at most on seeds 1,000,000-1,000,004;
-        # ManiSkill's baselines use 300, and a failing episode ran all of them
+        # the expert's episodes take 72 steps on average, 105 at most on seeds 1,000,000-1,000,004 and
+        # 143 at most over the default run's 400 demos (p95: 97); ManiSkill's baselines use 300, and a
+        # failing episode ran all of them
         max_episode_steps=150,
         # ManiSkill registers panda_wristcam only; its hand camera costs 270 ms per step on the CPU
         # renderer (389 against 116 ms per step with the base camera alone, 40 without rendering),
