@@ -27,22 +27,28 @@ def replay_success(env, seed: int, actions: torch.Tensor) -> list[bool]:
 
 @pytest.fixture(scope="module")
 def planner_cache(demo_root):
-    """ManiSkill's motion-planned demos, converted to the control mode and rendered."""
+    """ManiSkill's motion-planned demos, converted to the control mode and rendered (~80 s: slow tier only)."""
     return build_demo_dataset(DemoDatasetSpec(**PLANNER_DEMOS), demo_root)
 
 
+@pytest.fixture(scope="module")
+def cache(smoke_cache):
+    """The 4-demo cache the smoke runs build anyway (PickCube's expert demos): what every cache does is
+    tested on it; what only the motion planner's path does is in ``TestPlannerDemos`` (slow tier)."""
+    assert DemoDatasetSpec(**SMOKE_DEMOS).source == "expert"  # PickCube's default source
+    return smoke_cache
 
 
 class TestBuildDemoDataset:
-    def test_requested_number_of_successful_demos(self, planner_cache):
-        meta = json.loads((planner_cache / META_FILE).read_text())
+    def test_requested_number_of_successful_demos(self, cache):
+        meta = json.loads((cache / META_FILE).read_text())
         assert len(meta["seeds"]) == len(set(meta["seeds"])) == 4
-        with h5py.File(planner_cache / "trajectories.h5") as f:
+        with h5py.File(cache / "trajectories.h5") as f:
             assert all(bool(f[k]["success"][-1]) for k in f)  # every recorded demo ends in success
-            assert f["traj_0"]["actions"].shape[-1] == 4  # converted to pd_ee_delta_pos
+            assert f["traj_0"]["actions"].shape[-1] == 4  # pd_ee_delta_pos
 
-    def test_frames_are_rendered_images_and_finite_state(self, planner_cache):
-        ds = load_demo_dataset(planner_cache, chunk_size=8)
+    def test_frames_are_rendered_images_and_finite_state(self, cache):
+        ds = load_demo_dataset(cache, chunk_size=8)
         images = ds.data[(*keys.IMAGE_KEY, "base_camera")]
         assert images.dtype == torch.uint8 and images.shape[1:] == (3, 64, 64)
         assert images.float().std() > 5  # a scene, not a blank frame
@@ -50,11 +56,11 @@ class TestBuildDemoDataset:
         assert ds.data["step"].remainder(8).eq(0).all()  # frame_stride=8
         assert ds.instruction == "pick up the red cube and move it to the goal"
 
-    def test_chunks_and_pad_masks_at_episode_ends(self, planner_cache):
+    def test_chunks_and_pad_masks_at_episode_ends(self, cache):
         from tensordict import TensorDict
 
-        ds = load_demo_dataset(planner_cache, chunk_size=8)
-        episodes = TensorDict.load_memmap(planner_cache / "episodes")
+        ds = load_demo_dataset(cache, chunk_size=8)
+        episodes = TensorDict.load_memmap(cache / "episodes")
         checked_end = False
         for row in range(ds.data.shape[0]):
             e, t = int(ds.data["episode"][row]), int(ds.data["step"][row])
@@ -67,11 +73,11 @@ class TestBuildDemoDataset:
             checked_end |= bool(expected_pad.any())
         assert checked_end, "no frame near an episode end was checked"
 
-    def test_demo_frames_are_what_the_env_shows(self, planner_cache):
+    def test_demo_frames_are_what_the_env_shows(self, cache):
         """Frames rendered from recorded states equal the live env's at the demo's seed (same camera and view)."""
         from crl.envs import ManiSkillEnv
 
-        ds = load_demo_dataset(planner_cache, chunk_size=8)  # every entry the cache holds
+        ds = load_demo_dataset(cache, chunk_size=8)  # every entry the cache holds
         env = ManiSkillEnv("PickCube", image_size=64, proprio=["qpos", "qvel", "is_grasped", "tcp_pose", "goal_pos"])
         try:
             for episode, seed in enumerate(ds.seeds[:2]):
@@ -86,22 +92,22 @@ class TestBuildDemoDataset:
         finally:
             env.close()
 
-    def test_proprio_selects_cached_state_entries(self, planner_cache):
-        full = load_demo_dataset(planner_cache, chunk_size=8)
-        part = load_demo_dataset(planner_cache, chunk_size=8, proprio=["tcp_pose", "qpos"])
+    def test_proprio_selects_cached_state_entries(self, cache):
+        full = load_demo_dataset(cache, chunk_size=8)
+        part = load_demo_dataset(cache, chunk_size=8, proprio=["tcp_pose", "qpos"])
         columns = [*range(9), *range(19, 26)]  # qpos 0:9, qvel 9:18, is_grasped 18, tcp_pose 19:26, goal_pos 26:29
         assert torch.equal(part.data[keys.STATE_KEY], full.data[keys.STATE_KEY][:, columns])
         assert torch.allclose(part.stats["state_mean"], full.stats["state_mean"][columns])
         assert part.meta["proprio"] == ["qpos", "tcp_pose"]
         assert full.meta["proprio"] == ["qpos", "qvel", "is_grasped", "tcp_pose", "goal_pos"]
         with pytest.raises(ValueError, match=r"\['qvelo'\]"):
-            load_demo_dataset(planner_cache, chunk_size=8, proprio=["qvelo"])
+            load_demo_dataset(cache, chunk_size=8, proprio=["qvelo"])
 
-    def test_cache_without_a_state_layout_refuses_a_selection(self, planner_cache, tmp_path):
+    def test_cache_without_a_state_layout_refuses_a_selection(self, cache, tmp_path):
         import shutil
 
-        old = tmp_path / planner_cache.name
-        shutil.copytree(planner_cache, old)
+        old = tmp_path / cache.name
+        shutil.copytree(cache, old)
         meta = json.loads((old / META_FILE).read_text())
         del meta["state_layout"]  # as caches written before per-entry selection
         (old / META_FILE).write_text(json.dumps(meta))
@@ -109,39 +115,39 @@ class TestBuildDemoDataset:
         with pytest.raises(ValueError, match="predates per-entry proprio selection"):
             load_demo_dataset(old, chunk_size=8, proprio=["qpos"])
 
-    def test_statistics(self, planner_cache):
-        ds = load_demo_dataset(planner_cache, chunk_size=4)
+    def test_statistics(self, cache):
+        ds = load_demo_dataset(cache, chunk_size=4)
         assert ds.stats["action_mean"].shape == (4,) and (ds.stats["action_std"] > 0).all()
         assert ds.stats["state_mean"].shape == (29,)
 
-    def test_second_build_reuses_the_cache(self, planner_cache, demo_root, capsys):
-        assert build_demo_dataset(DemoDatasetSpec(**PLANNER_DEMOS), demo_root) == planner_cache
+    def test_second_build_reuses_the_cache(self, cache, demo_root, capsys):
+        assert build_demo_dataset(DemoDatasetSpec(**SMOKE_DEMOS), demo_root) == cache
         assert "reusing demo cache" in capsys.readouterr().out
 
-    def test_a_larger_cache_serves_fewer_demos(self, planner_cache, demo_root, capsys):
-        fewer = DemoDatasetSpec(**{**PLANNER_DEMOS, "num_demos": 2})
-        assert build_demo_dataset(fewer, demo_root) == planner_cache  # nothing planned: the 4-demo cache's first 2
+    def test_a_larger_cache_serves_fewer_demos(self, cache, demo_root, capsys):
+        fewer = DemoDatasetSpec(**{**SMOKE_DEMOS, "num_demos": 2})
+        assert build_demo_dataset(fewer, demo_root) == cache  # nothing planned: the 4-demo cache's first 2
         assert "reusing the first 2 demos" in capsys.readouterr().out
-        full = load_demo_dataset(planner_cache, chunk_size=8)
-        part = load_demo_dataset(planner_cache, chunk_size=8, num_demos=2)
+        full = load_demo_dataset(cache, chunk_size=8)
+        part = load_demo_dataset(cache, chunk_size=8, num_demos=2)
         assert part.seeds == full.seeds[:2] and part.data["episode"].unique().tolist() == [0, 1]
         kept = full.data["episode"] < 2
         assert torch.equal(part.data[keys.ACTION_CHUNK_KEY], full.data[keys.ACTION_CHUNK_KEY][kept])
         assert torch.allclose(part.stats["state_mean"], full.data[keys.STATE_KEY][kept].mean(0))  # the kept demos' statistics
-        assert load_demo_dataset(planner_cache, chunk_size=8, num_demos=9).seeds == full.seeds  # at most what it holds
+        assert load_demo_dataset(cache, chunk_size=8, num_demos=9).seeds == full.seeds  # at most what it holds
         for other in (dict(num_demos=5), dict(num_demos=2, control_mode="pd_ee_delta_pose"), dict(num_demos=2, frame_stride=4)):
-            assert find_larger_cache(DemoDatasetSpec(**{**PLANNER_DEMOS, **other}), demo_root) is None, other
+            assert find_larger_cache(DemoDatasetSpec(**{**SMOKE_DEMOS, **other}), demo_root) is None, other
         with pytest.raises(ValueError, match="num_demos=0"):
-            load_demo_dataset(planner_cache, chunk_size=8, num_demos=0)
+            load_demo_dataset(cache, chunk_size=8, num_demos=0)
 
     def test_cache_key_names_what_changes_the_data(self):
-        base = DemoDatasetSpec(**PLANNER_DEMOS)
+        base = DemoDatasetSpec(**SMOKE_DEMOS)
         for change in (dict(num_demos=5), dict(image_size=128), dict(frame_stride=4), dict(control_mode="pd_ee_delta_pose"),
                        dict(task="PushCube"), dict(cameras=("base_camera", "hand_camera"), robot_uids="panda_wristcam"),
-                       dict(camera_views={"base_camera": {"fov": 1.2}}), dict(camera_views={}), dict(source="expert")):
-            assert DemoDatasetSpec(**{**PLANNER_DEMOS, **change}).key != base.key, change
+                       dict(camera_views={"base_camera": {"fov": 1.2}}), dict(camera_views={}), dict(source="planner")):
+            assert DemoDatasetSpec(**{**SMOKE_DEMOS, **change}).key != base.key, change
 
-    def test_planner_cache_keys_predate_sources(self):
+    def test_cache_keys_predate_sources(self):
         """Adding data.source kept the name of every motion-planner cache built before it (here: session 5's)."""
         spec = DemoDatasetSpec(task="PickCube", num_demos=400, image_size=64, frame_stride=4, source="planner")
         assert spec.source == "planner" and spec.key == "PickCube-400demos-64px-s4-" + spec.key.rsplit("-", 1)[1]
@@ -150,14 +156,64 @@ class TestBuildDemoDataset:
 
         assert spec.key.endswith(hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:10])
 
-    def test_incomplete_cache_is_not_used(self, planner_cache, tmp_path):
+    def test_incomplete_cache_is_not_used(self, cache, tmp_path):
         """A directory without meta.json (an interrupted build) is never loaded as a dataset."""
-        broken = tmp_path / planner_cache.name
+        broken = tmp_path / cache.name
         broken.mkdir()
         with pytest.raises(FileNotFoundError, match="no complete demo cache"):
             load_demo_dataset(broken, chunk_size=8)
 
-    @pytest.mark.slow  # 2 min (a conversion); test_a_failed_build_leaves_nothing covers the clean-up in the fast tier
+
+class TestExpertDemos:
+    """``source="expert"``: the scripted expert's episodes, recorded in the control mode (no conversion)."""
+
+    def test_successful_demos_in_the_control_mode_without_conversion(self, cache):
+        meta = json.loads((cache / META_FILE).read_text())
+        assert meta["seeds"] == [0, 1, 2, 3] and meta["spec"]["source"] == "expert"
+        assert set(meta["timings"]) == {"expert_s", "render_s"}  # nothing planned, nothing converted
+        with h5py.File(cache / "trajectories.h5") as f:
+            assert len(f) >= 4 and all(bool(f[k]["success"][-1]) and not f[k]["success"][:-1].any() for k in f)
+            assert f["traj_0"]["actions"].shape[-1] == 4
+
+    def test_recorded_actions_replayed_in_the_crl_env_succeed(self, cache):
+        from crl.envs import ManiSkillEnv
+
+        ds = load_demo_dataset(cache, chunk_size=8)
+        with h5py.File(cache / "trajectories.h5") as f:
+            actions = torch.from_numpy(f["traj_1"]["actions"][:])
+        env = ManiSkillEnv("PickCube", image_size=64)
+        try:
+            success = replay_success(env, ds.seeds[1], actions)
+        finally:
+            env.close()
+        assert success[-1] and not any(success[:-1])
+        assert ds.data[(*keys.IMAGE_KEY, "base_camera")].float().std() > 5 and ds.data[keys.STATE_KEY].shape[-1] == 29  # every entry
+
+    def test_the_default_source_falls_back_to_the_planner_where_the_expert_cannot_act(self):
+        assert DemoDatasetSpec(**SMOKE_DEMOS).source == "expert"
+        assert DemoDatasetSpec(**{**SMOKE_DEMOS, "control_mode": "pd_ee_delta_pose"}).source == "planner"
+        assert DemoDatasetSpec(task="PegInsertionSide", num_demos=1, image_size=64).source == "expert"
+        assert DemoDatasetSpec(task="PegInsertionSide", num_demos=1, image_size=64, control_mode="pd_ee_delta_pos").source == "planner"
+
+
+@pytest.mark.slow  # ~80 s to plan and convert 4 demos, then ~2 min of conversions; TestBuildDemoDataset covers the cache on expert demos
+class TestPlannerDemos:
+    """``source="planner"``: ManiSkill's motion-planning solutions, converted to the control mode."""
+
+    def test_planned_demos_are_converted_and_succeed(self, planner_cache):
+        meta = json.loads((planner_cache / META_FILE).read_text())
+        assert len(meta["seeds"]) == len(set(meta["seeds"])) == 4 and meta["spec"]["source"] == "planner"
+        assert {"plan_s", "convert_s", "render_s"} <= set(meta["timings"])
+        with h5py.File(planner_cache / "trajectories.h5") as f:
+            assert all(bool(f[k]["success"][-1]) for k in f)
+            assert f["traj_0"]["actions"].shape[-1] == 4  # converted from pd_joint_pos to pd_ee_delta_pos
+        ds = load_demo_dataset(planner_cache, chunk_size=8)
+        assert ds.data[(*keys.IMAGE_KEY, "base_camera")].float().std() > 5 and ds.data[keys.STATE_KEY].shape[-1] == 29
+
+    def test_a_planner_cache_never_serves_an_expert_request(self, planner_cache, smoke_cache, demo_root):
+        assert find_larger_cache(DemoDatasetSpec(**{**SMOKE_DEMOS, "num_demos": 2, "source": "expert"}), demo_root) == smoke_cache
+        assert find_larger_cache(DemoDatasetSpec(**{**PLANNER_DEMOS, "num_demos": 2}), demo_root) == planner_cache
+
     def test_interrupted_build_leaves_no_cache(self, planner_cache, tmp_path, monkeypatch):
         """Interrupt a build half-way: nothing that looks complete is left, and the next build starts clean."""
         import crl.data.dataset as dataset
@@ -180,48 +236,6 @@ class TestBuildDemoDataset:
         assert len(json.loads((cache / META_FILE).read_text())["seeds"]) == 2
 
 
-@pytest.fixture(scope="module")
-def expert_cache(smoke_cache):
-    assert DemoDatasetSpec(**SMOKE_DEMOS).source == "expert"  # PickCube's default source
-    return smoke_cache
-
-
-class TestExpertDemos:
-    """``source="expert"``: the scripted expert's episodes, recorded in the control mode (no conversion)."""
-
-    def test_successful_demos_in_the_control_mode_without_conversion(self, expert_cache):
-        meta = json.loads((expert_cache / META_FILE).read_text())
-        assert meta["seeds"] == [0, 1, 2, 3] and meta["spec"]["source"] == "expert"
-        assert set(meta["timings"]) == {"expert_s", "render_s"}  # nothing planned, nothing converted
-        with h5py.File(expert_cache / "trajectories.h5") as f:
-            assert len(f) >= 4 and all(bool(f[k]["success"][-1]) and not f[k]["success"][:-1].any() for k in f)
-            assert f["traj_0"]["actions"].shape[-1] == 4
-
-    def test_recorded_actions_replayed_in_the_crl_env_succeed(self, expert_cache):
-        from crl.envs import ManiSkillEnv
-
-        ds = load_demo_dataset(expert_cache, chunk_size=8)
-        with h5py.File(expert_cache / "trajectories.h5") as f:
-            actions = torch.from_numpy(f["traj_1"]["actions"][:])
-        env = ManiSkillEnv("PickCube", image_size=64)
-        try:
-            success = replay_success(env, ds.seeds[1], actions)
-        finally:
-            env.close()
-        assert success[-1] and not any(success[:-1])
-        assert ds.data[(*keys.IMAGE_KEY, "base_camera")].float().std() > 5 and ds.data[keys.STATE_KEY].shape[-1] == 29  # every entry
-
-    def test_a_planner_cache_never_serves_an_expert_request(self, planner_cache, expert_cache, demo_root):
-        assert find_larger_cache(DemoDatasetSpec(**{**SMOKE_DEMOS, "num_demos": 2, "source": "expert"}), demo_root) == expert_cache
-        assert find_larger_cache(DemoDatasetSpec(**{**PLANNER_DEMOS, "num_demos": 2}), demo_root) == planner_cache
-
-    def test_the_default_source_falls_back_to_the_planner_where_the_expert_cannot_act(self):
-        assert DemoDatasetSpec(**SMOKE_DEMOS).source == "expert"
-        assert DemoDatasetSpec(**{**SMOKE_DEMOS, "control_mode": "pd_ee_delta_pose"}).source == "planner"
-        assert DemoDatasetSpec(task="PegInsertionSide", num_demos=1, image_size=64).source == "expert"
-        assert DemoDatasetSpec(task="PegInsertionSide", num_demos=1, image_size=64, control_mode="pd_ee_delta_pos").source == "planner"
-
-
 class TestBadInput:
     def test_bad_source(self):
         with pytest.raises(ValueError, match=r"data.source='teleop' is not a demo source; expected one of \['planner', 'expert'\]"):
@@ -239,20 +253,20 @@ class TestBadInput:
         with pytest.raises(FileNotFoundError, match=r"data.demo_path=.*nope.h5 does not exist"):
             DemoDatasetSpec(task="PickCube", num_demos=1, image_size=64, demo_path=str(tmp_path / "nope.h5"))
 
-    def test_damaged_demo_files_are_named_before_any_work(self, planner_cache, tmp_path):
+    def test_damaged_demo_files_are_named_before_any_work(self, cache, tmp_path):
         import shutil
 
         h5 = tmp_path / "demos.h5"
-        shutil.copy(planner_cache / "trajectories.h5", h5)
+        shutil.copy(cache / "trajectories.h5", h5)
         with pytest.raises(FileNotFoundError, match=r"demos.h5 has no demos.json beside it"):
             DemoDatasetSpec(task="PickCube", num_demos=1, image_size=64, demo_path=str(h5))
-        shutil.copy(planner_cache / "trajectories.json", tmp_path / "demos.json")
+        shutil.copy(cache / "trajectories.json", tmp_path / "demos.json")
         h5.write_bytes(h5.read_bytes()[:4096])  # truncated
         with pytest.raises(ValueError, match=r"demos.h5 is not a readable HDF5 file \(truncated or corrupt\?\)"):
             DemoDatasetSpec(task="PickCube", num_demos=1, image_size=64, demo_path=str(h5))
         assert sorted(p.name for p in tmp_path.iterdir()) == ["demos.h5", "demos.json"]  # nothing written
 
-    def test_a_failed_build_leaves_nothing(self, planner_cache, tmp_path, monkeypatch):
+    def test_a_failed_build_leaves_nothing(self, cache, tmp_path, monkeypatch):
         import crl.data.dataset as dataset
 
         def failing(*args, **kwargs):
@@ -260,7 +274,7 @@ class TestBadInput:
 
         monkeypatch.setattr(dataset, "_render", failing)
         spec = DemoDatasetSpec(task="PickCube", num_demos=2, image_size=64, frame_stride=16,
-                               demo_path=str(planner_cache / "trajectories.h5"))
+                               demo_path=str(cache / "trajectories.h5"))
         with pytest.raises(RuntimeError, match="renderer failed"):
             build_demo_dataset(spec, tmp_path)
         assert list(tmp_path.iterdir()) == []
