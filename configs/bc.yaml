@@ -41,6 +41,7 @@ train:
   checkpoint_every: 500
   replan_interval: null  # null: execute whole chunks (8 of 8 beat 4 of 8 for the reference policy)
   precision: fp32        # or bf16: autocast (the 7B config on a GPU); weights and optimizer state stay fp32
+  ema_decay: 0.0         # > 0 (e.g. 0.999): evaluate and publish a moving average of the weights (trainer.pt keeps the iterate); 0: the last iterate
   strategy: ddp          # under torchrun: ddp (each process holds the policy) or fsdp (sharded: a backbone too big for one device)
 
 eval:

@@ -306,7 +306,8 @@ class DAgger:
         steps = cfg.rounds * cfg.steps_per_round
         train_cfg = TrainConfig(**{**asdict(train_cfg), "steps": steps, "lr": cfg.lr, "warmup_steps": cfg.warmup_steps, "decay_at": 1.0,
                                    "eval_every": steps + 1, "eval_episodes": 0,
-                                   "checkpoint_every": steps + 1})  # evaluation and checkpoints: per round, here
+                                   "checkpoint_every": steps + 1,  # evaluation and checkpoints: per round, here
+                                   "ema_decay": 0.0})  # rounds collect, evaluate and save the iterate they train
         tokens = replay == "tokens"
         self.trainer = BCTrainer(policy, dataset, train_cfg, run_dir=self.run_dir, task=task, seed=cfg.seed, logger=logger,
                                  buffer=self.replay, normalise=False, loss=ChunkBCLoss(policy.decoder) if tokens else None,

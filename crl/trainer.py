@@ -58,6 +58,7 @@ class TrainConfig:
     precision: str = "fp32"  # or "bf16": autocast for the forward and loss (the 7B config's)
     backbone_lr: float | None = None  # the pretrained vision tower's and LLM's rate (under LoRA); None: lr
     strategy: str = "ddp"  # under torchrun: ddp (whole policy per rank) or fsdp (sharded; crl.distributed)
+    ema_decay: float = 0.0  # > 0: evaluate and publish an exponential moving average of the weights; 0: the last iterate
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "log_every", "eval_every", "checkpoint_every"):
@@ -71,6 +72,8 @@ class TrainConfig:
             raise ValueError(f"train.precision={self.precision!r}; expected one of {list(PRECISIONS)}")
         if self.strategy not in STRATEGIES:
             raise ValueError(f"train.strategy={self.strategy!r}; expected one of {list(STRATEGIES)}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"train.ema_decay={self.ema_decay} must be in [0, 1) (e.g. 0.999; 0 turns the average off)")
 
 
 def paper_schedule(optimizer: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
@@ -166,6 +169,11 @@ class BCTrainer:
             0, which evaluates an unsharded copy), and a custom ``loss`` is refused: it would hold
             the parameters that sharding replaces.
 
+    With ``cfg.ema_decay > 0`` the trainer keeps an exponential moving average of the weights
+    (``torch.optim.swa_utils.AveragedModel``, updated after every step, as diffusion policy and
+    LeRobot do): evaluations run it and the checkpoint's ``policy/`` holds it (what
+    ``from_pretrained`` loads), while ``trainer.pt`` keeps the last iterate that training resumes from.
+
     Attributes:
         checkpoint_extras: ``None`` or a callable given each checkpoint's staging directory before
             it is renamed into place, to save more state in the same atomic step (a correction
@@ -213,6 +221,14 @@ class BCTrainer:
         self.buffer = buffer if buffer is not None else ReplayBuffer(
             storage=TensorStorage(dataset.data), sampler=RandomSampler(), batch_size=cfg.batch_size
         )
+        self.ema = None
+        if cfg.ema_decay:
+            if self.fsdp:
+                raise ValueError("train.ema_decay needs the whole policy in each process; under train.strategy=fsdp set train.ema_decay=0")
+            from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+            # buffers too: the normalisation statistics travel with the averaged weights
+            self.ema = AveragedModel(policy.model, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay), use_buffers=True)
         self.checkpoint_extras = None
         self.step = 0
         self.history: list[dict] = []
@@ -232,10 +248,13 @@ class BCTrainer:
         if not self.dist.is_main:
             return None
         staging = Path(tempfile.mkdtemp(prefix=".ckpt-", dir=self.run_dir))
+        if self.ema is not None:  # the published policy is the average; training resumes from the iterate
+            weights = self.ema.module.state_dict()
         self.policy.model.save_pretrained(staging / "policy", state_dict=weights)
         torch.save(
             {
                 "step": self.step,
+                **({"iterate": self.policy.model.state_dict(), "ema_updates": self.ema.n_averaged} if self.ema is not None else {}),
                 "optimizer": optimizer_state,
                 "optimizer_format": "names" if self.fsdp else "indices",
                 "scheduler": self.scheduler.state_dict(),
@@ -282,7 +301,15 @@ class BCTrainer:
                              f" and this run {'shards' if self.fsdp else 'does not shard'} the policy (fsdp shards only under "
                              "torchrun with 2 or more processes): resume it the way it was written, or start another "
                              "checkpoint_dir from its policy (init=)")
-        if not self.fsdp:
+        if (self.ema is not None) != ("iterate" in state):
+            raise ValueError(f"{self.last_checkpoint} was trained {'with' if 'iterate' in state else 'without'} a moving average of its "
+                             f"weights and this run has train.ema_decay={self.cfg.ema_decay}: resume it with the setting it was "
+                             "trained with, or start another checkpoint_dir from its policy (init=)")
+        if self.ema is not None:
+            self.ema.module.load_state_dict(loaded.state_dict())
+            self.ema.n_averaged.copy_(state["ema_updates"])
+            self.policy.model.load_state_dict(state["iterate"])
+        elif not self.fsdp:
             self.policy.model.load_state_dict(loaded.state_dict())  # into this run's tensors, on its device
         # the vocabulary the weights were trained with, whatever the default tokenizer is today
         self.policy.model.tokenizer, self.policy.model.instructions = loaded.tokenizer, loaded.instructions
@@ -327,12 +354,16 @@ class BCTrainer:
         torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
         self.optimizer.step()
         self.scheduler.step()
+        if self.ema is not None:
+            self.ema.update_parameters(self.policy.model)
         self.step += 1
         return self.dist.mean(loss.item())
 
     def evaluation_policy(self) -> CompressorVLAPolicy | None:
         """The policy evaluation runs: this one, or under ``fsdp`` an unsharded copy on rank 0 (a
         collective: the full weights are gathered, written and read back; ``None`` elsewhere)."""
+        if self.ema is not None:
+            return self.averaged_policy()
         if not self.fsdp:
             return self.policy
         weights, _ = full_state_dicts(self.policy.model)  # the weights only: the moments stay sharded
@@ -342,6 +373,12 @@ class BCTrainer:
             self.policy.model.save_pretrained(Path(tmp) / "policy", state_dict=weights)
             copy = CompressorVLAPolicy.from_pretrained(Path(tmp) / "policy")
         return copy.to(self.device)
+
+    def averaged_policy(self) -> CompressorVLAPolicy:
+        """A policy running the moving average of the weights (``cfg.ema_decay``), on the trainer's device."""
+        model = self.ema.module
+        model.tokenizer, model.instructions = self.policy.model.tokenizer, self.policy.model.instructions  # as resumed
+        return CompressorVLAPolicy(model).eval()
 
     def evaluate(self, episodes: int, *, stop_on_success: bool, seed: int = EVAL_SEED_BASE,
                  policy: CompressorVLAPolicy | None = None) -> dict:

@@ -137,6 +137,45 @@ class TestBCTrainer:
         torch.testing.assert_close(loaded.model.action_std, trainer.policy.model.action_std)  # stats travel along
 
 
+class TestMovingAverage:
+    def test_the_average_is_evaluated_published_and_resumed(self, smoke_cache, tmp_path):
+        """``ema_decay``: e_1 = w_1, e_t = d e_(t-1) + (1 - d) w_t; the checkpoint's policy is the average,
+        ``trainer.pt`` the iterate, and a resumed run continues both exactly."""
+        first = make_trainer(smoke_cache, tmp_path, ema_decay=0.5)
+        name = next(n for n, p in first.policy.model.named_parameters() if n.startswith("action_head") and p.ndim == 2)
+        iterates = []
+        for _ in range(3):
+            first.train_step()
+            iterates.append(dict(first.policy.model.named_parameters())[name].detach().clone())
+        expected = iterates[0]
+        for w in iterates[1:]:
+            expected = 0.5 * expected + 0.5 * w
+        averaged = dict(first.evaluation_policy().model.named_parameters())[name]
+        torch.testing.assert_close(averaged, expected)
+        assert not torch.allclose(averaged, iterates[-1])  # not the iterate
+
+        path = first.save_checkpoint()
+        continued = [first.train_step() for _ in range(2)]
+        # (loaded after continuing: building a policy draws from the global RNG that training also draws from)
+        published = dict(CompressorVLAPolicy.from_pretrained(path / "policy").model.named_parameters())[name]
+        torch.testing.assert_close(published, expected)
+
+        second = make_trainer(smoke_cache, tmp_path, ema_decay=0.5)
+        assert second.maybe_resume() and second.step == 3
+        assert [second.train_step() for _ in range(2)] == pytest.approx(continued, rel=1e-5)  # from the iterate
+        torch.testing.assert_close(dict(second.evaluation_policy().model.named_parameters())[name],
+                                   dict(first.evaluation_policy().model.named_parameters())[name])
+
+        with pytest.raises(ValueError, match=r"was trained with a moving average of its weights and this run has train.ema_decay=0.0"):
+            make_trainer(smoke_cache, tmp_path).maybe_resume()
+        plain = tmp_path / "plain"
+        make_trainer(smoke_cache, plain).save_checkpoint()
+        with pytest.raises(ValueError, match=r"was trained without a moving average of its weights and this run has train.ema_decay=0.5"):
+            make_trainer(smoke_cache, plain, ema_decay=0.5).maybe_resume()
+        with pytest.raises(ValueError, match=r"train.ema_decay=1.0 must be in \[0, 1\)"):
+            TrainConfig(ema_decay=1.0)
+
+
 class TestSchedule:
     def test_paper_shape(self):
         cfg = TrainConfig(steps=300, warmup_steps=10, decay_at=2 / 3, decay_factor=0.1, lr=5e-4)
