@@ -118,7 +118,12 @@ def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
 
 
 def train_config(cfg: DictConfig) -> TrainConfig:
-    return TrainConfig(**OmegaConf.to_container(cfg.train), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay,
+    """``train.*`` and ``optim.*`` as a :class:`TrainConfig`; ``train.steps: null`` takes the task's
+    (``TaskSpec.train_steps``; a suite's longest)."""
+    train = OmegaConf.to_container(cfg.train)
+    if train["steps"] is None:
+        train["steps"] = max(get_task(name).train_steps for name in suite_tasks(cfg))
+    return TrainConfig(**train, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay,
                        batch_size=cfg.optim.batch_size, grad_clip=cfg.optim.grad_clip, backbone_lr=cfg.optim.get("backbone_lr"))
 
 

@@ -125,6 +125,8 @@ class TaskSpec:
         paraphrases: more training phrasings of ``instruction`` (demo episodes take them in turn).
         heldout_instructions: phrasings never trained on (other verbs, word order, synonyms),
             for evaluation with ``instructions=heldout``; disjoint from the training ones.
+        train_steps: the default run's training steps (``train.steps: null`` in ``configs/bc.yaml``;
+            a suite trains for the longest of its tasks').
 
     The two-robot tasks register ``panda_wristcam`` arms only; crl defaults them to ``panda``
     (same kinematics, no wrist cameras to render: ~3x faster on the CPU renderer). Override
@@ -143,6 +145,7 @@ class TaskSpec:
     demo_source: str = "planner"
     paraphrases: tuple[str, ...] = ()
     heldout_instructions: tuple[str, ...] = ()
+    train_steps: int = 6000
 
     def __post_init__(self):
         object.__setattr__(self, "camera_views", normalise_camera_views(self.camera_views, self.cameras))
@@ -208,6 +211,9 @@ TASKS: dict[str, TaskSpec] = {
         camera_views=PICK_CUBE_VIEW,
         proprio=("qpos", "tcp_pose"),  # no qvel, as PickCube (StackCube has no is_grasped / goal_pos)
         demo_source="expert",
+        # 6,000 steps: 65% held-out in a ~68-min run (session 14); 5,000 (the x0.1 decay at 3,333):
+        # 63% in 53 min from nothing (session 17; README, "StackCube with its recipe")
+        train_steps=5000,
     ),
     "PushCube": TaskSpec(
         env_id="PushCube-v1",

@@ -201,6 +201,17 @@ class TestCheckConfig:
             check_config(cfg, script="bc.py")
         assert not (tmp_path / "data").exists()
 
+    def test_train_steps_default_to_the_tasks_recipe(self):
+        from crl.envs import get_task
+        from crl.pipeline import train_config
+
+        assert compose_bc("env=PickCube").train.steps is None  # the config defers to the task registry
+        assert train_config(compose_bc("env=PickCube")).steps == get_task("PickCube").train_steps == 6000
+        assert train_config(compose_bc("env=StackCube")).steps == get_task("StackCube").train_steps == 5000
+        assert train_config(compose_bc("env=StackCube", "train.steps=25")).steps == 25  # an explicit value wins
+        assert train_config(compose_bc("env=ColorSuite")).steps == 6000  # a suite: its longest task's
+        assert train_config(compose_bc("env=StackCube", name="correct")).steps == 5000  # correct.py's BC stage alike
+
     @pytest.mark.parametrize("script", ["bc", "correct"])
     def test_a_checkpoint_dir_under_a_file_before_hydra_makes_its_run_dir(self, script, tmp_path):
         """The configs' Hydra callback, run as Hydra runs it before creating ``<checkpoint_dir>/hydra``."""
