@@ -239,8 +239,8 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path, dist: Distributed | None =
         return None
     if trainer.fsdp:  # rank 0 holds a shard: it evaluates the full weights of the final checkpoint
         policy = CompressorVLAPolicy.from_pretrained(trainer.last_checkpoint / "policy").to(device)
-    elif trainer.ema is not None:  # the moving average, which the checkpoint publishes
-        policy = trainer.averaged_policy()
+    else:  # what the in-training evaluations ran: the policy, or its moving average (train.ema_decay)
+        policy = trainer.evaluation_policy()
 
     common = dict(episodes=cfg.eval.episodes, seed=cfg.eval.seed, replan_interval=cfg.train.replan_interval,
                   exclude_seeds=dataset.seeds, stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs,

@@ -312,7 +312,8 @@ class BCTrainer:
         elif not self.fsdp:
             self.policy.model.load_state_dict(loaded.state_dict())  # into this run's tensors, on its device
         # the vocabulary the weights were trained with, whatever the default tokenizer is today
-        self.policy.model.tokenizer, self.policy.model.instructions = loaded.tokenizer, loaded.instructions
+        for model in (self.policy.model, *((self.ema.module,) if self.ema is not None else ())):
+            model.tokenizer, model.instructions = loaded.tokenizer, loaded.instructions
         saved_groups, groups = len(state["optimizer"]["param_groups"]), len(self.optimizer.param_groups)
         if saved_groups != groups:
             raise ValueError(f"{self.last_checkpoint} holds an optimizer with {saved_groups} parameter group(s); this run has {groups} "
@@ -360,10 +361,11 @@ class BCTrainer:
         return self.dist.mean(loss.item())
 
     def evaluation_policy(self) -> CompressorVLAPolicy | None:
-        """The policy evaluation runs: this one, or under ``fsdp`` an unsharded copy on rank 0 (a
-        collective: the full weights are gathered, written and read back; ``None`` elsewhere)."""
-        if self.ema is not None:
-            return self.averaged_policy()
+        """The policy evaluation runs: this one, its moving average (``cfg.ema_decay``), or under
+        ``fsdp`` an unsharded copy on rank 0 (a collective: the full weights are gathered, written
+        and read back; ``None`` elsewhere)."""
+        if self.ema is not None:  # the moving average of the weights (cfg.ema_decay), on the trainer's device
+            return CompressorVLAPolicy(self.ema.module).eval()
         if not self.fsdp:
             return self.policy
         weights, _ = full_state_dicts(self.policy.model)  # the weights only: the moments stay sharded
@@ -373,12 +375,6 @@ class BCTrainer:
             self.policy.model.save_pretrained(Path(tmp) / "policy", state_dict=weights)
             copy = CompressorVLAPolicy.from_pretrained(Path(tmp) / "policy")
         return copy.to(self.device)
-
-    def averaged_policy(self) -> CompressorVLAPolicy:
-        """A policy running the moving average of the weights (``cfg.ema_decay``), on the trainer's device."""
-        model = self.ema.module
-        model.tokenizer, model.instructions = self.policy.model.tokenizer, self.policy.model.instructions  # as resumed
-        return CompressorVLAPolicy(model).eval()
 
     def evaluate(self, episodes: int, *, stop_on_success: bool, seed: int = EVAL_SEED_BASE,
                  policy: CompressorVLAPolicy | None = None) -> dict:
