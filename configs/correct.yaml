@@ -21,6 +21,8 @@ correct:
   eval_episodes: 20       # held-out episodes after each round (seeds from eval.seed)
   lr: 1e-4                # constant during correction (after the warm-up)
   warmup_steps: 0         # linear from 10% of lr over round 1's first steps (a fresh optimizer); 0: none
+  ema_decay: ${train.ema_decay}  # > 0: each round evaluates and publishes a moving average of the weights
+                         # (collection runs the iterate); the BC run's setting unless given
   collectors: 1           # simulator processes per round (TorchRL MultiSyncCollector when > 1; ~1.2 GB each)
 buffer:
   capacity: 100000        # rows kept, demos included (the demos are never evicted; the oldest corrections are)

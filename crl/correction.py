@@ -11,7 +11,9 @@ One round:
    (:class:`DemoAndCorrectionReplay`: uniform over both; the corrections evict their oldest rows
    at capacity, the demos stay);
 3. the policy trains ``steps_per_round`` steps (:class:`~crl.trainer.BCTrainer`, same loss and
-   checkpoints as behaviour cloning), then is evaluated on held-out seeds.
+   checkpoints as behaviour cloning), then is evaluated on held-out seeds. With ``ema_decay > 0``
+   the trainer also keeps a moving average of the weights: the rounds evaluate and publish the
+   average, while the iterate trains and collects the next round.
 
 Every round ends in one atomic checkpoint (policy, optimizer, scheduler, RNG, the correction
 buffer and the round reached), so an interrupted run resumes at the last completed round with
@@ -88,6 +90,7 @@ class CorrectionConfig:
     warmup_steps: int = 0  # linear from 10% of lr over the first steps of round 1 (the optimizer starts fresh)
     seed: int = 0
     collectors: int = 1  # simulator processes collecting each round (TorchRL's MultiSyncCollector when > 1)
+    ema_decay: float = 0.0  # > 0: rounds evaluate and publish a moving average of the weights (collection runs the iterate)
 
     def __post_init__(self):
         for name in ("rounds", "steps_per_round", "capacity", "collectors"):
@@ -104,6 +107,8 @@ class CorrectionConfig:
         if not 0 <= self.warmup_steps <= self.rounds * self.steps_per_round:
             raise ValueError(f"correct.warmup_steps={self.warmup_steps} must be in [0, rounds x steps_per_round = "
                              f"{self.rounds * self.steps_per_round}]")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"correct.ema_decay={self.ema_decay} must be in [0, 1) (e.g. 0.999; 0 turns the average off)")
         if self.frames_per_round % self.collectors:
             raise ValueError(f"correct.frames_per_round={self.frames_per_round} must be divisible by correct.collectors={self.collectors}")
 
@@ -307,7 +312,8 @@ class DAgger:
         train_cfg = TrainConfig(**{**asdict(train_cfg), "steps": steps, "lr": cfg.lr, "warmup_steps": cfg.warmup_steps, "decay_at": 1.0,
                                    "eval_every": steps + 1, "eval_episodes": 0,
                                    "checkpoint_every": steps + 1,  # evaluation and checkpoints: per round, here
-                                   "ema_decay": 0.0})  # rounds collect, evaluate and save the iterate they train
+                                   # > 0: the average is what the rounds evaluate and publish; the iterate collects and trains
+                                   "ema_decay": cfg.ema_decay})
         tokens = replay == "tokens"
         self.trainer = BCTrainer(policy, dataset, train_cfg, run_dir=self.run_dir, task=task, seed=cfg.seed, logger=logger,
                                  buffer=self.replay, normalise=False, loss=ChunkBCLoss(policy.decoder) if tokens else None,
@@ -396,7 +402,7 @@ class DAgger:
     def _record(self, round_: int, **info) -> None:
         start = time.perf_counter()
         evaluates = self.cfg.eval_episodes and self.dist.is_main  # the other ranks wait at the next collective
-        result = self.evaluate_fn(self.policy, self.cfg.eval_episodes) if evaluates else None
+        result = self.evaluate_fn(self.trainer.evaluation_policy(), self.cfg.eval_episodes) if evaluates else None
         row = {"round": round_ + 1, "beta": self.cfg.beta_at(round_) if round_ >= 0 else None,
                "buffer_corrections": len(self.replay.corrections), "buffer_demos": len(self.replay.demos),
                "step": self.trainer.step, **info, "eval_s": time.perf_counter() - start,

@@ -4,6 +4,7 @@ correction buffer, rounds that resume with their buffer, and the script's refusa
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -18,6 +19,7 @@ from crl.data.dataset import load_demo_dataset
 from crl.distributed import Distributed
 from crl.envs import get_task
 from crl.experts import ExpertMixer
+from crl.modules import CompressorVLA
 from crl.modules.factory import load_config_group, policy_from_config
 from crl.trainer import TrainConfig
 from tests.test_distributed import torchrun
@@ -200,6 +202,37 @@ class TestDAgger:
                        task="PickCube", evaluate=None)
         assert again.maybe_resume() and again.round == 2 and len(again.replay.corrections) == 0  # an empty buffer resumes
         assert [r["round"] for r in again.run()] == [1, 2, 3] and again.trainer.step == 6
+
+    def test_a_moving_average_is_what_rounds_evaluate_and_publish(self, dataset, tmp_path):
+        """``ema_decay > 0``: each round's evaluation and ``last/policy`` are the average; the iterate
+        trains on, from ``trainer.pt``, after a resume."""
+        cfg = CorrectionConfig(rounds=2, frames_per_round=0, steps_per_round=3, eval_episodes=1, capacity=100, ema_decay=0.5)
+        evaluated = []
+
+        def evaluate(policy, episodes):
+            evaluated.append({n: p.detach().clone() for n, p in policy.model.named_parameters()})
+            return {"success_rate": 0.0, "subgoal_rates": {}}
+
+        train = TrainConfig(batch_size=4, log_every=1, lr=1e-2, warmup_steps=0)
+        dagger = DAgger(smoke_policy(dataset), dataset, cfg, train, run_dir=tmp_path, task="PickCube", evaluate=evaluate)
+        start = {n: p.detach().clone() for n, p in dagger.policy.model.named_parameters()}
+        dagger.run()
+        assert len(evaluated) == 3  # the starting policy, then each round
+        assert all(torch.equal(evaluated[0][n], start[n]) for n in start)
+        iterate = dict(dagger.policy.model.named_parameters())
+        average = dict(dagger.trainer.ema.module.named_parameters())
+        name = "action_head.net.1.weight"
+        assert torch.equal(evaluated[-1][name], average[name]) and not torch.equal(average[name], iterate[name])
+        published = CompressorVLA.from_pretrained(tmp_path / "last" / "policy")
+        assert torch.equal(dict(published.named_parameters())[name], average[name])
+
+        cfg3 = replace(cfg, rounds=3)
+        again = DAgger(smoke_policy(dataset), dataset, cfg3, train, run_dir=tmp_path, task="PickCube", evaluate=evaluate)
+        assert again.maybe_resume() and again.trainer.step == 6
+        assert torch.equal(dict(again.policy.model.named_parameters())[name], iterate[name])  # the iterate trains on
+        assert torch.equal(dict(again.trainer.ema.module.named_parameters())[name], average[name])
+        with pytest.raises(ValueError, match=r"correct.ema_decay=1.0 must be in \[0, 1\)"):
+            CorrectionConfig(ema_decay=1.0)
 
     def test_frames_are_shared_between_processes_and_their_collectors(self, dataset, tmp_path):
         cfg = CorrectionConfig(rounds=1, frames_per_round=12, collectors=2, steps_per_round=1, eval_episodes=0)
