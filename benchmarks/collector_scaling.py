@@ -3,10 +3,13 @@
 What a DAgger round of ``scripts/correct.py`` runs (``correct.collectors=N``): the task's RGB env
 with the expert's labeller (a second, render-free simulator) and the chunked policy beta-mixed with
 the expert, through TorchRL's ``Collector`` (N = 1) or ``MultiSyncCollector`` (N simulator
-processes, spawned). The policy is the CPU model with random weights (its cost per chunk is the
+processes, spawned); with ``--backend distributed`` through TorchRL's ``DistributedCollector``
+(``correct.collector=distributed``: N workers in a gloo group, started here as processes; its first
+batch includes the layout batch it runs in this process first). The policy is the CPU model with random weights (its cost per chunk is the
 trained one's). The first batch (process start, scene build) is timed apart from the steady ones.
 
     python benchmarks/collector_scaling.py [--task PickCube] [--collectors 1 2] [--frames 160] [--output outputs/benchmarks/collector_scaling.json]
+    python benchmarks/collector_scaling.py --backend local distributed   # both collector kinds, each with 1 and 2 processes
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from crl.io import write_text_atomic  # noqa: E402
 from crl.modules.factory import load_config_group, policy_from_config  # noqa: E402
 
 
-def measure(task: str, collectors: int, frames: int, batches: int) -> dict:
+def measure(task: str, collectors: int, frames: int, batches: int, backend: str = "local") -> dict:
     torch.manual_seed(0)
     spec = get_task(task)
     from crl.envs import ManiSkillEnv
@@ -44,7 +47,7 @@ def measure(task: str, collectors: int, frames: int, batches: int) -> dict:
     mixer = ExpertMixer(0.5)
     start = time.perf_counter()
     collector = make_correction_collector(task, policy, ExpertMixer.chunked_actor(policy, mixer), frames_per_batch=frames,
-                                          total_frames=frames * (batches + 1), collectors=collectors, seed=0)
+                                          total_frames=frames * (batches + 1), collectors=collectors, seed=0, backend=backend)
     times = []
     try:
         tick = start
@@ -56,7 +59,7 @@ def measure(task: str, collectors: int, frames: int, batches: int) -> dict:
     finally:
         collector.shutdown()
     steady = times[1:]
-    return {"collectors": collectors, "frames_per_batch": frames, "first_batch_s": times[0],
+    return {"backend": backend, "collectors": collectors, "frames_per_batch": frames, "first_batch_s": times[0],
             "steady_batches": len(steady), "steps_per_s": frames * len(steady) / sum(steady)}
 
 
@@ -66,6 +69,8 @@ def main() -> None:
     parser.add_argument("--collectors", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--frames", type=int, default=160, help="env steps per batch (all processes together)")
     parser.add_argument("--batches", type=int, default=2, help="steady batches timed after the first")
+    parser.add_argument("--backend", nargs="+", default=["local"], choices=["local", "distributed"],
+                        help="local: Collector / MultiSyncCollector; distributed: TorchRL's DistributedCollector (correct.collector)")
     parser.add_argument("--output", default="outputs/benchmarks/collector_scaling.json")
     args = parser.parse_args()
     get_task(args.task)  # an unknown task, before any process starts
@@ -73,10 +78,12 @@ def main() -> None:
         if n < 1 or args.frames % n:
             raise SystemExit(f"--collectors {n}: must be >= 1 and divide --frames {args.frames}")
     runs = []
-    for n in args.collectors:
-        print(f"[collector_scaling] {args.task}: {n} simulator process(es), {args.batches + 1} batches of {args.frames} steps", flush=True)
-        runs.append(measure(args.task, n, args.frames, args.batches))
-        print(f"[collector_scaling]   {runs[-1]['steps_per_s']:.1f} env steps/s (first batch {runs[-1]['first_batch_s']:.0f} s)", flush=True)
+    for backend in args.backend:
+        for n in args.collectors:
+            print(f"[collector_scaling] {args.task}, {backend}: {n} simulator process(es), {args.batches + 1} batches of "
+                  f"{args.frames} steps", flush=True)
+            runs.append(measure(args.task, n, args.frames, args.batches, backend))
+            print(f"[collector_scaling]   {runs[-1]['steps_per_s']:.1f} env steps/s (first batch {runs[-1]['first_batch_s']:.0f} s)", flush=True)
     base = runs[0]["steps_per_s"]
     report = {"task": args.task, "cores": os.cpu_count(), "runs": runs, "ratio_to_first": [r["steps_per_s"] / base for r in runs],
               "command": " ".join(["python", *sys.argv])}
@@ -84,7 +91,7 @@ def main() -> None:
     output.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(output, json.dumps(report, indent=2))
     for run, ratio in zip(runs, report["ratio_to_first"]):
-        print(f"{run['collectors']} collector process(es): {run['steps_per_s']:.1f} env steps/s ({ratio:.2f}x)")
+        print(f"{run['backend']}, {run['collectors']} collector process(es): {run['steps_per_s']:.1f} env steps/s ({ratio:.2f}x)")
     print(f"wrote {output}")
 
 

@@ -24,6 +24,11 @@ correct:
   ema_decay: ${train.ema_decay}  # > 0: each round evaluates and publishes a moving average of the weights
                          # (collection runs the iterate); the BC run's setting unless given
   collectors: 1           # simulator processes per round (TorchRL MultiSyncCollector when > 1; ~1.2 GB each)
+  collector: local        # local: the collectors run in this job; distributed: TorchRL's DistributedCollector, one
+                          # worker per collector, in its own torch.distributed group (not under torchrun)
+  launcher: mp            # distributed workers: mp (processes on this machine) or submitit (SLURM jobs on other nodes)
+  slurm:                  # launcher=submitit: submitit's executor parameters, over TorchRL's defaults
+    timeout_min: 240      # (partition "train", 32 CPUs, 10 minutes: shorter than a correction run)
 buffer:
   capacity: 100000        # rows kept, demos included (the demos are never evicted; the oldest corrections are)
 

@@ -43,7 +43,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
 from typing import Sequence
@@ -71,6 +71,13 @@ __all__ = ["CorrectionConfig", "DemoAndCorrectionReplay", "correction_rows", "ro
 
 ROUND_FILE, BUFFER_DIR, TOKEN_DIR = "correction.json", "corrections", "token_buffer"
 REPLAY_MODES = ("images", "tokens")
+COLLECTOR_BACKENDS = ("local", "distributed")
+LAUNCHERS = ("mp", "submitit")
+WORKER_SEED_STRIDE = 100_000  # a distributed collector's worker i collects from seeds seed + i x this
+DISTRIBUTED_UNDER_TORCHRUN = (
+    "correct.collector=distributed: TorchRL's DistributedCollector makes its own torch.distributed group (this process and its "
+    "collector workers), which cannot coexist with torchrun's training group in the same process; run correct.py as one "
+    "process (the workers collect elsewhere), or correct.collector=local under torchrun (each rank collects its own share)")
 FSDP_REFUSED = ("train.strategy=fsdp: the correction rounds evaluate and checkpoint on rank 0 alone, which a sharded policy "
                 "cannot do; run them with train.strategy=ddp (the BC stage can be sharded: scripts/bc.py, then init=)")
 
@@ -90,6 +97,9 @@ class CorrectionConfig:
     warmup_steps: int = 0  # linear from 10% of lr over the first steps of round 1 (the optimizer starts fresh)
     seed: int = 0
     collectors: int = 1  # simulator processes collecting each round (TorchRL's MultiSyncCollector when > 1)
+    collector: str = "local"  # local: in this job (Collector, MultiSyncCollector); distributed: TorchRL's DistributedCollector
+    launcher: str = "mp"  # the distributed collector's workers: mp (processes on this machine) or submitit (SLURM jobs)
+    slurm: dict = field(default_factory=dict)  # launcher=submitit: the executor's parameters, over TorchRL's DEFAULT_SLURM_CONF
     ema_decay: float = 0.0  # > 0: rounds evaluate and publish a moving average of the weights (collection runs the iterate)
 
     def __post_init__(self):
@@ -107,6 +117,16 @@ class CorrectionConfig:
         if not 0 <= self.warmup_steps <= self.rounds * self.steps_per_round:
             raise ValueError(f"correct.warmup_steps={self.warmup_steps} must be in [0, rounds x steps_per_round = "
                              f"{self.rounds * self.steps_per_round}]")
+        if self.collector not in COLLECTOR_BACKENDS:
+            raise ValueError(f"correct.collector={self.collector!r}; expected one of {list(COLLECTOR_BACKENDS)}")
+        if self.launcher not in LAUNCHERS:
+            raise ValueError(f"correct.launcher={self.launcher!r}; expected one of {list(LAUNCHERS)}")
+        if self.collector == "distributed" and self.launcher == "submitit":
+            try:
+                import submitit  # noqa: F401
+            except ModuleNotFoundError as err:
+                raise ModuleNotFoundError("correct.launcher=submitit submits the collector workers as SLURM jobs through "
+                                          "submitit: pip install submitit (or correct.launcher=mp: processes on this machine)") from err
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"correct.ema_decay={self.ema_decay} must be in [0, 1) (e.g. 0.999; 0 turns the average off)")
         if self.frames_per_round % self.collectors:
@@ -117,6 +137,8 @@ class CorrectionConfig:
         :data:`FSDP_REFUSED`), or a round that does not split evenly over every process's collectors."""
         if world_size > 1 and strategy == "fsdp":
             raise ValueError(FSDP_REFUSED)
+        if world_size > 1 and self.collector == "distributed":
+            raise ValueError(DISTRIBUTED_UNDER_TORCHRUN)
         shares = self.collectors * world_size
         if self.frames_per_round % shares:
             raise ValueError(f"correct.frames_per_round={self.frames_per_round} must be divisible by correct.collectors={self.collectors} "
@@ -229,27 +251,50 @@ def make_correction_env(task: str, policy, env_kwargs: dict | None = None) -> Tr
     return correction_env_factory(task, policy, env_kwargs)()
 
 
-def correction_env_factory(task: str, policy, env_kwargs: dict | None = None) -> partial:
-    """A picklable ``() -> env`` of :func:`make_correction_env`: what a collector worker process builds."""
+def correction_env_factory(task: str, policy, env_kwargs: dict | None = None, *, seed: int | None = None) -> partial:
+    """A picklable ``() -> env`` of :func:`make_correction_env`: what a collector worker process builds
+    (seeded with ``seed`` when given: a worker that no ``set_seed`` reaches)."""
     kwargs = dict(image_size=policy.config.vision.image_size, cameras=list(policy.config.cameras), **policy_env_kwargs(policy, env_kwargs))
-    return partial(_correction_env, task, policy.config.chunk_size, kwargs)
+    return partial(_correction_env, task, policy.config.chunk_size, kwargs, seed)
 
 
-def _correction_env(task: str, chunk_size: int, kwargs: dict) -> TransformedEnv:
-    return TransformedEnv(ManiSkillEnv(task, **kwargs), Compose(InitTracker(), ExpertLabels(chunk_size)))
+def _correction_env(task: str, chunk_size: int, kwargs: dict, seed: int | None = None) -> TransformedEnv:
+    env = TransformedEnv(ManiSkillEnv(task, **kwargs), Compose(InitTracker(), ExpertLabels(chunk_size)))
+    if seed is not None:
+        env.set_seed(seed)
+    return env
 
 
 def make_correction_collector(task: str, policy, actor, env_kwargs: dict | None = None, *, frames_per_batch: int,
-                              total_frames: int, collectors: int = 1, seed: int = 0):
+                              total_frames: int, collectors: int = 1, seed: int = 0, backend: str = "local",
+                              launcher: str = "mp", slurm: dict | None = None):
     """TorchRL's ``Collector`` over one correction env, or its ``MultiSyncCollector`` over
-    ``collectors`` of them, one simulator (and labeller) per spawned process.
+    ``collectors`` of them, one simulator (and labeller) per spawned process; with
+    ``backend="distributed"``, TorchRL's ``DistributedCollector`` over ``collectors`` workers.
 
-    Both yield ``frames_per_batch`` steps per iteration with the same entries; the multi-process
-    one stacks its workers' steps (``[collectors, frames_per_batch / collectors]``). Its workers
-    hold copies of ``actor`` whose weights (and the mixer's beta, a buffer) follow the main
-    process's through ``update_policy_weights_()``. Several collectors switch torch's tensor
-    sharing strategy to ``"file_system"`` for the process (see the comment below).
+    All yield ``frames_per_batch`` steps per iteration with the same entries; the multi-process
+    ones stack their workers' steps (``[collectors, frames_per_batch / collectors]``). The
+    MultiSyncCollector's workers hold copies of ``actor`` whose weights (and the mixer's beta, a
+    buffer) follow the main process's through ``update_policy_weights_()``. Several collectors
+    switch torch's tensor sharing strategy to ``"file_system"`` for the process (see the comment below).
+
+    The distributed collector (``sync=True``: each worker collects its share when the trainer asks
+    for a batch; ``update_policy_weights_()`` sends the weights and beta before it) joins its
+    workers in a ``torch.distributed`` group of its own (gloo; port ``TCP_PORT``, default 10003): ``launcher="mp"`` starts them as
+    processes on this machine, ``"submitit"`` as SLURM jobs on other nodes (``slurm``: the submitit
+    executor's parameters, over TorchRL's defaults: partition ``train``, 32 CPUs, 10 minutes). Its rows travel as
+    tensors: the instruction string is not sent, and every worker's env carries the task's one
+    instruction, which the receiving buffer already holds. It first runs one batch in this
+    process to learn the layout (TorchRL builds its receive buffer so), then closes that env.
     """
+    if backend == "distributed":
+        from torchrl.collectors.distributed import DistributedCollector
+
+        # each worker's env seeded where it is built, before its collector's first reset, from its own block of seeds
+        torch.multiprocessing.set_sharing_strategy("file_system")  # as for MultiSyncCollector below: the workers unpickle the actor
+        factories = [correction_env_factory(task, policy, env_kwargs, seed=seed + WORKER_SEED_STRIDE * i) for i in range(collectors)]
+        return DistributedCollector(factories, actor, frames_per_batch=frames_per_batch, total_frames=total_frames, sync=True,
+                                    launcher=launcher, backend="gloo", slurm_kwargs=slurm or None)
     if collectors == 1:
         env = make_correction_env(task, policy, env_kwargs)
         env.set_seed(seed)
@@ -357,7 +402,8 @@ class DAgger:
         if self.round >= self.cfg.rounds:
             return self.rounds
         rank, world = self.dist.rank, self.dist.world_size
-        mixer = ExpertMixer(seed=self.cfg.seed + self.round + 1000 * rank)
+        # this round's beta from the start: the workers of a multi-process collector get the actor as it is now
+        mixer = ExpertMixer(self.cfg.beta_at(self.round), seed=self.cfg.seed + self.round + 1000 * rank)
         actor = ExpertMixer.chunked_actor(self.policy, mixer, self.trainer.cfg.replan_interval)
         # correction seeds: from 0 up, far below the evaluation's; each rank starts its own sequence
         share = self.cfg.frames_per_round // world
@@ -365,7 +411,8 @@ class DAgger:
         # evaluations as a correction run: what continued training does without correction data)
         collector = make_correction_collector(self.task, self.policy, actor, self.env_kwargs, frames_per_batch=share,
                                               total_frames=share * (self.cfg.rounds - self.round),
-                                              collectors=self.cfg.collectors,
+                                              collectors=self.cfg.collectors, backend=self.cfg.collector,
+                                              launcher=self.cfg.launcher, slurm=self.cfg.slurm,
                                               seed=self.cfg.seed + 1000 * self.round + rank) if share else None
         try:
             batches = iter(collector) if collector is not None else None
@@ -375,7 +422,7 @@ class DAgger:
                 start = time.perf_counter()
                 collected, expert_share = 0, 0.0
                 if collector is not None:
-                    if self.cfg.collectors > 1:  # the workers' copies: this round's weights and beta
+                    if self.cfg.collectors > 1 or self.cfg.collector == "distributed":  # the workers' copies: this round's weights and beta
                         collector.update_policy_weights_()
                     batch = next(batches)
                     rows = correction_rows(batch, self.policy.config.cameras, self.instructions)

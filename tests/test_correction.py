@@ -1,6 +1,7 @@
 """DAgger on the real simulator: expert labels through a TorchRL collector, beta-mixing, the demo +
 correction buffer, rounds that resume with their buffer, and the script's refusals."""
 
+import importlib.util
 import json
 import subprocess
 import sys
@@ -34,6 +35,24 @@ def smoke_policy(dataset):
                                 camera_views=get_task("PickCube").camera_views)
     policy.model.set_normalization(**dataset.stats)
     return policy
+
+
+def free_port_pair() -> int:
+    """A TCP port that is free, with the next one free too."""
+    import socket
+
+    for _ in range(50):
+        with socket.socket() as probe:
+            probe.bind(("", 0))
+            port = probe.getsockname()[1]
+        try:
+            with socket.socket() as a, socket.socket() as b:
+                a.bind(("", port))
+                b.bind(("", port + 1))
+            return port
+        except OSError:
+            continue
+    raise RuntimeError("no two consecutive free TCP ports found")
 
 
 @pytest.fixture(scope="module")
@@ -116,6 +135,40 @@ class TestCollectedLabels:
         for key in one.keys(True, True):
             assert (one[key].shape, one[key].dtype) == (two[key].shape, two[key].dtype), key
         assert two[keys.STATE_KEY].shape[0] == 16 and not torch.equal(two[keys.STATE_KEY][:8], two[keys.STATE_KEY][8:])
+
+
+    @pytest.mark.slow  # three simulators: the layout batch in this process, then two workers
+    def test_a_distributed_collector_fills_the_buffer_as_one_does(self, dataset, monkeypatch):
+        """TorchRL's DistributedCollector (two workers started as processes on this machine, gloo) gives
+        rows with the keys, shapes and dtypes of one local collector; weights and beta set after the
+        workers started reach them before each batch; the workers collect from different scenes."""
+        from crl.correction import make_correction_collector
+
+        monkeypatch.setenv("TCP_PORT", str(free_port_pair()))  # TorchRL's group on the port, its store on the next one
+        policy = smoke_policy(dataset)
+        rows = {}
+        for backend in ("local", "distributed"):
+            mixer = ExpertMixer(0.0)
+            collector = make_correction_collector("PickCube", policy, ExpertMixer.chunked_actor(policy, mixer), frames_per_batch=16,
+                                                  total_frames=32, collectors=1 if backend == "local" else 2, seed=0,
+                                                  backend=backend)
+            try:
+                batches = iter(collector)
+                assert not next(batches)[keys.EXPERT_ACTED_KEY].any()
+                mixer.beta = 1.0  # after the workers were made: the weight sync must carry it
+                if backend == "distributed":  # a local collector runs the actor itself
+                    collector.update_policy_weights_()
+                batch = next(batches)
+            finally:
+                collector.shutdown()
+            assert batch.numel() == 16 and batch[keys.EXPERT_ACTED_KEY].all(), backend
+            rows[backend] = correction_rows(batch, policy.config.cameras, [get_task("PickCube").instruction])
+        one, two = rows["local"], rows["distributed"]
+        assert set(one.keys(True, True)) == set(two.keys(True, True))
+        for key in one.keys(True, True):
+            assert (one[key].shape, one[key].dtype) == (two[key].shape, two[key].dtype), key
+        assert not torch.equal(two[keys.STATE_KEY][:8], two[keys.STATE_KEY][8:])  # each worker its own scene
+        assert two[keys.INSTRUCTION_ID_KEY].tolist() == [0] * 16
 
 
 class TestDemoAndCorrectionReplay:
@@ -234,6 +287,18 @@ class TestDAgger:
         with pytest.raises(ValueError, match=r"correct.ema_decay=1.0 must be in \[0, 1\)"):
             CorrectionConfig(ema_decay=1.0)
 
+    @pytest.mark.slow  # a DAgger round through TorchRL's DistributedCollector: three simulators
+    def test_a_round_collects_through_the_distributed_collector(self, dataset, tmp_path, monkeypatch):
+        monkeypatch.setenv("TCP_PORT", str(free_port_pair()))
+        cfg = CorrectionConfig(rounds=1, frames_per_round=12, collectors=2, collector="distributed", steps_per_round=2,
+                               eval_episodes=0, capacity=100, beta=1.0)
+        dagger = DAgger(smoke_policy(dataset), dataset, cfg, TrainConfig(batch_size=4, log_every=1), run_dir=tmp_path,
+                        task="PickCube", evaluate=None)
+        rounds = dagger.run()
+        assert rounds[0]["collected"] == 12 and len(dagger.replay.corrections) == 12 and dagger.trainer.step == 2
+        assert rounds[0]["expert_share"] == 1.0  # round 0's beta (here 1) reached the workers
+        assert not torch.distributed.is_initialized()  # the collector's group is gone with it
+
     def test_frames_are_shared_between_processes_and_their_collectors(self, dataset, tmp_path):
         cfg = CorrectionConfig(rounds=1, frames_per_round=12, collectors=2, steps_per_round=1, eval_episodes=0)
         with pytest.raises(ValueError, match=r"frames_per_round=12 must be divisible by correct.collectors=2 x 4 processes = 8"):
@@ -249,6 +314,16 @@ class TestDAgger:
             CorrectionConfig(beta=2.0)
         with pytest.raises(ValueError, match=r"correct.warmup_steps=5 must be in \[0, rounds x steps_per_round = 4\]"):
             CorrectionConfig(rounds=2, steps_per_round=2, warmup_steps=5)
+        with pytest.raises(ValueError, match=r"correct.collector='ray'; expected one of \['local', 'distributed'\]"):
+            CorrectionConfig(collector="ray")
+        with pytest.raises(ValueError, match=r"correct.launcher='slurm'; expected one of \['mp', 'submitit'\]"):
+            CorrectionConfig(collector="distributed", launcher="slurm")
+        with pytest.raises(ValueError, match="cannot coexist with torchrun's training group"):
+            CorrectionConfig(collector="distributed").check_processes(2, "ddp")
+        CorrectionConfig(collector="distributed").check_processes(1, "ddp")  # one process: its workers collect
+        if importlib.util.find_spec("submitit") is None:
+            with pytest.raises(ModuleNotFoundError, match="pip install submitit"):
+                CorrectionConfig(collector="distributed", launcher="submitit")
 
 
 def correct(*overrides, timeout=300):
