@@ -253,7 +253,7 @@ def make_correction_env(task: str, policy, env_kwargs: dict | None = None) -> Tr
 
 def correction_env_factory(task: str, policy, env_kwargs: dict | None = None, *, seed: int | None = None) -> partial:
     """A picklable ``() -> env`` of :func:`make_correction_env`: what a collector worker process builds
-    (seeded with ``seed`` when given: a worker that no ``set_seed`` reaches)."""
+    (seeded with ``seed`` when given, before its first reset)."""
     kwargs = dict(image_size=policy.config.vision.image_size, cameras=list(policy.config.cameras), **policy_env_kwargs(policy, env_kwargs))
     return partial(_correction_env, task, policy.config.chunk_size, kwargs, seed)
 
@@ -280,9 +280,10 @@ def make_correction_collector(task: str, policy, actor, env_kwargs: dict | None 
 
     The distributed collector (``sync=True``: each worker collects its share when the trainer asks
     for a batch; ``update_policy_weights_()`` sends the weights and beta before it) joins its
-    workers in a ``torch.distributed`` group of its own (gloo; port ``TCP_PORT``, default 10003): ``launcher="mp"`` starts them as
-    processes on this machine, ``"submitit"`` as SLURM jobs on other nodes (``slurm``: the submitit
-    executor's parameters, over TorchRL's defaults: partition ``train``, 32 CPUs, 10 minutes). Its rows travel as
+    workers in a ``torch.distributed`` group of its own (gloo; port ``TCP_PORT``, default 10003,
+    and the next for its store): ``launcher="mp"`` starts them as processes on this machine,
+    ``"submitit"`` as SLURM jobs on other nodes (``slurm``: the submitit executor's parameters,
+    over TorchRL's defaults: partition ``train``, 32 CPUs, 10 minutes). Its rows travel as
     tensors: the instruction string is not sent, and every worker's env carries the task's one
     instruction, which the receiving buffer already holds. It first runs one batch in this
     process to learn the layout (TorchRL builds its receive buffer so), then closes that env.
