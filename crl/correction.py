@@ -132,6 +132,14 @@ class CorrectionConfig:
         if self.frames_per_round % self.collectors:
             raise ValueError(f"correct.frames_per_round={self.frames_per_round} must be divisible by correct.collectors={self.collectors}")
 
+    @classmethod
+    def from_config(cls, cfg) -> CorrectionConfig:
+        """``correct.*`` of a composed ``configs/correct.yaml``, interpolations resolved (``correct.ema_decay``
+        is ``train.ema_decay``'s unless given), with ``buffer.capacity`` and ``seed``."""
+        from omegaconf import OmegaConf
+
+        return cls(**OmegaConf.to_container(cfg.correct, resolve=True), capacity=cfg.buffer.capacity, seed=cfg.seed)
+
     def check_processes(self, world_size: int, strategy: str) -> None:
         """Refuse what a job of ``world_size`` torchrun processes cannot run: fsdp (see
         :data:`FSDP_REFUSED`), or a round that does not split evenly over every process's collectors."""

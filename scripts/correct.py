@@ -51,7 +51,7 @@ def main(cfg: DictConfig) -> None:
     if cfg.replay not in REPLAY_MODES:
         raise ValueError(f"replay={cfg.replay!r}; expected one of {list(REPLAY_MODES)}")
     # checked now, before any demo or training; the corrections' share of the capacity is known once the demos are
-    correct_cfg = CorrectionConfig(**OmegaConf.to_container(cfg.correct, resolve=True), capacity=cfg.buffer.capacity, seed=cfg.seed)
+    correct_cfg = CorrectionConfig.from_config(cfg)
     train_cfg = train_config(cfg)
     correct_cfg.check_processes(int(os.environ.get("WORLD_SIZE", "1")), train_cfg.strategy)  # before the BC stage, not after it
     dist = Distributed.from_environment(cfg.device)  # one process, or this rank of a torchrun job

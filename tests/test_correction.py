@@ -326,6 +326,16 @@ class TestDAgger:
                 CorrectionConfig(collector="distributed", launcher="submitit")
 
 
+def test_the_composed_config_builds_the_rounds_settings():
+    """What correct.py builds from configs/correct.yaml: correct.ema_decay follows train.ema_decay unless given."""
+    from tests.scripts.test_bc import compose_bc
+
+    assert CorrectionConfig.from_config(compose_bc("train.ema_decay=0.999", name="correct")).ema_decay == 0.999
+    assert CorrectionConfig.from_config(compose_bc("train.ema_decay=0.999", "correct.ema_decay=0", name="correct")).ema_decay == 0.0
+    cfg = CorrectionConfig.from_config(compose_bc("correct.collector=distributed", "buffer.capacity=5000", "seed=3", name="correct"))
+    assert (cfg.collector, cfg.launcher, cfg.capacity, cfg.seed, cfg.slurm) == ("distributed", "mp", 5000, 3, {"timeout_min": 240})
+
+
 def correct(*overrides, timeout=300):
     return subprocess.run([sys.executable, str(ROOT / "scripts" / "correct.py"), "+experiment=smoke", "logger.backend=csv",
                            *overrides], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
