@@ -102,7 +102,8 @@ def correct(cfg: DictConfig, run_dir: Path, correct_cfg: CorrectionConfig, train
     write_rounds_csv(rounds, run_dir / "rounds.csv")
     plot_rounds(rounds, run_dir / "correction_curve.png")
 
-    final = evaluate(dagger.trainer.evaluation_policy(), cfg.env.id,  # the policy, or its moving average (correct.ema_decay) episodes=cfg.eval.episodes, seed=cfg.eval.seed,
+    # the policy, or its moving average (correct.ema_decay)
+    final = evaluate(dagger.trainer.evaluation_policy(), cfg.env.id, episodes=cfg.eval.episodes, seed=cfg.eval.seed,
                      replan_interval=cfg.train.replan_interval, exclude_seeds=dataset.seeds,
                      stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
     results = {
