@@ -296,23 +296,23 @@ def make_correction_collector(task: str, policy, actor, env_kwargs: dict | None 
     instruction, which the receiving buffer already holds. It first runs one batch in this
     process to learn the layout (TorchRL builds its receive buffer so), then closes that env.
     """
+    if collectors == 1 and backend == "local":
+        env = make_correction_env(task, policy, env_kwargs)
+        env.set_seed(seed)
+        return Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=total_frames)
+    # Tensors (the actor) reach the spawned workers through shared memory. With torch's default
+    # "file_descriptor" strategy a worker failed to rebuild one ("unable to resize file <filename not
+    # specified> ...: Invalid argument") every time in benchmarks/collector_scaling.py and once in the
+    # test suite, for MultiSyncCollector and DistributedCollector alike; "file_system" (shared files by
+    # name, torch's other strategy) started them every time.
+    torch.multiprocessing.set_sharing_strategy("file_system")
     if backend == "distributed":
         from torchrl.collectors.distributed import DistributedCollector
 
         # each worker's env seeded where it is built, before its collector's first reset, from its own block of seeds
-        torch.multiprocessing.set_sharing_strategy("file_system")  # as for MultiSyncCollector below: the workers unpickle the actor
         factories = [correction_env_factory(task, policy, env_kwargs, seed=seed + WORKER_SEED_STRIDE * i) for i in range(collectors)]
         return DistributedCollector(factories, actor, frames_per_batch=frames_per_batch, total_frames=total_frames, sync=True,
                                     launcher=launcher, backend="gloo", slurm_kwargs=slurm or None)
-    if collectors == 1:
-        env = make_correction_env(task, policy, env_kwargs)
-        env.set_seed(seed)
-        return Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=total_frames)
-    # Tensors reach the spawned workers through shared memory. With torch's default "file_descriptor"
-    # strategy a worker failed to rebuild one ("unable to resize file <filename not specified> ...:
-    # Invalid argument") every time in benchmarks/collector_scaling.py and once in the test suite;
-    # "file_system" (shared files by name, torch's other strategy) started them every time.
-    torch.multiprocessing.set_sharing_strategy("file_system")
     collector = MultiSyncCollector([correction_env_factory(task, policy, env_kwargs)] * collectors, actor,
                                    frames_per_batch=frames_per_batch, total_frames=total_frames, cat_results="stack",
                                    num_threads=torch.get_num_threads(), num_sub_threads=1)  # keep the trainer's threads

@@ -136,7 +136,6 @@ class TestCollectedLabels:
             assert (one[key].shape, one[key].dtype) == (two[key].shape, two[key].dtype), key
         assert two[keys.STATE_KEY].shape[0] == 16 and not torch.equal(two[keys.STATE_KEY][:8], two[keys.STATE_KEY][8:])
 
-
     @pytest.mark.slow  # three simulators: the layout batch in this process, then two workers
     def test_a_distributed_collector_fills_the_buffer_as_one_does(self, dataset, monkeypatch):
         """TorchRL's DistributedCollector (two workers started as processes on this machine, gloo) gives
