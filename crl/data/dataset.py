@@ -94,6 +94,9 @@ class DemoDatasetSpec:
         fields = asdict(self)
         if fields["source"] == "planner":  # the key of caches made before sources existed
             del fields["source"]
+        env_id = get_task(self.task).env_id
+        if not env_id.endswith("-v1"):  # a re-versioned task (its scene changed) never reads the old version's caches
+            fields["env_id"] = env_id
         if self.demo_path:  # a different file at the same path is different data
             stat = Path(self.demo_path).stat()
             fields["demo_file"] = [str(Path(self.demo_path).resolve()), stat.st_size, stat.st_mtime_ns]

@@ -1,16 +1,20 @@
 """Scenes where only the instruction says what to do: several coloured cubes, one task named by colour.
 
-Each episode shows three 4 cm cubes of different colours from :data:`PALETTE`, always including the
-colour(s) the task names; which other colours appear and where every cube lies are drawn from the
-episode's seed. The cubes not drawn wait off the table, out of every camera's view. Two families,
-one ManiSkill task id per named colour (so every crl data path, which knows tasks by id, serves them
-unchanged):
+Each episode shows every cube of :data:`PALETTE` (four 4 cm cubes of different colours); where each
+lies is drawn from the episode's seed alone, not from the task, so one seed is one scene under every
+instruction of the suite (LIBERO-Goal's design: the same layout, only the goal differs). Demos of the
+suite's tasks share their seeds, so the training data holds each scene under six instructions and the
+frame alone cannot say what to do. Until session 19 a scene showed three of the four colours, drawn
+per task (the named ones always among them): no scene appeared under two instructions, and a policy
+fitted its demos from the layout alone (training loss 0.04, 3% held-out, the instruction ignored).
+Two families, one ManiSkill task id per named colour (so every crl data path, which knows tasks by
+id, serves them unchanged):
 
-- ``Pick<Colour>Cube-v1`` (:class:`PickColorCubeEnv`): ManiSkill's PickCube with distractors.
+- ``Pick<Colour>Cube-v2`` (:class:`PickColorCubeEnv`): ManiSkill's PickCube with distractors.
   Success is ManiSkill's, judged on the named cube only: it within 2.5 cm of the goal and the robot
   static. Placing another cube there is not a success. ``is_other_grasped`` reports a grasped
   distractor, the mistake a policy that ignores the instruction makes.
-- ``Stack<Top>On<Base>-v1`` (:class:`StackColorCubeEnv`): ManiSkill's StackCube with a distractor:
+- ``Stack<Top>On<Base>-v2`` (:class:`StackColorCubeEnv`): ManiSkill's StackCube with two distractors:
   the named top cube on the named base cube, released and static.
 
 Both observe ``goal_pos`` (the pick goal; zeros for stacking, whose goal is the base cube, named
@@ -31,7 +35,7 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.pose import Pose
 
-from crl.envs.tasks import COLORS, STACK_PAIRS, color_tasks
+from crl.envs.tasks import COLOR_TASK_VERSION, COLORS, STACK_PAIRS, color_tasks
 
 __all__ = ["PALETTE", "PickColorCubeEnv", "StackColorCubeEnv", "register_color_tasks", "COLOR_TASK_IDS"]
 
@@ -45,20 +49,16 @@ PALETTE = {
 }
 assert tuple(PALETTE) == COLORS
 HALF_SIZE = 0.02
-#: cubes in a scene, named ones included
-SHOWN = 3
-#: cube centres are drawn in [-SPAWN, SPAWN]^2 (PickCube's spawn area is +-5 cm; three cubes need room)
+#: cube centres are drawn in [-SPAWN, SPAWN]^2 (PickCube's spawn area is +-5 cm; four cubes need room)
 SPAWN = 0.1
 #: least distance between two cube centres: a 4 cm cube turned 45 degrees spans 5.7 cm, plus room for a finger
 MIN_GAP = 0.07
-#: where the cubes not drawn wait: beside the table, below its top, outside every camera
-PARKING = (0.0, 1.5, -0.5)
 
 
-
-def _place(n: int, attempts: int = 100) -> torch.Tensor:
+def _place(n: int, attempts: int = 300) -> torch.Tensor:
     """``n`` cube centres (n, 2) in the spawn square, pairwise at least :data:`MIN_GAP` apart
-    (rejection sampling with the episode's torch RNG, as ManiSkill's own samplers use)."""
+    (rejection sampling with the episode's torch RNG, as ManiSkill's own samplers use; four cubes
+    are accepted on 12% of draws, so 300 attempts fail with probability ~1e-16)."""
     for _ in range(attempts):
         xy = (torch.rand((n, 2)) * 2 - 1) * SPAWN
         if n < 2 or torch.pdist(xy).min() >= MIN_GAP:
@@ -67,32 +67,25 @@ def _place(n: int, attempts: int = 100) -> torch.Tensor:
 
 
 class _ColorScene:
-    """The shared scene: one cube per palette colour, :data:`SHOWN` of them on the table per episode."""
+    """The shared scene: one cube per palette colour, all on the table, placed from the seed alone."""
 
-    #: the colours the task names (the named ones always appear)
+    #: the colours the task names: what success reads, never where the cubes lie
     named: tuple[str, ...] = ()
 
     def _build_cubes(self) -> None:
         self.cubes = {
             name: actors.build_cube(self.scene, half_size=HALF_SIZE, color=rgba, name=f"{name}_cube",
-                                    initial_pose=sapien.Pose(p=[PARKING[0], PARKING[1] + 0.1 * i, PARKING[2]]))
+                                    initial_pose=sapien.Pose(p=[0.1 * i, 0.0, HALF_SIZE]))
             for i, (name, rgba) in enumerate(PALETTE.items())
         }
 
     def _place_cubes(self, b: int) -> None:
-        """Draw the distractor colours and every cube's pose (CPU simulation: one env, ``b == 1``)."""
+        """Every cube's pose, in palette order, from the episode's RNG only (CPU simulation: one env, ``b == 1``)."""
         if b != 1:
             raise ValueError(f"{type(self).__name__} places cubes for one env at a time (the CPU simulator), got {b}")
-        others = [c for c in PALETTE if c not in self.named]
-        pick = torch.randperm(len(others))[: SHOWN - len(self.named)].tolist()
-        shown = list(self.named) + [others[i] for i in pick]
-        xy = _place(len(shown))
-        self.shown_colors = shown
+        xy = _place(len(PALETTE))
         for i, name in enumerate(PALETTE):
-            if name in shown:
-                xyz = torch.cat([xy[shown.index(name)], torch.tensor([HALF_SIZE])])[None]
-            else:
-                xyz = torch.tensor([[PARKING[0], PARKING[1] + 0.1 * i, PARKING[2]]])
+            xyz = torch.cat([xy[i], torch.tensor([HALF_SIZE])])[None]
             q = randomization.random_quaternions(1, lock_x=True, lock_y=True)
             self.cubes[name].set_pose(Pose.create_from_pq(xyz, q))
 
@@ -171,9 +164,9 @@ def _task_classes() -> dict[str, type]:
     classes = {}
     for name, named in color_tasks().items():
         if name.startswith("Pick"):
-            classes[f"{name}-v1"] = type(f"{name}Env", (PickColorCubeEnv,), {"target": named[0]})
+            classes[f"{name}-{COLOR_TASK_VERSION}"] = type(f"{name}Env", (PickColorCubeEnv,), {"target": named[0]})
         else:
-            classes[f"{name}-v1"] = type(f"{name}Env", (StackColorCubeEnv,), {"top": named[0], "base": named[1]})
+            classes[f"{name}-{COLOR_TASK_VERSION}"] = type(f"{name}Env", (StackColorCubeEnv,), {"top": named[0], "base": named[1]})
     return classes
 
 
@@ -183,6 +176,6 @@ COLOR_TASK_IDS = tuple(_CLASSES)
 
 
 def register_color_tasks() -> None:
-    """Register every ``Pick<Colour>Cube-v1`` and ``Stack<Top>On<Base>-v1`` with ManiSkill (100-step limit)."""
+    """Register every ``Pick<Colour>Cube-v2`` and ``Stack<Top>On<Base>-v2`` with ManiSkill (100-step limit)."""
     for env_id, cls in _CLASSES.items():
         register_env(env_id, max_episode_steps=100)(cls)

@@ -9,7 +9,7 @@ arm's grasp (``is_left_grasped``, ``is_right_grasped``: ManiSkill's contact test
 ``is_obj_placed`` and ``is_right_arm_static``, so evaluation's subgoal rates say how far the
 hand-over got. Success, reward and everything else are ManiSkill's.
 
-The colour suite's tasks (``Pick<Colour>Cube-v1``, ``Stack<Top>On<Base>-v1``): several coloured cubes,
+The colour suite's tasks (``Pick<Colour>Cube-v2``, ``Stack<Top>On<Base>-v2``): several coloured cubes,
 the instruction names which; see :mod:`crl.envs.color_cubes`.
 
 :func:`register_tasks` runs wherever ManiSkill's tasks are imported (crl's envs, the demo

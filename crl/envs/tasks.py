@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Mapping, Sequence
 
-__all__ = ["TaskSpec", "TASKS", "SUITES", "INSTRUCTION_SETS", "COLORS", "STACK_PAIRS", "get_task", "get_suite",
+__all__ = ["TaskSpec", "TASKS", "SUITES", "INSTRUCTION_SETS", "COLORS", "COLOR_TASK_VERSION", "STACK_PAIRS", "get_task", "get_suite",
            "is_suite", "color_tasks", "normalise_camera_views"]
 
 #: the phrasing sets a task keeps: the ones trained on, and paraphrases kept for evaluation only
@@ -271,9 +271,13 @@ TASKS: dict[str, TaskSpec] = {
 }
 
 
-#: -- The colour suite (crl/envs/color_cubes.py): three coloured cubes, only the instruction names the one
+#: -- The colour suite (crl/envs/color_cubes.py): four coloured cubes, only the instruction names the one
 #: to pick (or the two to stack). Colour names here, RGBA there.
 COLORS = ("red", "green", "blue", "yellow")
+#: the colour tasks' ManiSkill version: v2 since session 19 (every cube shown, placed by the seed alone, so
+#: one seed is one scene under every instruction); v1 drew three colours per task. Demo caches of a task
+#: whose id is not ``-v1`` are keyed by it, so v1's caches are never read for v2.
+COLOR_TASK_VERSION = "v2"
 #: ``(top, base)`` of the stacking tasks
 STACK_PAIRS = (("red", "yellow"), ("blue", "green"))
 #: held-out colour words: never in a training phrasing
@@ -288,7 +292,8 @@ def _title(word: str) -> str:
 
 def color_tasks() -> dict[str, tuple[str, ...]]:
     """crl task name -> the colours it names, e.g. ``"PickBlueCube": ("blue",)`` (the cube to pick) and
-    ``"StackRedOnYellow": ("red", "yellow")`` (top, then base). Each one's ManiSkill id is ``<name>-v1``."""
+    ``"StackRedOnYellow": ("red", "yellow")`` (top, then base). Each one's ManiSkill id is
+    ``<name>-<COLOR_TASK_VERSION>``."""
     return {**{f"Pick{_title(c)}Cube": (c,) for c in COLORS},
             **{f"Stack{_title(a)}On{_title(b)}": (a, b) for a, b in STACK_PAIRS}}
 
@@ -309,7 +314,7 @@ def _color_tasks() -> dict[str, TaskSpec]:
                              paraphrases=(f"put the {a} cube on top of the {b} cube",),
                              heldout_instructions=(f"place the {COLOR_SYNONYMS[a]} block onto the {COLOR_SYNONYMS[b]} one",
                                                    f"onto the {b} box, set the {a} box"))
-        tasks[name] = TaskSpec(env_id=f"{name}-v1", **phrasings, **shared)
+        tasks[name] = TaskSpec(env_id=f"{name}-{COLOR_TASK_VERSION}", **phrasings, **shared)
     return tasks
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 
-from crl.envs.tasks import color_tasks
+from crl.envs.tasks import COLOR_TASK_VERSION, color_tasks
 
 __all__ = ["EXPERT_CONTROL_MODE", "PandaExpert", "PickCubeExpert", "StackCubeExpert", "PushCubeExpert"]
 
@@ -125,7 +125,7 @@ class PickCubeExpert(PandaExpert):
     """
 
     #: the colour suite's pick tasks point ``base.cube`` at the named cube (crl/envs/color_cubes.py)
-    env_ids = ("PickCube-v1", *(f"{n}-v1" for n in color_tasks() if n.startswith("Pick")))
+    env_ids = ("PickCube-v1", *(f"{n}-{COLOR_TASK_VERSION}" for n in color_tasks() if n.startswith("Pick")))
 
     def act(self, base) -> torch.Tensor:
         tcp = self.tcp(base)
@@ -142,7 +142,7 @@ class StackCubeExpert(PandaExpert):
     """
 
     #: the colour suite's stacking tasks point ``cubeA`` / ``cubeB`` at the named top / base cube
-    env_ids = ("StackCube-v1", *(f"{n}-v1" for n in color_tasks() if n.startswith("Stack")))
+    env_ids = ("StackCube-v1", *(f"{n}-{COLOR_TASK_VERSION}" for n in color_tasks() if n.startswith("Stack")))
     #: A's centre this far above B's when stacked (two 2 cm half-sizes)
     STACK_HEIGHT = 0.04
 

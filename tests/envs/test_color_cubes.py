@@ -58,27 +58,27 @@ class TestRegistry:
 
 
 class TestScene:
-    def test_named_colours_always_shown_others_vary_and_seeds_repeat(self, pick_blue):
-        base, shown = pick_blue._env.unwrapped, []
-        for seed in range(12):
-            pick_blue.set_seed(seed)
-            pick_blue.reset()
-            shown.append(tuple(base.shown_colors))
-            on_table = [c for c, cube in base.cubes.items() if float(cube.pose.p[0, 2]) > 0]
-            assert sorted(on_table) == sorted(base.shown_colors) and len(on_table) == 3
-            xy = torch.stack([base.cubes[c].pose.p[0, :2] for c in on_table])
-            assert torch.pdist(xy).min() >= 0.07 - 1e-4
-        assert all("blue" in s for s in shown) and len({frozenset(s) for s in shown}) > 1
-        pick_blue.set_seed(3)
-        pick_blue.reset()
-        assert tuple(base.shown_colors) == shown[3]
+    def test_every_cube_is_shown_apart_and_a_seed_is_one_scene_under_every_instruction(self, pick_blue, stack_red_on_yellow):
+        def layout(env, seed):
+            env.set_seed(seed)
+            env.reset()
+            return {c: cube.pose.raw_pose[0].clone() for c, cube in env._env.unwrapped.cubes.items()}
+
+        scenes = [layout(pick_blue, seed) for seed in range(8)]
+        for scene in scenes:
+            assert sorted(scene) == sorted(COLORS) and all(float(p[2]) > 0 for p in scene.values())
+            assert torch.pdist(torch.stack([p[:2] for p in scene.values()])).min() >= 0.07 - 1e-4
+        assert len({tuple(scene["blue"][:2].tolist()) for scene in scenes}) == 8  # seeds differ
+        for seed in (0, 3):  # the same seed: the same scene whichever task (so demos of the suite pair up)
+            other = layout(stack_red_on_yellow, seed)
+            assert all(torch.allclose(scenes[seed][c], other[c]) for c in COLORS), seed
 
     def test_pick_success_only_for_the_named_cube(self, pick_blue):
         base = pick_blue._env.unwrapped
         pick_blue.set_seed(0)
         pick_blue.reset()
         goal = base.goal_site.pose.p[0].tolist()
-        other = next(c for c in base.shown_colors if c != "blue")
+        other = "green"
         _pose(base, base.cubes[other], goal)
         info = base.evaluate()
         assert not bool(info["is_obj_placed"]) and not bool(info["success"])
@@ -89,7 +89,7 @@ class TestScene:
         base = stack_red_on_yellow._env.unwrapped
         stack_red_on_yellow.set_seed(0)
         stack_red_on_yellow.reset()
-        other = next(c for c in base.shown_colors if c not in ("red", "yellow"))
+        other = "blue"
         yellow = base.cubes["yellow"].pose.p[0].tolist()
         _pose(base, base.cubes[other], [yellow[0], yellow[1], yellow[2] + 0.04])  # the wrong cube on the base
         assert not bool(base.evaluate()["is_cubeA_on_cubeB"])

@@ -64,10 +64,10 @@ class TestPandaExperts:
     def test_every_task_has_an_expert_in_its_control_mode(self):
         from crl.envs import TASKS
 
-        from crl.envs.tasks import color_tasks
+        from crl.envs.tasks import COLOR_TASK_VERSION, color_tasks
 
         assert sorted(EXPERTS) == sorted(["PickCube-v1", "PushCube-v1", "StackCube-v1", "PegInsertionSide-v1", "TwoRobotPickCube-v1",
-                                          "TwoRobotPickCubeGoal-v1", "TwoRobotStackCube-v1", *(f"{n}-v1" for n in color_tasks())])
+                                          "TwoRobotPickCubeGoal-v1", "TwoRobotStackCube-v1", *(f"{n}-{COLOR_TASK_VERSION}" for n in color_tasks())])
         assert {name: task.control_mode for name, task in TASKS.items() if EXPERTS[task.env_id].control_mode != task.control_mode} == {}
 
     def test_bad_arguments(self):
@@ -82,7 +82,7 @@ class TestPandaExperts:
             PickCubeExpert(gain=0)
         env = ManiSkillEnv("PushCube", obs_mode="state")
         try:
-            with pytest.raises(ValueError, match=r"PickCubeExpert solves \['PickCube-v1', 'PickRedCube-v1', .*\], not PushCube-v1"):
+            with pytest.raises(ValueError, match=r"PickCubeExpert solves \['PickCube-v1', 'PickRedCube-v2', .*\], not PushCube-v1"):
                 PickCubeExpert()(env._env)
         finally:
             env.close()
