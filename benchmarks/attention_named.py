@@ -3,17 +3,17 @@
     python benchmarks/attention_named.py --checkpoint runs/bc/ColorSuite-stc_src-seed0 [more runs ...]
         [--scenes 40] [--instructions train|heldout] [--output outputs/benchmarks/attention_named.json]
 
-Scenes are the colour suite's pick tasks at reset (three cubes on the table, seeds from the evaluation
-base, disjoint from the demos), ``--scenes`` of them split over the four tasks. For each scene and each
+Scenes are the colour suite's pick tasks at reset (four cubes on the table since the v2 scenes, three
+before; seeds from the evaluation base, disjoint from the demos), ``--scenes`` of them split over the four tasks. For each scene and each
 cube on the table, the policy is given the instruction naming that cube (``Pick<Colour>Cube``'s first
 phrasing of the set), and the STC map (its k queries' attention averaged over queries) and the SRC map
 (each window's attention over its w x w patches) are read on the same frame. Each cube's mass is
 the map's weight within ``--radius`` pixels of the cube's centre, projected through the camera's
 intrinsics and extrinsics. Printed per checkpoint and map:
 
-- share: the named cube's mass over the three cubes' masses (chance 1/3: a map that ignores the
-  instruction gives every cube the same mass whichever is named);
-- top-1: how often the named cube has the most mass of the three (chance 1/3);
+- share: the named cube's mass over the cubes' masses (chance 1/4 with four cubes: a map that ignores
+  the instruction gives every cube the same mass whichever is named);
+- top-1: how often the named cube has the most mass of them (chance 1/4);
 - change: half the L1 distance between the maps of two instructions on the same frame (0: the
   instruction changes nothing, as for ``no_guidance``; 1: disjoint maps).
 
@@ -95,7 +95,7 @@ def measure(policy: CompressorVLAPolicy, scenes: int, which: str, radius: float,
                         stats["change"].append(float(0.5 * (maps[a][kind][0] - maps[b][kind][0]).abs().sum()))
                 if figure is not None and index == 0:
                     attention_figure(policy, frames, [phrase[c] for c in colours], figure,
-                                     title=f"{task} seed {EVAL_SEED_BASE}: the same frame, one instruction per cube")
+                                     title=f"{task} seed {EVAL_SEED_BASE + index}: the same frame, one instruction per cube")
         finally:
             env.close()
     return {kind: {name: sum(v) / len(v) for name, v in stats.items()} | {"pairs": len(stats["share"])}
@@ -124,7 +124,10 @@ def main() -> None:
         args.output.parent.mkdir(parents=True, exist_ok=True)
         result = measure(policy, args.scenes, args.instructions, args.radius, figure)
         rows.append({"checkpoint": str(directory), "variant": policy.config.compressor.variant, "figure": str(figure), "maps": result})
-    print(f"\n{args.scenes} scenes, {args.instructions} phrasings, mass within {args.radius} px of each cube (chance share and top-1: 33%)")
+    from crl.envs.color_cubes import PALETTE
+
+    print(f"\n{args.scenes} scenes, {args.instructions} phrasings, mass within {args.radius} px of each cube "
+          f"(chance share and top-1: {1 / len(PALETTE):.0%})")
     print(f"{'checkpoint':<50} {'map':>4} {'share':>6} {'top-1':>6} {'change':>7}")
     for row in rows:
         for kind, r in row["maps"].items():

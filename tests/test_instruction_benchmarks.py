@@ -1,5 +1,5 @@
-"""benchmarks/instruction_embeddings.py and benchmarks/attention_named.py: their measures on known inputs,
-and the cube positions they read off the simulator."""
+"""benchmarks/instruction_embeddings.py, attention_named.py and instruction_following.py: their measures on
+known inputs, and the cube positions they read off the simulator."""
 
 import pytest
 import torch
@@ -15,6 +15,11 @@ def embeddings():
 @pytest.fixture(scope="module")
 def attention():
     return load_benchmark("attention_named")
+
+
+@pytest.fixture(scope="module")
+def following():
+    return load_benchmark("instruction_following")
 
 
 class TestNearestTask:
@@ -49,7 +54,22 @@ class TestAttentionMass:
             pixels = attention.cube_pixels(env, "base_camera")
         finally:
             env.close()
-        assert "red" in pixels and len(pixels) == 3  # the named cube and two others; parked ones left out
+        assert sorted(pixels) == sorted(PALETTE)  # every cube of the v2 scenes
         for colour, (u, v) in pixels.items():
             rgb = frame[:, int(v), int(u)].float()
             assert rgb.argmax() == torch.tensor(PALETTE[colour][:3]).argmax(), (colour, rgb.tolist())
+
+
+class TestPointing:
+    def test_a_motion_towards_a_cube_names_that_cube_and_the_opposite_motion_does_not(self, following):
+        tcp = torch.tensor([0.0, 0.0])
+        cubes = {"red": torch.tensor([0.1, 0.0]), "blue": torch.tensor([0.0, 0.1]), "green": torch.tensor([-0.1, -0.05])}
+        assert following.pointing(torch.tensor([0.02, 0.001]), tcp, cubes, "red") == (1.0, pytest.approx(1.0, abs=2e-3))
+        top1, cosine = following.pointing(torch.tensor([-0.02, 0.0]), tcp, cubes, "red")
+        assert top1 == 0.0 and cosine == pytest.approx(-1.0)
+        assert following.pointing(torch.tensor([0.0, 0.03]), tcp + 0.01, cubes, "blue")[0] == 1.0  # directions from the TCP
+
+    def test_summary_averages_rows_and_changes(self, following):
+        out = following.summarise([(1.0, 0.5), (0.0, -0.1)], [0.2, 0.4])
+        assert out == {"top1": 0.5, "cosine": pytest.approx(0.2), "change": pytest.approx(0.3), "pairs": 2}
+        assert following.summarise([(1.0, 1.0)], [])["change"] is None
