@@ -43,6 +43,7 @@ train:
   precision: fp32        # or bf16: autocast (the 7B config on a GPU); weights and optimizer state stay fp32
   ema_decay: 0.0         # > 0 (e.g. 0.999): evaluate and publish a moving average of the weights (trainer.pt keeps the iterate); 0: the last iterate
   strategy: ddp          # under torchrun: ddp (each process holds the policy) or fsdp (sharded: a backbone too big for one device)
+  checkpoint_format: full  # under fsdp: full (weights and optimizer gathered to rank 0) or sharded (each process writes its shards, DCP)
 
 eval:
   episodes: 100

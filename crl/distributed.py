@@ -15,9 +15,18 @@ Two strategies (``train.strategy``): ``ddp`` (each rank holds the whole policy; 
 all-reduced) and ``fsdp`` (PyTorch's ``fully_shard``: each transformer block of the LLM, the
 vision towers and the text encoder is one unit, the rest of the policy the root; each rank holds
 1/N of every parameter, gradient and AdamW moment, and all-gathers a unit's weights for its forward
-and backward). Under ``fsdp`` a checkpoint gathers the full weights and optimizer state to rank 0
-(:func:`full_state_dicts`), so ``from_pretrained`` loads it unchanged and a job of any number of
-fsdp processes resumes it (a run without fsdp refuses it: its optimizer state is keyed by name).
+and backward). Under ``fsdp`` a checkpoint is written one of two ways (``train.checkpoint_format``):
+
+- ``full`` (default): the full weights and optimizer state are gathered to rank 0's CPU
+  (:func:`full_state_dicts`) and written as one process writes them: ``model.safetensors``;
+- ``sharded``: each rank writes its own shards with ``torch.distributed.checkpoint`` (DCP), nothing
+  is gathered, so a policy too large for one process's memory still checkpoints
+  (:func:`save_sharded`): ``policy/model.dcp/`` and ``optimizer.dcp/``. ``from_pretrained`` reads
+  ``model.dcp/`` in one process (DCP assembles the full tensors), and a resume reads it back into
+  each rank's shards, for any number of processes (DCP reshards). Every rank must see the run
+  directory (one machine, or a shared filesystem across nodes).
+
+A run without fsdp refuses an fsdp checkpoint (its optimizer state is keyed by name, or sharded).
 """
 
 from __future__ import annotations
@@ -25,16 +34,19 @@ from __future__ import annotations
 import datetime
 import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
 __all__ = ["resolve_device", "PRECISIONS", "STRATEGIES", "autocast", "Distributed", "transformer_blocks", "fully_shard_policy",
-           "full_state_dicts", "load_full_state_dicts"]
+           "full_state_dicts", "load_full_state_dicts", "CHECKPOINT_FORMATS", "save_sharded", "load_sharded"]
 
 #: ``train.precision`` values: full fp32, or bf16 autocast (weights and optimizer state stay fp32)
 PRECISIONS = ("fp32", "bf16")
 #: ``train.strategy`` values under torchrun (one process trains the whole policy either way)
 STRATEGIES = ("ddp", "fsdp")
+#: ``train.checkpoint_format`` values: gathered to rank 0 (``full``), or each rank's shards (``sharded``, fsdp only)
+CHECKPOINT_FORMATS = ("full", "sharded")
 
 
 def transformer_blocks(module: torch.nn.Module) -> list[torch.nn.Module]:
@@ -80,6 +92,33 @@ def load_full_state_dicts(model: torch.nn.Module, optimizer: torch.optim.Optimiz
     set_model_state_dict(model, weights, options=options)
     if optimizer_state is not None:
         set_optimizer_state_dict(model, optimizer, optimizer_state, options=options)
+
+
+def save_sharded(model: torch.nn.Module, optimizer: torch.optim.Optimizer | None, weights_dir: Path, optimizer_dir: Path | None) -> None:
+    """Write a sharded ``model``'s weights (and its optimizer's state) with DCP, each rank its own
+    shards: a collective, every rank calls it with the same directories."""
+    import torch.distributed.checkpoint as dcp
+    from torch.distributed.checkpoint.state_dict import get_model_state_dict, get_optimizer_state_dict
+
+    dcp.save(get_model_state_dict(model), checkpoint_id=str(weights_dir))
+    if optimizer is not None:
+        dcp.save(get_optimizer_state_dict(model, optimizer), checkpoint_id=str(optimizer_dir))
+
+
+def load_sharded(model: torch.nn.Module, optimizer: torch.optim.Optimizer | None, weights_dir: Path, optimizer_dir: Path | None) -> None:
+    """Read what :func:`save_sharded` wrote into a sharded ``model`` (and optimizer), each rank
+    reading the parts of its own shards, whatever the number of processes that wrote them."""
+    import torch.distributed.checkpoint as dcp
+    from torch.distributed.checkpoint.state_dict import (get_model_state_dict, get_optimizer_state_dict, set_model_state_dict,
+                                                         set_optimizer_state_dict)
+
+    weights = get_model_state_dict(model)
+    dcp.load(weights, checkpoint_id=str(weights_dir))
+    set_model_state_dict(model, weights)
+    if optimizer is not None:
+        state = get_optimizer_state_dict(model, optimizer)
+        dcp.load(state, checkpoint_id=str(optimizer_dir))
+        set_optimizer_state_dict(model, optimizer, state)
 
 
 def resolve_device(name: str, *, local_rank: int = 0) -> torch.device:

@@ -24,17 +24,19 @@ from tqdm import tqdm
 
 from crl import keys
 from crl.data.dataset import DemoDataset
-from crl.distributed import PRECISIONS, STRATEGIES, Distributed, autocast, full_state_dicts, fully_shard_policy, load_full_state_dicts
+from crl.distributed import (CHECKPOINT_FORMATS, PRECISIONS, STRATEGIES, Distributed, autocast, full_state_dicts, fully_shard_policy,
+                             load_full_state_dicts, load_sharded, save_sharded)
 from crl.envs.tasks import is_suite
 from crl.evaluation import EVAL_SEED_BASE, evaluate, evaluate_suite, format_rates
 from crl.io import recover_directory, replace_directory
 from crl.modules.policy import CompressorVLAPolicy
-from crl.modules.vla import CompressorVLA
+from crl.modules.vla import SHARDED_WEIGHTS_DIR, CompressorVLA
 from crl.objectives import ChunkBCLoss
 
 __all__ = ["TrainConfig", "BCTrainer", "paper_schedule", "parameter_groups", "random_shift", "write_history_csv", "plot_history"]
 
 LAST, TRAINER_STATE = "last", "trainer.pt"
+SHARDED_OPTIMIZER_DIR = "optimizer.dcp"  # train.checkpoint_format=sharded: the optimizer state as DCP shards
 
 
 @dataclass
@@ -58,6 +60,7 @@ class TrainConfig:
     precision: str = "fp32"  # or "bf16": autocast for the forward and loss (the 7B config's)
     backbone_lr: float | None = None  # the pretrained vision tower's and LLM's rate (under LoRA); None: lr
     strategy: str = "ddp"  # under torchrun: ddp (whole policy per rank) or fsdp (sharded; crl.distributed)
+    checkpoint_format: str = "full"  # under fsdp: full (gathered to rank 0) or sharded (each rank's shards, DCP)
     ema_decay: float = 0.0  # > 0: evaluate and publish an exponential moving average of the weights; 0: the last iterate
 
     def __post_init__(self):
@@ -72,6 +75,8 @@ class TrainConfig:
             raise ValueError(f"train.precision={self.precision!r}; expected one of {list(PRECISIONS)}")
         if self.strategy not in STRATEGIES:
             raise ValueError(f"train.strategy={self.strategy!r}; expected one of {list(STRATEGIES)}")
+        if self.checkpoint_format not in CHECKPOINT_FORMATS:
+            raise ValueError(f"train.checkpoint_format={self.checkpoint_format!r}; expected one of {list(CHECKPOINT_FORMATS)}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"train.ema_decay={self.ema_decay} must be in [0, 1) (e.g. 0.999; 0 turns the average off)")
 
@@ -195,6 +200,11 @@ class BCTrainer:
         if normalise:
             policy.model.set_normalization(**dataset.stats)
         self.fsdp = self.dist.enabled and cfg.strategy == "fsdp"
+        self.sharded = cfg.checkpoint_format == "sharded"
+        if self.sharded and not self.fsdp:
+            raise ValueError("train.checkpoint_format=sharded writes each process's shards of a sharded policy: it needs "
+                             "train.strategy=fsdp under torchrun with 2 or more processes (here: "
+                             f"strategy={cfg.strategy}, {self.dist.world_size} process(es)); use train.checkpoint_format=full")
         if not self.fsdp:  # fully_shard moves each rank's shards to its device instead: never the whole policy there
             policy.to(self.device)
         self.frozen = frozen
@@ -242,7 +252,10 @@ class BCTrainer:
 
     def save_checkpoint(self) -> Path | None:
         """Write ``last/`` atomically; returns it. Under ``fsdp`` a collective (every rank calls
-        it; rank 0 writes the gathered full state; the others get ``None``)."""
+        it; rank 0 writes the gathered full state, or with ``checkpoint_format=sharded`` every rank
+        writes its shards; the others get ``None``)."""
+        if self.sharded:
+            return self._save_sharded_checkpoint()
         # keyed by parameter index (one process, ddp) or by parameter name (fsdp's gathered full state)
         weights, optimizer_state = full_state_dicts(self.policy.model, self.optimizer) if self.fsdp else (None, self.optimizer.state_dict())
         if not self.dist.is_main:
@@ -251,12 +264,37 @@ class BCTrainer:
         if self.ema is not None:  # the published policy is the average; training resumes from the iterate
             weights = self.ema.module.state_dict()
         self.policy.model.save_pretrained(staging / "policy", state_dict=weights)
+        self._write_trainer_state(staging, optimizer_state, "names" if self.fsdp else "indices")
+        return replace_directory(staging, self.last_checkpoint)
+
+    def _save_sharded_checkpoint(self) -> Path | None:
+        """``checkpoint_format=sharded``: rank 0 makes the staging directory and writes what is not
+        sharded (config, tokenizers, ``trainer.pt`` without the optimizer); every rank writes its shards
+        of the weights (``policy/model.dcp``) and of the optimizer state (``optimizer.dcp``) into it;
+        rank 0 renames it into place once all have written."""
+        import torch.distributed as dist
+
+        staging = [str(Path(tempfile.mkdtemp(prefix=".ckpt-", dir=self.run_dir)))] if self.dist.is_main else [None]
+        dist.broadcast_object_list(staging, src=0)
+        staging = Path(staging[0])
+        if self.dist.is_main:
+            self.policy.model.save_pretrained(staging / "policy", weights=False)
+        self.dist.barrier()
+        save_sharded(self.policy.model, self.optimizer, staging / "policy" / SHARDED_WEIGHTS_DIR, staging / SHARDED_OPTIMIZER_DIR)
+        self.dist.barrier()  # every rank's shards are on disk
+        if not self.dist.is_main:
+            return None
+        self._write_trainer_state(staging, None, "sharded")
+        return replace_directory(staging, self.last_checkpoint)
+
+    def _write_trainer_state(self, staging: Path, optimizer_state: dict | None, optimizer_format: str) -> None:
         torch.save(
             {
                 "step": self.step,
                 **({"iterate": self.policy.model.state_dict(), "ema_updates": self.ema.n_averaged} if self.ema is not None else {}),
                 "optimizer": optimizer_state,
-                "optimizer_format": "names" if self.fsdp else "indices",
+                "optimizer_format": optimizer_format,  # indices, names (fsdp, gathered) or sharded (optimizer.dcp/)
+                "optimizer_groups": len(self.optimizer.param_groups),
                 "scheduler": self.scheduler.state_dict(),
                 "history": self.history,
                 "config": asdict(self.cfg),
@@ -268,7 +306,6 @@ class BCTrainer:
         )
         if self.checkpoint_extras is not None:
             self.checkpoint_extras(staging)
-        return replace_directory(staging, self.last_checkpoint)
 
     def recover_checkpoint(self) -> None:
         """Rank 0 completes a save cut off between its two renames and removes saves cut off
@@ -284,23 +321,28 @@ class BCTrainer:
         self.recover_checkpoint()
         if not (self.last_checkpoint / TRAINER_STATE).is_file():
             return False
-        loaded = CompressorVLA.from_pretrained(self.last_checkpoint / "policy")
+        state = load_trainer_state(self.last_checkpoint / TRAINER_STATE)
+        saved_format = state.get("optimizer_format", "indices")
+        # a sharded checkpoint's weights are read into this run's shards below, never whole into each rank
+        loaded = CompressorVLA.from_pretrained(self.last_checkpoint / "policy", load_weights=saved_format != "sharded")
         differences = self.policy.config.differences(loaded.config)
         if differences:
             raise ValueError(f"{self.last_checkpoint} holds a different policy than this run builds ({'; '.join(differences)}): "
                              "resume with the settings it was trained with, or use another checkpoint_dir")
-        state = load_trainer_state(self.last_checkpoint / TRAINER_STATE)
         if state.get("task", self.task) != self.task:
             raise ValueError(f"{self.last_checkpoint} is a checkpoint of task {state['task']}, not {self.task}: use another checkpoint_dir")
         if state.get("tasks") and self.tasks is not None and tuple(state["tasks"]) != self.tasks:
             raise ValueError(f"{self.last_checkpoint} was trained on {self.task}'s tasks {state['tasks']}, not {list(self.tasks)} "
                              "(env.tasks): use another checkpoint_dir")
-        saved_format, format_ = state.get("optimizer_format", "indices"), "names" if self.fsdp else "indices"
+        format_ = ("sharded" if self.sharded else "names") if self.fsdp else "indices"
         if saved_format != format_:
-            raise ValueError(f"{self.last_checkpoint} was written {'under train.strategy=fsdp' if saved_format == 'names' else 'without fsdp'}"
-                             f" and this run {'shards' if self.fsdp else 'does not shard'} the policy (fsdp shards only under "
-                             "torchrun with 2 or more processes): resume it the way it was written, or start another "
-                             "checkpoint_dir from its policy (init=)")
+            written = {"names": "under train.strategy=fsdp", "sharded": "under train.strategy=fsdp as shards (train.checkpoint_format=sharded)",
+                       "indices": "without fsdp"}[saved_format]
+            wanted = {"names": "shards the policy and writes full checkpoints", "indices": "does not shard",
+                      "sharded": "writes sharded checkpoints"}[format_]
+            raise ValueError(f"{self.last_checkpoint} was written {written} and this run {wanted} (fsdp shards only under "
+                             "torchrun with 2 or more processes; train.checkpoint_format): resume it the way it was written, "
+                             "or start another checkpoint_dir from its policy (init=)")
         if (self.ema is not None) != ("iterate" in state):
             raise ValueError(f"{self.last_checkpoint} was trained {'with' if 'iterate' in state else 'without'} a moving average of its "
                              f"weights and this run has train.ema_decay={self.cfg.ema_decay}: resume it with the setting it was "
@@ -314,12 +356,16 @@ class BCTrainer:
         # the vocabulary the weights were trained with, whatever the default tokenizer is today
         for model in (self.policy.model, *((self.ema.module,) if self.ema is not None else ())):
             model.tokenizer, model.instructions = loaded.tokenizer, loaded.instructions
-        saved_groups, groups = len(state["optimizer"]["param_groups"]), len(self.optimizer.param_groups)
+        saved_groups = state.get("optimizer_groups") or len(state["optimizer"]["param_groups"])
+        groups = len(self.optimizer.param_groups)
         if saved_groups != groups:
             raise ValueError(f"{self.last_checkpoint} holds an optimizer with {saved_groups} parameter group(s); this run has {groups} "
                              "(no weight decay on biases, norms, queries and FiLM; optim.backbone_lr): resume it with the crl "
                              "version that wrote it, or start another checkpoint_dir from its policy")
-        if self.fsdp:  # each rank keeps its shard of the full weights and moments
+        if self.sharded:  # each rank reads the parts of its own shards, whatever the number of ranks that wrote them
+            load_sharded(self.policy.model, self.optimizer, self.last_checkpoint / "policy" / SHARDED_WEIGHTS_DIR,
+                         self.last_checkpoint / SHARDED_OPTIMIZER_DIR)
+        elif self.fsdp:  # each rank keeps its shard of the full weights and moments
             load_full_state_dicts(self.policy.model, self.optimizer, loaded.state_dict(), state["optimizer"])
         else:
             self.optimizer.load_state_dict(state["optimizer"])

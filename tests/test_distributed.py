@@ -101,6 +101,15 @@ class TestParameterGroups:
             make_trainer(smoke_cache, tmp_path, backbone_lr=1e-4).maybe_resume()
 
 
+    def test_sharded_checkpoints_need_fsdp_under_torchrun(self, smoke_cache, tmp_path):
+        from crl.trainer import TrainConfig
+
+        with pytest.raises(ValueError, match=r"train.checkpoint_format='dcp'; expected one of \['full', 'sharded'\]"):
+            TrainConfig(checkpoint_format="dcp")
+        with pytest.raises(ValueError, match=r"needs train.strategy=fsdp under torchrun with 2 or more processes \(here: strategy=fsdp, 1"):
+            make_trainer(smoke_cache, tmp_path, strategy="fsdp", checkpoint_format="sharded")
+
+
 class TestDataParallel:
     @pytest.mark.slow  # ~65 s: two gloo processes (ddp, then fsdp) against one
     def test_two_processes_take_the_one_process_steps(self, smoke_cache, tmp_path):
@@ -189,3 +198,28 @@ class TestFullySharded:
 
         unsharded = torchrun(2, *[a for a in args if a != "train.strategy=fsdp"], "train.steps=20")
         assert unsharded.returncode != 0 and "was written under train.strategy=fsdp and this run does not shard" in unsharded.stderr
+
+    @pytest.mark.slow  # ~2 minutes: two torchrun jobs of scripts/bc.py
+    def test_sharded_checkpoints_are_each_ranks_shards_load_whole_and_resume(self, smoke_cache, demo_root, tmp_path):
+        run = tmp_path / "run"
+        args = ["scripts/bc.py", "+experiment=smoke", f"data.dir={demo_root}", f"checkpoint_dir={run}", "logger.backend=csv",
+                "train.strategy=fsdp", "train.checkpoint_format=sharded", "train.checkpoint_every=5", "train.eval_every=10",
+                "eval.episodes=1", "optim.batch_size=8"]
+        first = torchrun(2, *args, "train.steps=10")
+        assert first.returncode == 0, first.stderr[-3000:]
+        policy = run / "last" / "policy"
+        assert not (policy / "model.safetensors").exists()
+        assert len(list((policy / "model.dcp").glob("*.distcp"))) == 2 and len(list((run / "last" / "optimizer.dcp").glob("*.distcp"))) == 2
+        state = torch.load(run / "last" / "trainer.pt", weights_only=True)
+        assert state["optimizer_format"] == "sharded" and state["optimizer"] is None and state["step"] == 10
+        # read whole in this process (no process group), strictly: every weight the config describes
+        saved, initial = CompressorVLA.from_pretrained(policy), CompressorVLA.from_pretrained(policy, load_weights=False)
+        trained = saved.state_dict()
+        assert any(not torch.equal(trained[k], v) for k, v in initial.state_dict().items())
+        assert json.loads((run / "results.json").read_text())["steps"] == 10  # rank 0 evaluated the assembled policy
+
+        again = torchrun(2, *args, "train.steps=15")
+        assert again.returncode == 0, again.stderr[-3000:]
+        assert "at step 10" in again.stdout and json.loads((run / "results.json").read_text())["steps"] == 15
+        full = torchrun(2, *[a for a in args if a != "train.checkpoint_format=sharded"], "train.steps=20")
+        assert full.returncode != 0 and "as shards (train.checkpoint_format=sharded) and this run shards the policy and writes full" in full.stderr

@@ -37,6 +37,7 @@ from crl.modules.vision import ConvPatchStem, HFPatchEncoder, VisionTower
 __all__ = ["CompressorVLA"]
 
 CONFIG_FILE, WEIGHTS_FILE, TOKENIZER_DIR = "config.json", "model.safetensors", "tokenizer"
+SHARDED_WEIGHTS_DIR = "model.dcp"  # the weights as torch.distributed.checkpoint shards (train.checkpoint_format=sharded)
 TEXT_TOKENIZER_DIR = "text_tokenizer"  # a pretrained text encoder's own tokenizer, beside the LLM's
 
 
@@ -226,26 +227,31 @@ class CompressorVLA(nn.Module):
 
     # -- persistence ------------------------------------------------------------------------------
 
-    def save_pretrained(self, directory: str | os.PathLike, *, state_dict: dict | None = None) -> Path:
+    def save_pretrained(self, directory: str | os.PathLike, *, state_dict: dict | None = None, weights: bool = True) -> Path:
         """Write ``config.json``, ``model.safetensors`` and ``tokenizer/`` (and a text encoder's
         ``text_tokenizer/``) atomically into ``directory``. ``state_dict``: the weights to write
-        instead of this module's own (the full weights gathered from a sharded copy)."""
+        instead of this module's own (the full weights gathered from a sharded copy). ``weights=False``:
+        all but the weights, which the caller writes as ``model.dcp/`` (sharded, :func:`crl.distributed.save_sharded`)."""
         from safetensors.torch import save_file
 
         directory = Path(directory)
         directory.parent.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
         (staging / CONFIG_FILE).write_text(json.dumps(self.config.to_dict(), indent=2))
-        state = {k: v.detach().contiguous() for k, v in (state_dict if state_dict is not None else self.state_dict()).items()}
-        save_file(state, str(staging / WEIGHTS_FILE))
+        if weights:
+            state = {k: v.detach().contiguous() for k, v in (state_dict if state_dict is not None else self.state_dict()).items()}
+            save_file(state, str(staging / WEIGHTS_FILE))
         self.tokenizer.save_pretrained(str(staging / TOKENIZER_DIR))
         if self.text_encoder is not None:
             self.instructions.tokenizer.save_pretrained(str(staging / TEXT_TOKENIZER_DIR))
         return replace_directory(staging, directory)
 
     @classmethod
-    def from_pretrained(cls, directory: str | os.PathLike) -> CompressorVLA:
-        """Rebuild a policy saved by :meth:`save_pretrained`; outputs are identical."""
+    def from_pretrained(cls, directory: str | os.PathLike, *, load_weights: bool = True) -> CompressorVLA:
+        """Rebuild a policy saved by :meth:`save_pretrained`; outputs are identical. The weights are
+        ``model.safetensors`` or, from a sharded checkpoint, ``model.dcp/`` (read in this process alone,
+        the shards assembled into full tensors). ``load_weights=False``: the architecture and tokenizers
+        only, weights as initialised (a sharded resume reads the shards into the sharded policy itself)."""
         from safetensors.torch import load_file
 
         directory = Path(directory)
@@ -256,7 +262,8 @@ class CompressorVLA(nn.Module):
         except (json.JSONDecodeError, UnicodeDecodeError, TypeError, ValueError) as error:
             raise ValueError(f"{directory / CONFIG_FILE} is not a Compressor-VLA policy config: {error}") from None
         text = config.text_encoder.enabled
-        for needed in (WEIGHTS_FILE, TOKENIZER_DIR) + ((TEXT_TOKENIZER_DIR,) if text else ()):
+        sharded = not (directory / WEIGHTS_FILE).exists() and (directory / SHARDED_WEIGHTS_DIR / ".metadata").is_file()
+        for needed in (SHARDED_WEIGHTS_DIR if sharded else WEIGHTS_FILE, TOKENIZER_DIR) + ((TEXT_TOKENIZER_DIR,) if text else ()):
             if not (directory / needed).exists():
                 raise FileNotFoundError(f"{directory} is an incomplete policy: {needed} is missing")
         config.llm.tokenizer = str(directory / TOKENIZER_DIR)
@@ -264,6 +271,10 @@ class CompressorVLA(nn.Module):
         if text:  # rebuilt from its saved hf_config; the weights come from model.safetensors
             config.text_encoder.tokenizer, config.text_encoder.pretrained = str(directory / TEXT_TOKENIZER_DIR), None
         model = cls(config, _load_pretrained=False)
+        if not load_weights:
+            return model
+        if sharded:
+            return _load_sharded_weights(model, directory / SHARDED_WEIGHTS_DIR)
         try:
             weights = load_file(str(directory / WEIGHTS_FILE))
         except Exception as error:  # safetensors raises its own SafetensorError for a bad header
@@ -274,6 +285,33 @@ class CompressorVLA(nn.Module):
             raise ValueError(f"{directory / WEIGHTS_FILE} does not hold the weights {CONFIG_FILE} describes: "
                              f"{str(error).splitlines()[0]}") from None
         return model
+
+
+def _load_sharded_weights(model: CompressorVLA, path: Path) -> CompressorVLA:
+    """DCP shards -> ``model``'s own tensors, in this process only (``no_dist``: no process group
+    needed, and none joined where one exists). Every entry must be there (DCP's planner is strict)."""
+    import warnings
+
+    import torch.distributed.checkpoint as dcp
+
+    weights = model.state_dict()
+    try:
+        saved = set(dcp.FileSystemReader(str(path)).read_metadata().state_dict_metadata)
+    except Exception as error:
+        raise ValueError(f"{path} is not a readable DCP checkpoint (truncated or corrupt?): {error}") from None
+    if saved != set(weights):  # as strict as load_state_dict: neither missing nor unexpected entries
+        missing, unexpected = sorted(set(weights) - saved), sorted(saved - set(weights))
+        raise ValueError(f"{path} does not hold the weights {CONFIG_FILE} describes: missing {missing[:3]}, unexpected {unexpected[:3]}"
+                         + (" ..." if len(missing) > 3 or len(unexpected) > 3 else ""))
+    try:
+        with warnings.catch_warnings():  # "assuming the intent is to load in a single process": it is
+            warnings.filterwarnings("ignore", message=".*in a single process", category=UserWarning)
+            dcp.load(weights, checkpoint_id=str(path), no_dist=True)
+    except Exception as error:  # DCP wraps per-rank failures in its own CheckpointException
+        raise ValueError(f"{path} does not hold the weights {CONFIG_FILE} describes (or is unreadable): "
+                         f"{str(error).strip().splitlines()[-1]}") from None
+    model.load_state_dict(weights)
+    return model
 
 
 def _parallel_decoding_mask(valid: torch.Tensor, num_actions: int) -> torch.Tensor:

@@ -6,6 +6,7 @@ from tensordict import TensorDict
 
 from crl import keys
 from crl.modules import VARIANTS, CompressorVLAPolicy, PolicyConfig
+from crl.modules.vla import CompressorVLA
 
 PICK, PUSH = "pick up the red cube and move it to the goal", "push the blue cube to the red and white target"
 
@@ -192,6 +193,28 @@ class TestCompressorVLAPolicy:
         after = loaded(batch())
         for key in (keys.VISUAL_TOKENS_KEY, keys.ACTION_CHUNK_KEY, keys.STC_ATTENTION_KEY):
             assert torch.equal(before[key], after[key]), key
+
+
+    def test_sharded_weights_load_whole_in_one_process(self, tmp_path):
+        """What train.checkpoint_format=sharded writes (DCP shards in model.dcp/, no safetensors) loads as
+        any policy, with no process group; a shard set of another architecture is refused by name."""
+        import torch.distributed.checkpoint as dcp
+
+        policy = trained_film(CompressorVLAPolicy(config())).eval()
+        before = policy(batch())
+        policy.model.save_pretrained(tmp_path / "ckpt", weights=False)
+        dcp.save(policy.model.state_dict(), checkpoint_id=str(tmp_path / "ckpt" / "model.dcp"), no_dist=True)
+        assert not (tmp_path / "ckpt" / "model.safetensors").exists()
+        loaded = CompressorVLAPolicy.from_pretrained(tmp_path / "ckpt").eval()
+        assert torch.equal(before[keys.ACTION_CHUNK_KEY], loaded(batch())[keys.ACTION_CHUNK_KEY])
+        untrained = CompressorVLAPolicy(CompressorVLA.from_pretrained(tmp_path / "ckpt", load_weights=False)).eval()
+        assert not torch.equal(before[keys.ACTION_CHUNK_KEY], untrained(batch())[keys.ACTION_CHUNK_KEY])
+
+        other = CompressorVLAPolicy(config("stc_only")).model
+        other.save_pretrained(tmp_path / "other", weights=False)
+        dcp.save(policy.model.state_dict(), checkpoint_id=str(tmp_path / "other" / "model.dcp"), no_dist=True)
+        with pytest.raises(ValueError, match="other/model.dcp does not hold the weights config.json describes"):
+            CompressorVLA.from_pretrained(tmp_path / "other")
 
 
 class TestBadInput:
