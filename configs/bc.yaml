@@ -14,7 +14,8 @@ env:
   image_size: ${model.vision.image_size}  # the env renders what the vision tower reads
 
 data:
-  num_demos: 400         # data costs ~2.0 s per demo here (plan + convert + render); see README, time budget
+  num_demos: null        # null: the task's own (crl/envs/tasks.py: 400; a suite: each task's); N: N (a suite: split evenly)
+                         # data costs ~2.0 s per planned demo here (plan + convert + render); see README, time budget
   frame_stride: 4        # render every 4th demo step: frames are the cost of RGB demos on a CPU
   source: null           # planner: ManiSkill's motion planner + conversion; expert: crl's scripted expert (crl/experts);
                          # null: the task's (crl/envs/tasks.py: expert for PickCube, where it was measured better)

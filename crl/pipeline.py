@@ -148,13 +148,15 @@ def eval_instruction_sets(cfg: DictConfig) -> list[str]:
 
 def demo_specs(cfg: DictConfig) -> list[DemoDatasetSpec]:
     """One demo spec per task of the config's env (a suite: every task, ``data.num_demos`` split
-    evenly over them, rounded up). The tasks of one policy must render and act alike."""
+    evenly over them, rounded up; ``data.num_demos: null``: each task's own, ``TaskSpec.num_demos``).
+    The tasks of one policy must render and act alike."""
     tasks = suite_tasks(cfg)
     if len(tasks) > 1 and cfg.data.demo_path:
         raise ValueError(f"data.demo_path={cfg.data.demo_path} with env={cfg.env.id}: one trajectory file cannot be the "
                          f"demos of {len(tasks)} tasks; a suite's demos come from each task's source")
-    per_task = -(-cfg.data.num_demos // len(tasks))
-    specs = [demo_spec(cfg, task=task, num_demos=per_task) for task in tasks]
+    total = cfg.data.num_demos
+    specs = [demo_spec(cfg, task=task, num_demos=-(-total // len(tasks)) if total is not None else get_task(task).num_demos)
+             for task in tasks]
     for spec in specs[1:]:
         for name in ("control_mode", "cameras", "robot_uids", "camera_views", "image_size"):
             if getattr(spec, name) != getattr(specs[0], name):
@@ -167,7 +169,8 @@ def demo_spec(cfg: DictConfig, task: str | None = None, num_demos: int | None = 
     if task is None and is_suite(cfg.env.id):
         raise ValueError(f"env={cfg.env.id} is a suite: use demo_specs (one spec per task)")
     return DemoDatasetSpec(
-        task=task or cfg.env.id, num_demos=num_demos or cfg.data.num_demos, image_size=cfg.env.image_size,
+        task=task or cfg.env.id, num_demos=num_demos or cfg.data.num_demos or get_task(task or cfg.env.id).num_demos,
+        image_size=cfg.env.image_size,
         frame_stride=cfg.data.frame_stride,
         control_mode=cfg.env.control_mode, cameras=cfg.env.cameras, robot_uids=cfg.env.robot_uids,
         camera_views=OmegaConf.to_container(cfg.env.camera_views) if cfg.env.camera_views is not None else None,

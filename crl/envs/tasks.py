@@ -127,6 +127,8 @@ class TaskSpec:
             for evaluation with ``instructions=heldout``; disjoint from the training ones.
         train_steps: the default run's training steps (``train.steps: null`` in ``configs/bc.yaml``;
             a suite trains for the longest of its tasks').
+        num_demos: the default run's demos (``data.num_demos: null``; a suite takes each of its
+            tasks' own, so a suite of six colour tasks trains on six times one task's count).
 
     The two-robot tasks register ``panda_wristcam`` arms only; crl defaults them to ``panda``
     (same kinematics, no wrist cameras to render: ~3x faster on the CPU renderer). Override
@@ -146,6 +148,7 @@ class TaskSpec:
     paraphrases: tuple[str, ...] = ()
     heldout_instructions: tuple[str, ...] = ()
     train_steps: int = 6000
+    num_demos: int = 400
 
     def __post_init__(self):
         object.__setattr__(self, "camera_views", normalise_camera_views(self.camera_views, self.cameras))
@@ -299,7 +302,9 @@ def color_tasks() -> dict[str, tuple[str, ...]]:
 
 
 def _color_tasks() -> dict[str, TaskSpec]:
-    shared = dict(max_episode_steps=100, camera_views=PICK_CUBE_VIEW, proprio=COLOR_PROPRIO, demo_source="expert")
+    # 150 demos each: the suite's default run trains on 900, i.e. 150 scenes under six instructions each (session 19;
+    # at 67 each, session 13, a policy rarely grasped anything)
+    shared = dict(max_episode_steps=100, camera_views=PICK_CUBE_VIEW, proprio=COLOR_PROPRIO, demo_source="expert", num_demos=150)
     tasks = {}
     for name, named in color_tasks().items():  # one list of names, here and in crl/envs/color_cubes.py
         if name.startswith("Pick"):

@@ -212,6 +212,15 @@ class TestCheckConfig:
         assert train_config(compose_bc("env=ColorSuite")).steps == 6000  # a suite: its longest task's
         assert train_config(compose_bc("env=StackCube", name="correct")).steps == 5000  # correct.py's BC stage alike
 
+    def test_demo_counts_default_to_each_tasks_own(self):
+        from crl.pipeline import demo_spec, demo_specs
+
+        assert compose_bc("env=PickCube").data.num_demos is None  # the config defers to the task registry
+        assert demo_spec(compose_bc("env=PickCube")).num_demos == 400
+        assert [s.num_demos for s in demo_specs(compose_bc("env=ColorSuite"))] == [150] * 6  # each colour task's own
+        assert [s.num_demos for s in demo_specs(compose_bc("env=ColorSuite", "data.num_demos=13"))] == [3] * 6  # N split, rounded up
+        assert demo_spec(compose_bc("env=PickCube", "data.num_demos=7")).num_demos == 7
+
     @pytest.mark.parametrize("script", ["bc", "correct"])
     def test_a_checkpoint_dir_under_a_file_before_hydra_makes_its_run_dir(self, script, tmp_path):
         """The configs' Hydra callback, run as Hydra runs it before creating ``<checkpoint_dir>/hydra``."""
