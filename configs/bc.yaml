@@ -20,6 +20,7 @@ data:
   source: null           # planner: ManiSkill's motion planner + conversion; expert: crl's scripted expert (crl/experts);
                          # null: the task's (crl/envs/tasks.py: expert for PickCube, where it was measured better)
   demo_path: null        # your own ManiSkill .h5 trajectories (with env states) instead of planning
+  expert_noise: 0.0      # data.source=expert: std of noise executed on the arms, the expert's own action recorded (DART)
   dir: data              # the demo cache
   num_procs: 2
 

@@ -52,6 +52,7 @@ class DemoDatasetSpec:
     camera_views: dict | None = None  # None: the task's (crl.envs.tasks.TaskSpec.camera_views)
     demo_path: str | None = None  # your own ManiSkill .h5 trajectories (with env states)
     source: str | None = None  # without demo_path: "planner" (ManiSkill's) or "expert" (crl's); None: the task's
+    expert_noise: float = 0.0  # source=expert: std of the noise the env executes on top of the expert's action (DART)
 
     def __post_init__(self):
         task = get_task(self.task)  # an unknown task fails here, listing the known ones
@@ -69,6 +70,9 @@ class DemoDatasetSpec:
             object.__setattr__(self, "source", self._default_source(task))
         if self.source not in DEMO_SOURCES:
             raise ValueError(f"data.source={self.source!r} is not a demo source; expected one of {list(DEMO_SOURCES)}")
+        if self.expert_noise and (self.source != "expert" or not self.expert_noise > 0):
+            raise ValueError(f"data.expert_noise={self.expert_noise}: a standard deviation >= 0 for data.source=expert "
+                             f"(the scripted expert's demos; here data.source={self.source})")
         if self.source == "expert":
             if self.demo_path is not None:
                 raise ValueError("data.source=expert generates its demos: leave data.demo_path unset (or use data.source=planner)")
@@ -94,6 +98,8 @@ class DemoDatasetSpec:
         fields = asdict(self)
         if fields["source"] == "planner":  # the key of caches made before sources existed
             del fields["source"]
+        if not fields["expert_noise"]:  # and before noise existed
+            del fields["expert_noise"]
         env_id = get_task(self.task).env_id
         if not env_id.endswith("-v1"):  # a re-versioned task (its scene changed) never reads the old version's caches
             fields["env_id"] = env_id
@@ -235,7 +241,7 @@ def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int) -> Pa
         seeds = _unique_by_seed(demo_seeds(converted))
     elif spec.source == "expert":  # acts in the control mode: nothing to convert
         start = time.perf_counter()
-        converted = expert_demos(task, spec.num_demos, work / "expert", num_procs=num_procs)
+        converted = expert_demos(task, spec.num_demos, work / "expert", num_procs=num_procs, noise=spec.expert_noise)
         timings["expert_s"] = time.perf_counter() - start
         seeds = demo_seeds(converted)
     else:

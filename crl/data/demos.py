@@ -101,13 +101,20 @@ def demo_seeds(traj_path: Path) -> dict[str, int]:
 SEEDS_PER_JOB = 20
 
 
-def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int = 2, first_seed: int = 0) -> Path:
+def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int = 2, first_seed: int = 0,
+                 noise: float = 0.0) -> Path:
     """Record ``num_demos`` successful episodes of the task's scripted expert; returns the ``.h5`` path.
 
     Seeds count up from ``first_seed``; an episode the expert fails is dropped and the next seed
     tried, so the kept demos are the first ``num_demos`` seeds it solves. The file holds
     ``state_dict`` observations, the actions in ``task.control_mode`` and every step's simulator
     state, as ManiSkill's converter writes them (so the renderer reads either).
+
+    ``noise`` > 0 is DART (Laskey et al., 2017, "DART: Noise Injection for Robust Imitation
+    Learning"): the env executes the expert's action plus Gaussian noise of that standard
+    deviation (in the normalised action units, on every entry but the grippers', clipped to
+    [-1, 1]; drawn from the episode's seed), while the file records the expert's own action. The
+    demos then visit states off the expert's path, labelled with what the expert does there.
     """
     import multiprocessing as mp
 
@@ -118,6 +125,8 @@ def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int =
     check_expert(task.env_id, task.control_mode)
     if num_demos < 1:
         raise ValueError(f"num_demos={num_demos} must be >= 1")
+    if not noise >= 0:
+        raise ValueError(f"data.expert_noise={noise} must be >= 0 (a standard deviation in normalised action units)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     num_procs = max(1, min(num_procs, num_demos))
@@ -129,7 +138,7 @@ def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int =
             # jobs of ~SEEDS_PER_JOB seeds, so the progress bar moves (PegInsertionSide: ~4 s per seed; each job makes its env, ~1 s)
             num_jobs = max(num_procs, math.ceil(count / SEEDS_PER_JOB))
             bounds = [next_seed + round(i * count / num_jobs) for i in range(num_jobs + 1)]
-            jobs = [(task, list(range(a, b)), str(out_dir), f"part{named + i}") for i, (a, b) in enumerate(zip(bounds, bounds[1:]))]
+            jobs = [(task, list(range(a, b)), str(out_dir), f"part{named + i}", noise) for i, (a, b) in enumerate(zip(bounds, bounds[1:]))]
             named += len(jobs)
             print(f"[crl.data] expert demos: seeds {next_seed}..{next_seed + count - 1} of {task.env_id} "
                   f"in {num_procs} processes", flush=True)
@@ -148,12 +157,33 @@ def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int =
     return merged
 
 
+def execution_noise(env, std: float, num_agents: int = 1):
+    """``env`` executing each action plus N(0, std^2) noise on every entry but each arm's last (its
+    gripper), clipped to [-1, 1]; a wrapper outside it (``RecordEpisode``) sees the action as given.
+    ``.generator`` draws the noise (seed it per episode)."""
+    import gymnasium as gym
+    import torch
+
+    class _ExecutionNoise(gym.ActionWrapper):
+        def __init__(self):
+            super().__init__(env)
+            self.generator = torch.Generator()
+
+        def action(self, action):
+            action = torch.as_tensor(action, dtype=torch.float32)
+            arm = torch.ones(action.shape[-1])
+            arm[action.shape[-1] // num_agents - 1 :: action.shape[-1] // num_agents] = 0.0  # each arm's gripper entry
+            return (action + std * arm * torch.randn(action.shape, generator=self.generator)).clamp(-1.0, 1.0)
+
+    return _ExecutionNoise()
+
+
 def _record_expert(job: tuple) -> tuple[Path, list[int]]:
     """In a spawned worker: the expert on ``seeds``, successful episodes recorded to ``<out_dir>/<name>.h5``."""
     import warnings
 
     warnings.filterwarnings("ignore")
-    task, seeds, out_dir, name = job
+    task, seeds, out_dir, name, noise = job
     configure_vulkan()
     import gymnasium as gym
     from mani_skill.utils.wrappers import FlattenActionSpaceWrapper, RecordEpisode
@@ -169,10 +199,14 @@ def _record_expert(job: tuple) -> tuple[Path, list[int]]:
         # two-arm tasks: one flat action in the Dict space's order (crl's action_layout); RecordEpisode
         # cannot record a Dict action space
         env = FlattenActionSpaceWrapper(env)
-    env = RecordEpisode(env, out_dir, trajectory_name=name, save_video=False, save_on_reset=False, record_reward=False,
-                        source_type="crl_expert", source_desc=f"crl.experts scripted expert for {task.env_id}")
+    noisy = execution_noise(env, noise, task.num_agents) if noise > 0 else None
+    env = RecordEpisode(noisy or env, out_dir, trajectory_name=name, save_video=False, save_on_reset=False, record_reward=False,
+                        source_type="crl_expert", source_desc=f"crl.experts scripted expert for {task.env_id}"
+                        + (f", executed with N(0, {noise}^2) noise on the arms (DART), recorded clean" if noise > 0 else ""))
     expert, kept = make_expert(task.env_id), []
     for seed in seeds:
+        if noisy is not None:
+            noisy.generator.manual_seed(seed)
         env.reset(seed=seed)
         for _ in range(task.max_episode_steps):
             _, _, _, _, info = env.step(expert(env))

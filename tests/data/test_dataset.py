@@ -144,14 +144,15 @@ class TestBuildDemoDataset:
         base = DemoDatasetSpec(**SMOKE_DEMOS)
         for change in (dict(num_demos=5), dict(image_size=128), dict(frame_stride=4), dict(control_mode="pd_ee_delta_pose"),
                        dict(task="PushCube"), dict(cameras=("base_camera", "hand_camera"), robot_uids="panda_wristcam"),
-                       dict(camera_views={"base_camera": {"fov": 1.2}}), dict(camera_views={}), dict(source="planner")):
+                       dict(camera_views={"base_camera": {"fov": 1.2}}), dict(camera_views={}), dict(source="planner"),
+                       dict(expert_noise=0.1)):
             assert DemoDatasetSpec(**{**SMOKE_DEMOS, **change}).key != base.key, change
 
     def test_cache_keys_predate_sources(self):
-        """Adding data.source kept the name of every motion-planner cache built before it (here: session 5's)."""
+        """Adding data.source (and data.expert_noise) kept the name of every motion-planner cache built before it (here: session 5's)."""
         spec = DemoDatasetSpec(task="PickCube", num_demos=400, image_size=64, frame_stride=4, source="planner")
         assert spec.source == "planner" and spec.key == "PickCube-400demos-64px-s4-" + spec.key.rsplit("-", 1)[1]
-        fields = {k: v for k, v in __import__("dataclasses").asdict(spec).items() if k != "source"}
+        fields = {k: v for k, v in __import__("dataclasses").asdict(spec).items() if k not in ("source", "expert_noise")}
         import hashlib
 
         assert spec.key.endswith(hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:10])
@@ -194,6 +195,40 @@ class TestExpertDemos:
         assert DemoDatasetSpec(**{**SMOKE_DEMOS, "control_mode": "pd_ee_delta_pose"}).source == "planner"
         assert DemoDatasetSpec(task="PegInsertionSide", num_demos=1, image_size=64).source == "expert"
         assert DemoDatasetSpec(task="PegInsertionSide", num_demos=1, image_size=64, control_mode="pd_ee_delta_pos").source == "planner"
+
+
+class TestExpertNoise:
+    """``data.expert_noise`` (DART): the env executes the expert's action plus noise; the file records the action as given."""
+
+    def test_noise_moves_the_arms_never_the_grippers_and_repeats_with_the_seed(self):
+        import gymnasium as gym
+
+        from crl.data.demos import execution_noise
+        from crl.envs.registered import register_tasks
+        from crl.envs.vulkan import configure_vulkan
+
+        configure_vulkan()
+        register_tasks()
+        env = gym.make("PickCube-v1", obs_mode="state", control_mode="pd_ee_delta_pos", sim_backend="physx_cpu", render_backend="cpu")
+        try:
+            noisy = execution_noise(env, 0.5)
+            noisy.generator.manual_seed(3)
+            first = noisy.action(torch.zeros(4))
+            assert (first[:3] != 0).all() and first[3] == 0 and first.abs().max() <= 1
+            noisy.generator.manual_seed(3)
+            assert torch.equal(noisy.action(torch.zeros(4)), first)
+            assert noisy.action(torch.full((4,), 0.99)).max() <= 1.0  # clipped to the action space
+            two_arms = execution_noise(env, 0.5, num_agents=2).action(torch.zeros(8))
+            assert two_arms[3] == 0 and two_arms[7] == 0 and (two_arms[[0, 1, 2, 4, 5, 6]] != 0).all()
+        finally:
+            env.close()
+
+    def test_noise_is_refused_where_it_cannot_apply(self):
+        with pytest.raises(ValueError, match=r"data.expert_noise=0.2: a standard deviation >= 0 for data.source=expert .*data.source=planner"):
+            DemoDatasetSpec(**{**SMOKE_DEMOS, "source": "planner", "expert_noise": 0.2})
+        with pytest.raises(ValueError, match=r"data.expert_noise=-0.1"):
+            DemoDatasetSpec(**{**SMOKE_DEMOS, "expert_noise": -0.1})
+        assert DemoDatasetSpec(**SMOKE_DEMOS).key == DemoDatasetSpec(**{**SMOKE_DEMOS, "expert_noise": 0.0}).key  # caches before it
 
 
 @pytest.mark.slow  # ~80 s to plan and convert 4 demos, then ~2 min of conversions; TestBuildDemoDataset covers the cache on expert demos
