@@ -154,7 +154,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--sweep", action="store_true", help="add Table 3's k and w sweeps of stc_src")
     parser.add_argument("--suite", default="ColorSuite")
     parser.add_argument("--tasks", nargs="+", default=None, help="some of the suite's tasks (default: all)")
-    parser.add_argument("--demos", type=int, default=400, help="demos in all, split evenly over the tasks")
+    parser.add_argument("--demos", type=int, default=900, help="demos in all, split evenly over the tasks (the suite default: 150 per task)")
     parser.add_argument("--steps", type=int, default=6000, help="training steps, the same for every row")
     parser.add_argument("--episodes", type=int, default=50, help="final evaluation episodes per task and phrasing set")
     parser.add_argument("--train-eval-episodes", type=int, default=0, help="in-training evaluation episodes per task (0: none)")

@@ -102,7 +102,7 @@ SEEDS_PER_JOB = 20
 
 
 def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int = 2, first_seed: int = 0,
-                 noise: float = 0.0) -> Path:
+                 noise: float = 0.0, noise_steps: int | None = 20) -> Path:
     """Record ``num_demos`` successful episodes of the task's scripted expert; returns the ``.h5`` path.
 
     Seeds count up from ``first_seed``; an episode the expert fails is dropped and the next seed
@@ -115,6 +115,9 @@ def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int =
     deviation (in the normalised action units, on every entry but the grippers', clipped to
     [-1, 1]; drawn from the episode's seed), while the file records the expert's own action. The
     demos then visit states off the expert's path, labelled with what the expert does there.
+    Only the first ``noise_steps`` steps of an episode are noised (the approach; ``None``: all): an arm
+    moved by noise is never still, and PickCube's success needs the robot static at the goal (measured:
+    noise 0.3 on every step, 1 of 4 PickCube seeds solved).
     """
     import multiprocessing as mp
 
@@ -138,7 +141,7 @@ def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int =
             # jobs of ~SEEDS_PER_JOB seeds, so the progress bar moves (PegInsertionSide: ~4 s per seed; each job makes its env, ~1 s)
             num_jobs = max(num_procs, math.ceil(count / SEEDS_PER_JOB))
             bounds = [next_seed + round(i * count / num_jobs) for i in range(num_jobs + 1)]
-            jobs = [(task, list(range(a, b)), str(out_dir), f"part{named + i}", noise) for i, (a, b) in enumerate(zip(bounds, bounds[1:]))]
+            jobs = [(task, list(range(a, b)), str(out_dir), f"part{named + i}", noise, noise_steps) for i, (a, b) in enumerate(zip(bounds, bounds[1:]))]
             named += len(jobs)
             print(f"[crl.data] expert demos: seeds {next_seed}..{next_seed + count - 1} of {task.env_id} "
                   f"in {num_procs} processes", flush=True)
@@ -157,20 +160,28 @@ def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int =
     return merged
 
 
-def execution_noise(env, std: float, num_agents: int = 1):
+def execution_noise(env, std: float, num_agents: int = 1, steps: int | None = None):
     """``env`` executing each action plus N(0, std^2) noise on every entry but each arm's last (its
-    gripper), clipped to [-1, 1]; a wrapper outside it (``RecordEpisode``) sees the action as given.
-    ``.generator`` draws the noise (seed it per episode)."""
+    gripper), clipped to [-1, 1], for the first ``steps`` steps of each episode (``None``: all); a
+    wrapper outside it (``RecordEpisode``) sees the action as given. ``.generator`` draws the noise
+    (seed it per episode)."""
     import gymnasium as gym
     import torch
 
     class _ExecutionNoise(gym.ActionWrapper):
         def __init__(self):
             super().__init__(env)
-            self.generator = torch.Generator()
+            self.generator, self.t = torch.Generator(), 0
+
+        def reset(self, **kwargs):
+            self.t = 0
+            return super().reset(**kwargs)
 
         def action(self, action):
             action = torch.as_tensor(action, dtype=torch.float32)
+            self.t += 1
+            if steps is not None and self.t > steps:
+                return action
             arm = torch.ones(action.shape[-1])
             arm[action.shape[-1] // num_agents - 1 :: action.shape[-1] // num_agents] = 0.0  # each arm's gripper entry
             return (action + std * arm * torch.randn(action.shape, generator=self.generator)).clamp(-1.0, 1.0)
@@ -183,7 +194,7 @@ def _record_expert(job: tuple) -> tuple[Path, list[int]]:
     import warnings
 
     warnings.filterwarnings("ignore")
-    task, seeds, out_dir, name, noise = job
+    task, seeds, out_dir, name, noise, noise_steps = job
     configure_vulkan()
     import gymnasium as gym
     from mani_skill.utils.wrappers import FlattenActionSpaceWrapper, RecordEpisode
@@ -199,10 +210,10 @@ def _record_expert(job: tuple) -> tuple[Path, list[int]]:
         # two-arm tasks: one flat action in the Dict space's order (crl's action_layout); RecordEpisode
         # cannot record a Dict action space
         env = FlattenActionSpaceWrapper(env)
-    noisy = execution_noise(env, noise, task.num_agents) if noise > 0 else None
+    noisy = execution_noise(env, noise, task.num_agents, noise_steps) if noise > 0 else None
     env = RecordEpisode(noisy or env, out_dir, trajectory_name=name, save_video=False, save_on_reset=False, record_reward=False,
                         source_type="crl_expert", source_desc=f"crl.experts scripted expert for {task.env_id}"
-                        + (f", executed with N(0, {noise}^2) noise on the arms (DART), recorded clean" if noise > 0 else ""))
+                        + (f", executed with N(0, {noise}^2) noise on the arms for {noise_steps} steps (DART), recorded clean" if noise > 0 else ""))
     expert, kept = make_expert(task.env_id), []
     for seed in seeds:
         if noisy is not None:

@@ -220,6 +220,11 @@ class TestExpertNoise:
             assert noisy.action(torch.full((4,), 0.99)).max() <= 1.0  # clipped to the action space
             two_arms = execution_noise(env, 0.5, num_agents=2).action(torch.zeros(8))
             assert two_arms[3] == 0 and two_arms[7] == 0 and (two_arms[[0, 1, 2, 4, 5, 6]] != 0).all()
+            brief = execution_noise(env, 0.5, steps=2)  # the approach only: a noised arm is never still
+            brief.reset(seed=0)
+            assert [bool(brief.action(torch.zeros(4)).any()) for _ in range(3)] == [True, True, False]
+            brief.reset(seed=0)
+            assert brief.action(torch.zeros(4)).any()  # counted per episode
         finally:
             env.close()
 
