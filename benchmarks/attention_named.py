@@ -41,7 +41,7 @@ from crl.modules import CompressorVLAPolicy  # noqa: E402
 from crl.pipeline import resolve_policy_dir  # noqa: E402
 from crl.visualize import attention_figure, attention_maps  # noqa: E402
 
-PICK_TASKS = ("PickRedCube", "PickGreenCube", "PickBlueCube", "PickYellowCube")
+PICK_TASKS = tuple(name for name in color_tasks() if name.startswith("Pick"))  # one per palette colour
 
 
 def cube_pixels(env, camera: str) -> dict[str, tuple[float, float]]:

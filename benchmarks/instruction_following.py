@@ -44,7 +44,7 @@ from crl.io import write_text_atomic  # noqa: E402
 from crl.modules import CompressorVLAPolicy  # noqa: E402
 from crl.pipeline import resolve_policy_dir  # noqa: E402
 
-PICK_TASKS = ("PickRedCube", "PickGreenCube", "PickBlueCube", "PickYellowCube")
+PICK_TASKS = tuple(name for name in color_tasks() if name.startswith("Pick"))  # one per palette colour
 EXPERT_STEPS = 8
 
 
@@ -67,7 +67,7 @@ def summarise(rows: list[tuple[float, float]], changes: list[float]) -> dict:
 
 
 def measure_policy(policy: CompressorVLAPolicy, scenes: int, which: str) -> dict:
-    camera, size = policy.config.cameras[0], policy.config.vision.image_size
+    size = policy.config.vision.image_size
     colour = {t: color_tasks()[t][0] for t in PICK_TASKS}
     phrase = {t: get_task(t).phrasings(which)[0] for t in PICK_TASKS}
     env = make_env(PICK_TASKS[0], image_size=size, cameras=list(policy.config.cameras), **policy_env_kwargs(policy))
@@ -127,7 +127,8 @@ def main() -> None:
     for path, directory in policies:
         policy = CompressorVLAPolicy.from_pretrained(directory).eval()
         rows.append({"checkpoint": str(directory), "variant": policy.config.compressor.variant,
-                     "text_encoder": policy.config.text_encoder.pretrained, **measure_policy(policy, args.scenes, args.instructions)})
+                     "pretrained_text_encoder": policy.config.text_encoder.enabled,  # a loaded policy keeps the encoder, not its source name
+                     **measure_policy(policy, args.scenes, args.instructions)})
     print(f"\n{args.scenes} scenes x {len(PICK_TASKS)} pick instructions ({args.instructions} phrasings); chance top-1 25%")
     print(f"{'checkpoint':<56} {'top-1':>6} {'cosine':>7} {'change':>7}")
     for row in rows:

@@ -214,8 +214,12 @@ class ManiSkillWrapper(_EnvWrapper):
             raise RuntimeError(f"this {type(self).__name__} ({self.task.env_id if hasattr(self, 'task') else 'ManiSkill'}) "
                                "is closed (a collector's shutdown() or close() closes its env): make a new one")
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+    def _reset(self, tensordict: TensorDictBase | None = None, seed: int | None = None, **kwargs) -> TensorDictBase:
+        """``reset(seed=s)`` (gymnasium's spelling) is ``set_seed(s)`` then ``reset()``: TorchRL passes
+        the keyword here, and until session 19 it was dropped silently (the episode then unseeded)."""
         self._check_open()
+        if seed is not None:
+            self._set_seed(seed)
         obs, info = self._env.reset(seed=self._next_seed)
         self._next_seed = None
         self.episode_flags = {}

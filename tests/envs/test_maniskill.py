@@ -126,6 +126,9 @@ class TestManiSkillEnv:
         assert torch.equal(first["observation", "image", "base_camera"], again["observation", "image", "base_camera"])
         assert first[keys.EPISODE_SEED_KEY].item() == 123
         assert not torch.equal(first["observation", "image", "base_camera"], other["observation", "image", "base_camera"])
+        pick_cube.rand_step()
+        by_keyword = pick_cube.reset(seed=123)  # gymnasium's spelling: the same as set_seed(123), reset()
+        assert by_keyword[keys.EPISODE_SEED_KEY].item() == 123 and torch.equal(first[keys.STATE_KEY], by_keyword[keys.STATE_KEY])
 
     def test_replayed_demo_succeeds(self):
         seed = 3
