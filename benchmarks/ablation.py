@@ -94,8 +94,9 @@ def paper_scale_tmacs(variant: str, k: int, w: int) -> float:
 def following(policy, run: Path, tasks, scenes: int) -> float | None:
     """The row's instruction-following top-1 (``benchmarks/instruction_following.py``), read from the run if measured."""
     cached = run / "instruction_following.json"
-    if cached.is_file() and json.loads(cached.read_text())["scenes"] == scenes:
-        return json.loads(cached.read_text())["top1"]
+    measured = json.loads(cached.read_text()) if cached.is_file() else None
+    if measured is not None and measured["scenes"] == scenes:
+        return measured["top1"]
     from benchmarks import instruction_following as bench  # a sibling script (ROOT is on sys.path)
 
     if scenes < 1 or not set(bench.PICK_TASKS) <= set(tasks):

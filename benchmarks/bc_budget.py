@@ -77,7 +77,8 @@ def main() -> None:
                 trainer.train_step()
             steps_per_s[variant] = args.steps / (time.perf_counter() - start)
 
-    demos, steps = bc.data.num_demos or task.num_demos, bc.train.steps or task.train_steps  # null: the task's recipe
+    demos = task.num_demos if bc.data.num_demos is None else bc.data.num_demos  # null: the task's recipe
+    steps = bc.train.steps or task.train_steps
     evaluations = bc.eval.episodes + bc.train.eval_episodes * (steps // bc.train.eval_every)
     eval_s = args.eval_s_per_episode * evaluations
     data_s = sum(startup.values()) + demos * sum(per_demo.values())

@@ -154,9 +154,8 @@ def demo_specs(cfg: DictConfig) -> list[DemoDatasetSpec]:
     if len(tasks) > 1 and cfg.data.demo_path:
         raise ValueError(f"data.demo_path={cfg.data.demo_path} with env={cfg.env.id}: one trajectory file cannot be the "
                          f"demos of {len(tasks)} tasks; a suite's demos come from each task's source")
-    total = cfg.data.num_demos
-    specs = [demo_spec(cfg, task=task, num_demos=-(-total // len(tasks)) if total is not None else get_task(task).num_demos)
-             for task in tasks]
+    total = cfg.data.num_demos  # None: each task's own (demo_spec)
+    specs = [demo_spec(cfg, task=task, num_demos=None if total is None else -(-total // len(tasks))) for task in tasks]
     for spec in specs[1:]:
         for name in ("control_mode", "cameras", "robot_uids", "camera_views", "image_size"):
             if getattr(spec, name) != getattr(specs[0], name):
@@ -165,11 +164,19 @@ def demo_specs(cfg: DictConfig) -> list[DemoDatasetSpec]:
     return specs
 
 
+def _demo_count(given: int | None, configured: int | None, task: str) -> int:
+    """The first of ``given`` and ``data.num_demos`` that is set, else the task's own; 0 stays 0 (refused by the spec)."""
+    for count in (given, configured):
+        if count is not None:
+            return count
+    return get_task(task).num_demos
+
+
 def demo_spec(cfg: DictConfig, task: str | None = None, num_demos: int | None = None) -> DemoDatasetSpec:
     if task is None and is_suite(cfg.env.id):
         raise ValueError(f"env={cfg.env.id} is a suite: use demo_specs (one spec per task)")
     return DemoDatasetSpec(
-        task=task or cfg.env.id, num_demos=num_demos or cfg.data.num_demos or get_task(task or cfg.env.id).num_demos,
+        task=task or cfg.env.id, num_demos=_demo_count(num_demos, cfg.data.num_demos, task or cfg.env.id),
         image_size=cfg.env.image_size,
         frame_stride=cfg.data.frame_stride,
         control_mode=cfg.env.control_mode, cameras=cfg.env.cameras, robot_uids=cfg.env.robot_uids,

@@ -220,6 +220,10 @@ class TestCheckConfig:
         assert [s.num_demos for s in demo_specs(compose_bc("env=ColorSuite"))] == [150] * 6  # each colour task's own
         assert [s.num_demos for s in demo_specs(compose_bc("env=ColorSuite", "data.num_demos=13"))] == [3] * 6  # N split, rounded up
         assert demo_spec(compose_bc("env=PickCube", "data.num_demos=7")).num_demos == 7
+        with pytest.raises(ValueError, match=r"data.num_demos=0 must be >= 1"):  # 0 is a value, not "the task's own"
+            demo_specs(compose_bc("env=ColorSuite", "data.num_demos=0"))
+        with pytest.raises(ValueError, match=r"data.num_demos=0 must be >= 1"):
+            demo_spec(compose_bc("env=PickCube", "data.num_demos=0"))
 
     @pytest.mark.parametrize("script", ["bc", "correct"])
     def test_a_checkpoint_dir_under_a_file_before_hydra_makes_its_run_dir(self, script, tmp_path):
