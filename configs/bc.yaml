@@ -21,6 +21,8 @@ data:
                          # null: the task's (crl/envs/tasks.py: expert for PickCube, where it was measured better)
   demo_path: null        # your own ManiSkill .h5 trajectories (with env states) instead of planning
   expert_noise: 0.0      # data.source=expert: std of noise executed on the arms, the expert's own action recorded (DART)
+  expert_detour: 0       # data.source=expert, colour suite: the first 0..N steps (from the seed) reach toward a cube the
+                         # instruction does not name, the expert's action recorded; then the expert acts (only the instruction says where to)
   dir: data              # the demo cache
   num_procs: 2
 
@@ -41,6 +43,7 @@ train:
   eval_every: 2000
   eval_episodes: 10
   checkpoint_every: 500
+  keep_every: null       # N: also keep the policy of every N-th step in <checkpoint_dir>/steps/step-<N>/ (to measure a run along its way)
   replan_interval: null  # null: execute whole chunks (8 of 8 beat 4 of 8 for the reference policy)
   precision: fp32        # or bf16: autocast (the 7B config on a GPU); weights and optimizer state stay fp32
   ema_decay: 0.0         # > 0 (e.g. 0.999): evaluate and publish a moving average of the weights (trainer.pt keeps the iterate); 0: the last iterate

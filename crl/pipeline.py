@@ -183,6 +183,7 @@ def demo_spec(cfg: DictConfig, task: str | None = None, num_demos: int | None = 
         camera_views=OmegaConf.to_container(cfg.env.camera_views) if cfg.env.camera_views is not None else None,
         demo_path=hydra.utils.to_absolute_path(cfg.data.demo_path) if cfg.data.demo_path else None,
         source=cfg.data.source, expert_noise=cfg.data.get("expert_noise", 0.0),
+        expert_detour=cfg.data.get("expert_detour", 0),
     )
 
 

@@ -35,7 +35,7 @@ from crl.objectives import ChunkBCLoss
 
 __all__ = ["TrainConfig", "BCTrainer", "paper_schedule", "parameter_groups", "random_shift", "write_history_csv", "plot_history"]
 
-LAST, TRAINER_STATE = "last", "trainer.pt"
+LAST, TRAINER_STATE, KEPT_DIR = "last", "trainer.pt", "steps"
 SHARDED_OPTIMIZER_DIR = "optimizer.dcp"  # train.checkpoint_format=sharded: the optimizer state as DCP shards
 
 
@@ -62,6 +62,7 @@ class TrainConfig:
     strategy: str = "ddp"  # under torchrun: ddp (whole policy per rank) or fsdp (sharded; crl.distributed)
     checkpoint_format: str = "full"  # under fsdp: full (gathered to rank 0) or sharded (each rank's shards, DCP)
     ema_decay: float = 0.0  # > 0: evaluate and publish an exponential moving average of the weights; 0: the last iterate
+    keep_every: int | None = None  # N: also keep the policy of every N-th step in steps/step-<N>/ (None: last/ only)
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "log_every", "eval_every", "checkpoint_every"):
@@ -79,6 +80,8 @@ class TrainConfig:
             raise ValueError(f"train.checkpoint_format={self.checkpoint_format!r}; expected one of {list(CHECKPOINT_FORMATS)}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"train.ema_decay={self.ema_decay} must be in [0, 1) (e.g. 0.999; 0 turns the average off)")
+        if self.keep_every is not None and self.keep_every <= 0:
+            raise ValueError(f"train.keep_every={self.keep_every} must be positive (or null: keep only the last checkpoint)")
 
 
 def paper_schedule(optimizer: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
@@ -406,6 +409,20 @@ class BCTrainer:
         self.step += 1
         return self.dist.mean(loss.item())
 
+    def kept_policy_dir(self, step: int) -> Path:
+        """Where ``train.keep_every`` keeps the policy of ``step``: ``<run_dir>/steps/step-<step>/``."""
+        return self.run_dir / KEPT_DIR / f"step-{step}"
+
+    def keep_policy(self) -> Path | None:
+        """Write the policy evaluation would run (the moving average where there is one) to
+        :meth:`kept_policy_dir`, atomically, for measuring a run along its way (a policy directory:
+        ``from_pretrained``, ``rollout_eval.py policy=...`` and the benchmarks read it). Under
+        ``fsdp`` a collective; rank 0 writes."""
+        policy = self.evaluation_policy()
+        if policy is None:
+            return None
+        return policy.model.save_pretrained(self.kept_policy_dir(self.step))
+
     def evaluation_policy(self) -> CompressorVLAPolicy | None:
         """The policy evaluation runs: this one, its moving average (``cfg.ema_decay``), or under
         ``fsdp`` an unsharded copy on rank 0 (a collective: the full weights are gathered, written
@@ -479,6 +496,8 @@ class BCTrainer:
                     tick = time.perf_counter()
                 if (main or self.fsdp) and (self.step % self.cfg.checkpoint_every == 0 or (save_at_end and self.step == self.cfg.steps)):
                     self.save_checkpoint()
+                if self.cfg.keep_every and self.step % self.cfg.keep_every == 0 and (main or self.fsdp):
+                    self.keep_policy()
         return {"start_step": start_step, "steps": self.step, "history": self.history}
 
 

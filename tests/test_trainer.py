@@ -137,6 +137,25 @@ class TestBCTrainer:
         torch.testing.assert_close(loaded.model.action_std, trainer.policy.model.action_std)  # stats travel along
 
 
+class TestKeptSteps:
+    def test_every_nth_step_keeps_the_policy_it_had_then(self, smoke_cache, tmp_path):
+        """``keep_every``: ``steps/step-<N>/`` holds the policy of step N (the run's ``last/`` moves on)."""
+        trainer = make_trainer(smoke_cache, tmp_path, steps=4, keep_every=2, checkpoint_every=4)
+        name = next(n for n, p in trainer.policy.model.named_parameters() if n.startswith("action_head") and p.ndim == 2)
+        at = {}
+        for step in (1, 2, 3, 4):  # what run() does, step by step
+            trainer.cfg.steps = step
+            trainer.run()
+            at[step] = dict(trainer.policy.model.named_parameters())[name].detach().clone()
+        assert sorted(p.name for p in (tmp_path / "steps").iterdir()) == ["step-2", "step-4"]
+        for step in (2, 4):
+            kept = CompressorVLAPolicy.from_pretrained(trainer.kept_policy_dir(step)).model
+            torch.testing.assert_close(dict(kept.named_parameters())[name], at[step])
+        assert not torch.allclose(at[2], at[4])
+        with pytest.raises(ValueError, match=r"train.keep_every=0 must be positive"):
+            TrainConfig(keep_every=0)
+
+
 class TestMovingAverage:
     def test_the_average_is_evaluated_published_and_resumed(self, smoke_cache, tmp_path):
         """``ema_decay``: e_1 = w_1, e_t = d e_(t-1) + (1 - d) w_t; the checkpoint's policy is the average,

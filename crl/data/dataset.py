@@ -53,6 +53,7 @@ class DemoDatasetSpec:
     demo_path: str | None = None  # your own ManiSkill .h5 trajectories (with env states)
     source: str | None = None  # without demo_path: "planner" (ManiSkill's) or "expert" (crl's); None: the task's
     expert_noise: float = 0.0  # source=expert: std of the noise the env executes on top of the expert's action (DART)
+    expert_detour: int = 0  # source=expert, colour suite: up to this many first steps toward a cube the task does not name
 
     def __post_init__(self):
         task = get_task(self.task)  # an unknown task fails here, listing the known ones
@@ -73,6 +74,13 @@ class DemoDatasetSpec:
         if self.expert_noise and (self.source != "expert" or not self.expert_noise > 0):
             raise ValueError(f"data.expert_noise={self.expert_noise}: a standard deviation >= 0 for data.source=expert "
                              f"(the scripted expert's demos; here data.source={self.source})")
+        if self.expert_detour:
+            from crl.envs.tasks import color_tasks
+
+            if not (isinstance(self.expert_detour, int) and self.expert_detour > 0) or self.source != "expert" or self.task not in color_tasks():
+                raise ValueError(f"data.expert_detour={self.expert_detour}: a number of steps >= 0 for data.source=expert on a scene with "
+                                 f"cubes the task does not name (the colour suite's {sorted(color_tasks())}); here {self.task} "
+                                 f"with data.source={self.source}")
         if self.source == "expert":
             if self.demo_path is not None:
                 raise ValueError("data.source=expert generates its demos: leave data.demo_path unset (or use data.source=planner)")
@@ -100,6 +108,8 @@ class DemoDatasetSpec:
             del fields["source"]
         if not fields["expert_noise"]:  # and before noise existed
             del fields["expert_noise"]
+        if not fields["expert_detour"]:  # and before detours existed
+            del fields["expert_detour"]
         env_id = get_task(self.task).env_id
         if not env_id.endswith("-v1"):  # a re-versioned task (its scene changed) never reads the old version's caches
             fields["env_id"] = env_id
@@ -241,7 +251,8 @@ def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int) -> Pa
         seeds = _unique_by_seed(demo_seeds(converted))
     elif spec.source == "expert":  # acts in the control mode: nothing to convert
         start = time.perf_counter()
-        converted = expert_demos(task, spec.num_demos, work / "expert", num_procs=num_procs, noise=spec.expert_noise)
+        converted = expert_demos(task, spec.num_demos, work / "expert", num_procs=num_procs, noise=spec.expert_noise,
+                                 detour=spec.expert_detour)
         timings["expert_s"] = time.perf_counter() - start
         seeds = demo_seeds(converted)
     else:

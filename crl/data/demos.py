@@ -31,7 +31,8 @@ from tqdm import tqdm
 from crl.envs.tasks import TaskSpec
 from crl.envs.vulkan import configure_vulkan
 
-__all__ = ["MOTION_PLANNED_TASKS", "DEMO_SOURCES", "plan_demos", "convert_demos", "expert_demos", "demo_seeds"]
+__all__ = ["MOTION_PLANNED_TASKS", "DEMO_SOURCES", "plan_demos", "convert_demos", "expert_demos", "demo_seeds", "execution_noise",
+           "execution_detour"]
 
 #: ManiSkill ships motion-planning solutions for these (no two-robot task has one).
 MOTION_PLANNED_TASKS = ("PickCube-v1", "StackCube-v1", "PushCube-v1", "PegInsertionSide-v1")
@@ -102,7 +103,7 @@ SEEDS_PER_JOB = 20
 
 
 def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int = 2, first_seed: int = 0,
-                 noise: float = 0.0, noise_steps: int | None = 20) -> Path:
+                 noise: float = 0.0, noise_steps: int | None = 20, detour: int = 0) -> Path:
     """Record ``num_demos`` successful episodes of the task's scripted expert; returns the ``.h5`` path.
 
     Seeds count up from ``first_seed``; an episode the expert fails is dropped and the next seed
@@ -118,6 +119,12 @@ def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int =
     Only the first ``noise_steps`` steps of an episode are noised (the approach; ``None``: all): an arm
     moved by noise is never still, and PickCube's success needs the robot static at the goal (measured:
     noise 0.3 on every step, 1 of 4 PickCube seeds solved).
+
+    ``detour`` > 0 (scenes with distractors: the colour suite): the first ``k`` steps (``k`` uniform
+    in ``0..detour``, from the seed) reach toward a cube the task does not name, the file recording
+    the expert's own action at each of those states (:func:`execution_detour`); then the expert
+    acts. In the clean demos the arm's own heading tells which cube it goes to after a few steps,
+    so only the first frames need the instruction; after a detour, the instruction alone does.
     """
     import multiprocessing as mp
 
@@ -130,6 +137,8 @@ def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int =
         raise ValueError(f"num_demos={num_demos} must be >= 1")
     if not noise >= 0:
         raise ValueError(f"data.expert_noise={noise} must be >= 0 (a standard deviation in normalised action units)")
+    if detour < 0:
+        raise ValueError(f"data.expert_detour={detour} must be >= 0 (steps toward another cube before the expert acts)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     num_procs = max(1, min(num_procs, num_demos))
@@ -141,7 +150,8 @@ def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int =
             # jobs of ~SEEDS_PER_JOB seeds, so the progress bar moves (PegInsertionSide: ~4 s per seed; each job makes its env, ~1 s)
             num_jobs = max(num_procs, math.ceil(count / SEEDS_PER_JOB))
             bounds = [next_seed + round(i * count / num_jobs) for i in range(num_jobs + 1)]
-            jobs = [(task, list(range(a, b)), str(out_dir), f"part{named + i}", noise, noise_steps) for i, (a, b) in enumerate(zip(bounds, bounds[1:]))]
+            jobs = [(task, list(range(a, b)), str(out_dir), f"part{named + i}", noise, noise_steps, detour)
+                    for i, (a, b) in enumerate(zip(bounds, bounds[1:]))]
             named += len(jobs)
             print(f"[crl.data] expert demos: seeds {next_seed}..{next_seed + count - 1} of {task.env_id} "
                   f"in {num_procs} processes", flush=True)
@@ -189,12 +199,51 @@ def execution_noise(env, std: float, num_agents: int = 1, steps: int | None = No
     return _ExecutionNoise()
 
 
+def execution_detour(env, max_steps: int):
+    """``env`` executing, for the first ``k`` steps of each episode, a reach toward a cube the task
+    does not name instead of the action given (``k`` uniform in ``0..max_steps`` and the cube among
+    the others, both drawn by ``.generator`` at reset: seed it per episode); a wrapper outside it
+    (``RecordEpisode``) sees the action as given. For scenes with distractors (the colour suite's
+    ``_others()``): the expert then labels states on the way to the wrong cube, where only the
+    instruction says which way to go, and recovers from them."""
+    import gymnasium as gym
+    import torch
+
+    from crl.experts.panda import PandaExpert
+
+    if max_steps < 0:
+        raise ValueError(f"data.expert_detour={max_steps} must be >= 0 (steps toward another cube before the expert acts)")
+    if not hasattr(env.unwrapped, "_others"):
+        raise ValueError(f"data.expert_detour needs a scene with cubes the task does not name (the colour suite's tasks), "
+                         f"not {env.unwrapped.spec.id if env.unwrapped.spec else type(env.unwrapped).__name__}")
+    reach = PandaExpert()
+
+    class _Detour(gym.ActionWrapper):
+        def __init__(self):
+            super().__init__(env)
+            self.generator, self.t, self.steps, self.decoy = torch.Generator(), 0, 0, None
+
+        def reset(self, **kwargs):
+            out = super().reset(**kwargs)
+            others = self.env.unwrapped._others()
+            self.t = 0
+            self.steps = int(torch.randint(0, max_steps + 1, (1,), generator=self.generator))
+            self.decoy = others[int(torch.randint(len(others), (1,), generator=self.generator))]
+            return out
+
+        def action(self, action):
+            self.t += 1
+            return reach.hover_over(self.env.unwrapped, self.decoy) if self.t <= self.steps else action
+
+    return _Detour()
+
+
 def _record_expert(job: tuple) -> tuple[Path, list[int]]:
     """In a spawned worker: the expert on ``seeds``, successful episodes recorded to ``<out_dir>/<name>.h5``."""
     import warnings
 
     warnings.filterwarnings("ignore")
-    task, seeds, out_dir, name, noise, noise_steps = job
+    task, seeds, out_dir, name, noise, noise_steps, detour = job
     configure_vulkan()
     import gymnasium as gym
     from mani_skill.utils.wrappers import FlattenActionSpaceWrapper, RecordEpisode
@@ -210,14 +259,17 @@ def _record_expert(job: tuple) -> tuple[Path, list[int]]:
         # two-arm tasks: one flat action in the Dict space's order (crl's action_layout); RecordEpisode
         # cannot record a Dict action space
         env = FlattenActionSpaceWrapper(env)
-    noisy = execution_noise(env, noise, task.num_agents, noise_steps) if noise > 0 else None
-    env = RecordEpisode(noisy or env, out_dir, trajectory_name=name, save_video=False, save_on_reset=False, record_reward=False,
+    detoured = execution_detour(env, detour) if detour > 0 else None
+    noisy = execution_noise(detoured or env, noise, task.num_agents, noise_steps) if noise > 0 else None
+    env = RecordEpisode(noisy or detoured or env, out_dir, trajectory_name=name, save_video=False, save_on_reset=False, record_reward=False,
                         source_type="crl_expert", source_desc=f"crl.experts scripted expert for {task.env_id}"
-                        + (f", executed with N(0, {noise}^2) noise on the arms for {noise_steps} steps (DART), recorded clean" if noise > 0 else ""))
+                        + (f", executed with N(0, {noise}^2) noise on the arms for {noise_steps} steps (DART), recorded clean" if noise > 0 else "")
+                        + (f", the first 0..{detour} steps executed toward another cube, the expert's action recorded" if detour > 0 else ""))
     expert, kept = make_expert(task.env_id), []
     for seed in seeds:
-        if noisy is not None:
-            noisy.generator.manual_seed(seed)
+        for wrapper in (noisy, detoured):
+            if wrapper is not None:
+                wrapper.generator.manual_seed(seed)
         env.reset(seed=seed)
         for _ in range(task.max_episode_steps):
             _, _, _, _, info = env.step(expert(env))

@@ -101,6 +101,11 @@ class PandaExpert:
         delta = torch.clamp(self.gain * (target - tcp) / ACTION_SCALE_M, -1.0, 1.0)
         return torch.cat([delta, torch.tensor([gripper])])
 
+    def hover_over(self, base, obj, hover: float = 0.06) -> torch.Tensor:
+        """Toward ``hover`` metres above ``obj`` with the gripper open: the approach of a grasp,
+        without the grasp (a detour toward an object the task does not name, ``data.expert_detour``)."""
+        return self.move(self.tcp(base), obj.pose.p[0].float() + torch.tensor([0.0, 0.0, hover]), OPEN)
+
     def reach_and_grasp(self, base, obj, tcp: torch.Tensor, hover: float = 0.06) -> torch.Tensor:
         """Go above ``obj``, descend onto its centre, close; reopen after a missed grasp."""
         centre = obj.pose.p[0].float()

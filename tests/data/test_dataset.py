@@ -236,6 +236,70 @@ class TestExpertNoise:
         assert DemoDatasetSpec(**SMOKE_DEMOS).key == DemoDatasetSpec(**{**SMOKE_DEMOS, "expert_noise": 0.0}).key  # caches before it
 
 
+class TestExpertDetour:
+    """``data.expert_detour``: the first k steps reach toward a cube the task does not name; the file records the expert's action."""
+
+    def test_the_arm_heads_for_another_cube_then_the_expert_recovers(self):
+        import gymnasium as gym
+
+        from crl.data.demos import execution_detour
+        from crl.envs.registered import register_tasks
+        from crl.envs.vulkan import configure_vulkan
+        from crl.experts import make_expert
+
+        configure_vulkan()
+        register_tasks()
+        env = gym.make("PickRedCube-v2", obs_mode="state_dict", control_mode="pd_ee_delta_pos", sim_backend="physx_cpu", render_backend="cpu")
+        try:
+            detour, expert = execution_detour(env, 8), make_expert("PickRedCube-v2")
+            drawn, solved = [], 0
+            for seed in range(4):
+                detour.generator.manual_seed(seed)
+                detour.reset(seed=seed)
+                base = env.unwrapped
+                assert detour.decoy is not base.cube and detour.decoy in base.cubes.values()
+                drawn.append((detour.steps, detour.decoy.name))
+                start = (base.agent.tcp.pose.p[0, :2] - detour.decoy.pose.p[0, :2]).norm()
+                for t in range(1, 80):
+                    given, counted = expert(detour), detour.t
+                    executed = detour.action(given)  # what step() will execute (it calls action() itself)
+                    detour.t = counted
+                    if t <= detour.steps:
+                        assert not torch.equal(executed, given)  # the decoy's reach, not the expert's
+                    else:
+                        assert torch.equal(executed, given)
+                    _, _, _, _, info = detour.step(given)
+                    if t == detour.steps:  # arrived toward the decoy
+                        assert (base.agent.tcp.pose.p[0, :2] - detour.decoy.pose.p[0, :2]).norm() < start
+                    if bool(info["success"].reshape(-1)[0]):
+                        solved += 1
+                        break
+            assert solved == 4  # the expert picks the named cube from wherever the detour left the arm
+            assert len({s for s, _ in drawn}) > 1  # the detour's length varies per seed
+            detour.generator.manual_seed(0)
+            detour.reset(seed=0)
+            assert (detour.steps, detour.decoy.name) == drawn[0]  # and repeats with it
+        finally:
+            env.close()
+        with pytest.raises(ValueError, match=r"data.expert_detour needs a scene with cubes the task does not name .*PickCube-v1"):
+            plain = gym.make("PickCube-v1", obs_mode="state", sim_backend="physx_cpu", render_backend="cpu")
+            try:
+                execution_detour(plain, 4)
+            finally:
+                plain.close()
+
+    def test_detours_are_refused_where_they_cannot_apply(self):
+        with pytest.raises(ValueError, match=r"data.expert_detour=4: .*here PickCube with data.source=expert"):
+            DemoDatasetSpec(**{**SMOKE_DEMOS, "expert_detour": 4})
+        with pytest.raises(ValueError, match=r"data.expert_detour=4: .*here PickRedCube with data.source=planner"):
+            DemoDatasetSpec(task="PickRedCube", num_demos=1, image_size=64, source="planner", expert_detour=4)
+        with pytest.raises(ValueError, match=r"data.expert_detour=-1"):
+            DemoDatasetSpec(task="PickRedCube", num_demos=1, image_size=64, source="expert", expert_detour=-1)
+        spec = DemoDatasetSpec(task="PickRedCube", num_demos=1, image_size=64, source="expert")
+        assert spec.key == DemoDatasetSpec(task="PickRedCube", num_demos=1, image_size=64, source="expert", expert_detour=0).key
+        assert spec.key != DemoDatasetSpec(task="PickRedCube", num_demos=1, image_size=64, source="expert", expert_detour=4).key
+
+
 @pytest.mark.slow  # ~80 s to plan and convert 4 demos, then ~2 min of conversions; TestBuildDemoDataset covers the cache on expert demos
 class TestPlannerDemos:
     """``source="planner"``: ManiSkill's motion-planning solutions, converted to the control mode."""
