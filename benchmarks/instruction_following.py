@@ -66,7 +66,9 @@ def summarise(rows: list[tuple[float, float]], changes: list[float]) -> dict:
             "change": sum(changes) / len(changes) if changes else None, "pairs": n}
 
 
-def measure_policy(policy: CompressorVLAPolicy, scenes: int, which: str) -> dict:
+def measure_policy(policy: CompressorVLAPolicy, scenes: int, which: str, seed_base: int = EVAL_SEED_BASE) -> dict:
+    """The policy's first chunk under each pick instruction on ``scenes`` frames at reset (seeds from
+    ``seed_base``: held-out by default; 0 gives the demos' own scenes)."""
     size = policy.config.vision.image_size
     colour = {t: color_tasks()[t][0] for t in PICK_TASKS}
     phrase = {t: get_task(t).phrasings(which)[0] for t in PICK_TASKS}
@@ -74,7 +76,7 @@ def measure_policy(policy: CompressorVLAPolicy, scenes: int, which: str) -> dict
     rows, changes = [], []
     try:
         for index in range(scenes):
-            td = env.reset(seed=EVAL_SEED_BASE + index)  # the same scene under every task (v2 scenes)
+            td = env.reset(seed=seed_base + index)  # the same scene under every task (v2 scenes)
             tcp, cubes = scene_geometry(env)
             chunks = {}
             for task in PICK_TASKS:

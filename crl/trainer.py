@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from crl import keys
 from crl.data.dataset import DemoDataset
+from crl.data.samplers import WeightedSampler, first_steps_weights
 from crl.distributed import (CHECKPOINT_FORMATS, PRECISIONS, STRATEGIES, Distributed, autocast, full_state_dicts, fully_shard_policy,
                              load_full_state_dicts, load_sharded, save_sharded)
 from crl.envs.tasks import is_suite
@@ -63,6 +64,8 @@ class TrainConfig:
     checkpoint_format: str = "full"  # under fsdp: full (gathered to rank 0) or sharded (each rank's shards, DCP)
     ema_decay: float = 0.0  # > 0: evaluate and publish an exponential moving average of the weights; 0: the last iterate
     keep_every: int | None = None  # N: also keep the policy of every N-th step in steps/step-<N>/ (None: last/ only)
+    first_steps_share: float = 0.0  # > 0: this share of the draws from the rows of each demo's first ``first_steps`` steps
+    first_steps: int = 4  # (with frames every 4 steps: each demo's first frame only)
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "log_every", "eval_every", "checkpoint_every"):
@@ -80,6 +83,10 @@ class TrainConfig:
             raise ValueError(f"train.checkpoint_format={self.checkpoint_format!r}; expected one of {list(CHECKPOINT_FORMATS)}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"train.ema_decay={self.ema_decay} must be in [0, 1) (e.g. 0.999; 0 turns the average off)")
+        if not 0.0 <= self.first_steps_share < 1.0:
+            raise ValueError(f"train.first_steps_share={self.first_steps_share} must be in [0, 1) (0: every row equally likely)")
+        if self.first_steps < 1:
+            raise ValueError(f"train.first_steps={self.first_steps} must be >= 1")
         if self.keep_every is not None and self.keep_every <= 0:
             raise ValueError(f"train.keep_every={self.keep_every} must be positive (or null: keep only the last checkpoint)")
 
@@ -232,7 +239,7 @@ class BCTrainer:
         self.optimizer = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.scheduler = paper_schedule(self.optimizer, cfg)
         self.buffer = buffer if buffer is not None else ReplayBuffer(
-            storage=TensorStorage(dataset.data), sampler=RandomSampler(), batch_size=cfg.batch_size
+            storage=TensorStorage(dataset.data), sampler=self._demo_sampler(dataset), batch_size=cfg.batch_size
         )
         self.ema = None
         if cfg.ema_decay:
@@ -246,6 +253,15 @@ class BCTrainer:
         self.step = 0
         self.history: list[dict] = []
         self.generator = torch.Generator().manual_seed(seed)
+
+    def _demo_sampler(self, dataset: DemoDataset):
+        """Uniform over the demo rows, or (``first_steps_share``) the rows of each demo's first steps
+        drawn with that share: where only the instruction says which way to go (the colour suite)."""
+        if not self.cfg.first_steps_share:
+            return RandomSampler()
+        if "step" not in dataset.data.keys():
+            raise ValueError("train.first_steps_share needs each row's step in its demo (the demo caches' 'step'); these rows have none")
+        return WeightedSampler(first_steps_weights(dataset.data["step"], self.cfg.first_steps, self.cfg.first_steps_share))
 
     # -- checkpoints ------------------------------------------------------------------------------
 

@@ -18,6 +18,11 @@ def attention():
 
 
 @pytest.fixture(scope="module")
+def probe():
+    return load_benchmark("grounding_probe")
+
+
+@pytest.fixture(scope="module")
 def following():
     return load_benchmark("instruction_following")
 
@@ -73,3 +78,24 @@ class TestPointing:
         out = following.summarise([(1.0, 0.5), (0.0, -0.1)], [0.2, 0.4])
         assert out == {"top1": 0.5, "cosine": pytest.approx(0.2), "change": pytest.approx(0.3), "pairs": 2}
         assert following.summarise([(1.0, 1.0)], [])["change"] is None
+
+
+class TestGroundingProbe:
+    def test_keeps_the_first_steps_rows_only(self, probe):
+        from tensordict import TensorDict
+
+        from crl.data.dataset import DemoDataset
+
+        data = TensorDict({"step": torch.tensor([0, 4, 8, 0, 4]), "episode": torch.tensor([0, 0, 0, 1, 1])}, batch_size=[5])
+        dataset = DemoDataset(data=data, instruction="a", stats={}, seeds=[0, 1], instructions=["a", "b"])
+        assert probe.first_rows(dataset, 1).data["episode"].tolist() == [0, 1]
+        assert probe.first_rows(dataset, 5).data["step"].tolist() == [0, 4, 0, 4]
+        assert probe.first_rows(dataset, 1).instructions == ["a", "b"]  # the rows' instruction ids stay valid
+        with pytest.raises(ValueError, match="--first-steps=0 keeps no row"):
+            probe.first_rows(dataset, 0)
+
+    def test_the_other_instruction_is_another_pick_task_in_the_same_phrasing(self, probe):
+        # the suite lists each task's phrasings together: red 0, 1; green 2, 3; blue 4, 5; yellow 6, 7
+        assert [probe.other_task_phrasing(i, 8) for i in range(8)] == [2, 3, 4, 5, 6, 7, 0, 1]
+        with pytest.raises(ValueError, match="7 instructions do not split evenly"):
+            probe.other_task_phrasing(0, 7)
