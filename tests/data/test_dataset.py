@@ -149,10 +149,10 @@ class TestBuildDemoDataset:
             assert DemoDatasetSpec(**{**SMOKE_DEMOS, **change}).key != base.key, change
 
     def test_cache_keys_predate_sources(self):
-        """Adding data.source (and data.expert_noise) kept the name of every motion-planner cache built before it (here: session 5's)."""
+        """Adding data.source (and data.expert_noise, data.expert_detour) kept the name of every motion-planner cache built before it (here: session 5's)."""
         spec = DemoDatasetSpec(task="PickCube", num_demos=400, image_size=64, frame_stride=4, source="planner")
         assert spec.source == "planner" and spec.key == "PickCube-400demos-64px-s4-" + spec.key.rsplit("-", 1)[1]
-        fields = {k: v for k, v in __import__("dataclasses").asdict(spec).items() if k not in ("source", "expert_noise")}
+        fields = {k: v for k, v in __import__("dataclasses").asdict(spec).items() if k not in ("source", "expert_noise", "expert_detour")}
         import hashlib
 
         assert spec.key.endswith(hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:10])
