@@ -2,6 +2,7 @@
 
     python benchmarks/grounding_probe.py [--steps 1500] [--first-steps 1] [--set compressor=none ...]
         [--scenes 40] [--output outputs/benchmarks/grounding_probe.json]
+    python benchmarks/grounding_probe.py --checkpoint runs/bc/<run> [--set data.num_demos=2400]   # measure a trained policy
 
 In a whole demo the instruction matters only until the arm's heading shows which cube it is going to
 (a few frames of ~8), so a policy trained on whole demos can fit most rows while ignoring it (the suite's
@@ -39,7 +40,8 @@ from crl import keys  # noqa: E402
 from crl.data.dataset import DemoDataset  # noqa: E402
 from crl.io import write_text_atomic  # noqa: E402
 from crl.modules.factory import policy_from_config  # noqa: E402
-from crl.pipeline import check_config, load_demos, train_config  # noqa: E402
+from crl.modules import CompressorVLAPolicy  # noqa: E402
+from crl.pipeline import check_config, load_demos, resolve_policy_dir, train_config  # noqa: E402
 from crl.trainer import BCTrainer  # noqa: E402
 from instruction_following import PICK_TASKS, measure_policy  # noqa: E402
 
@@ -63,10 +65,10 @@ def other_task_phrasing(index: int, num_instructions: int) -> int:
 
 
 @torch.no_grad()
-def instruction_loss(trainer: BCTrainer, dataset: DemoDataset, batch_size: int = 256) -> dict:
+def instruction_loss(policy, dataset: DemoDataset, batch_size: int = 256) -> dict:
     """The L1 loss (normalised chunks) of every row under its own instruction, and under the next pick
     instruction in turn (same frame and state): the gap is what the instruction is worth to the policy."""
-    policy = trainer.policy.eval()
+    policy.eval()
     names = dataset.instructions
     totals = {"own": 0.0, "other": 0.0}
     for start in range(0, dataset.data.shape[0], batch_size):
@@ -79,7 +81,6 @@ def instruction_loss(trainer: BCTrainer, dataset: DemoDataset, batch_size: int =
             pred = policy.model(images, batch[keys.STATE_KEY], [names[i] for i in ids])
             per_row = ((pred - target).abs() * valid).mean(-1).sum(-1) / valid[..., 0].sum(-1).clamp_min(1)  # as ChunkBCLoss: unpadded steps
             totals[which] += float(per_row.sum())
-    policy.train()
     return {k: v / dataset.data.shape[0] for k, v in totals.items()}
 
 
@@ -88,6 +89,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--first-steps", type=int, default=1, help="train on the rows of each demo's first N steps")
     parser.add_argument("--set", nargs="*", default=[], help="Hydra overrides of configs/bc.yaml (e.g. compressor=none)")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="measure this trained policy (a run or policy directory) on the first frames instead of training one")
     parser.add_argument("--scenes", type=int, default=40)
     parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/grounding_probe.json"))
     args = parser.parse_args()
@@ -103,26 +106,31 @@ def main() -> None:
     spec, dataset = load_demos(cfg)
     rows = first_rows(dataset, args.first_steps)
     data_s = time.perf_counter() - started
-    policy = policy_from_config(cfg.model, cfg.compressor, action_dim=rows.data[keys.ACTION_CHUNK_KEY].shape[-1],
-                                proprio_dim=rows.data[keys.STATE_KEY].shape[-1], cameras=list(spec.cameras),
-                                camera_views=spec.camera_views, proprio=rows.meta.get("proprio"))
-    with tempfile.TemporaryDirectory(prefix="grounding-probe-") as run_dir:
-        trainer = BCTrainer(policy, rows, dataclasses.replace(train_config(cfg), checkpoint_every=args.steps + 1),
-                            run_dir=run_dir, task=cfg.env.id, tasks=PICK_TASKS, seed=cfg.seed)
-        tick = time.perf_counter()
-        trainer.run(save_at_end=False)
-        train_s = time.perf_counter() - tick
-    losses = [r["loss_bc"] for r in trainer.history if "loss_bc" in r]
+    if args.checkpoint is not None:  # a trained policy: measured, not trained
+        policy, losses, train_s = CompressorVLAPolicy.from_pretrained(resolve_policy_dir(args.checkpoint)), [], 0.0
+    else:
+        policy = policy_from_config(cfg.model, cfg.compressor, action_dim=rows.data[keys.ACTION_CHUNK_KEY].shape[-1],
+                                    proprio_dim=rows.data[keys.STATE_KEY].shape[-1], cameras=list(spec.cameras),
+                                    camera_views=spec.camera_views, proprio=rows.meta.get("proprio"))
+        with tempfile.TemporaryDirectory(prefix="grounding-probe-") as run_dir:
+            trainer = BCTrainer(policy, rows, dataclasses.replace(train_config(cfg), checkpoint_every=args.steps + 1),
+                                run_dir=run_dir, task=cfg.env.id, tasks=PICK_TASKS, seed=cfg.seed)
+            tick = time.perf_counter()
+            trainer.run(save_at_end=False)
+            train_s = time.perf_counter() - tick
+        losses = [r["loss_bc"] for r in trainer.history if "loss_bc" in r]
     torch.set_grad_enabled(False)
-    gap = instruction_loss(trainer, rows)
-    policy = trainer.policy.eval()
+    policy = policy.eval()
+    gap = instruction_loss(policy, rows)
     seen, held_out = measure_policy(policy, args.scenes, "train", seed_base=0), measure_policy(policy, args.scenes, "train")
-    row = {"overrides": args.set, "variant": cfg.compressor.variant, "steps": args.steps, "first_steps": args.first_steps,
+    row = {"checkpoint": str(args.checkpoint) if args.checkpoint else None, "overrides": args.set,
+           "variant": policy.config.compressor.variant, "steps": None if args.checkpoint else args.steps, "first_steps": args.first_steps,
            "rows": rows.data.shape[0], "loss_first_last": [losses[0], losses[-1]] if losses else None,
            "loss_own_instruction": gap["own"], "loss_other_instruction": gap["other"],
            "demo_scenes": seen, "held_out_scenes": held_out, "wall_s": {"data": data_s, "train": train_s}}
-    print(f"\n{row['rows']} rows (the first {args.first_steps} step(s) of each demo; {len(dataset.seeds)} scenes), {args.steps} steps, "
-          f"{' '.join(args.set) or 'defaults'}: loss {row['loss_first_last'][0]:.3f} -> {row['loss_first_last'][1]:.3f}")
+    trained = f"loss {losses[0]:.3f} -> {losses[-1]:.3f}" if losses else f"the policy {args.checkpoint}"
+    print(f"\n{row['rows']} rows (the first {args.first_steps} step(s) of each demo; {len(dataset.seeds)} scenes), "
+          f"{'measured' if args.checkpoint else f'{args.steps} steps'}, {' '.join(args.set) or 'defaults'}: {trained}")
     print(f"loss with its own instruction {gap['own']:.3f}, with another pick instruction {gap['other']:.3f}")
     print(f"top-1 (chance 25%): demo scenes {seen['top1']:.0%} (change {seen['change']:.3f}), "
           f"held-out scenes {held_out['top1']:.0%} (change {held_out['change']:.3f}); train {train_s / 60:.1f} min")
