@@ -39,8 +39,8 @@ from hydra import compose, initialize_config_dir  # noqa: E402
 from crl import keys  # noqa: E402
 from crl.data.dataset import DemoDataset  # noqa: E402
 from crl.io import write_text_atomic  # noqa: E402
-from crl.modules.factory import policy_from_config  # noqa: E402
 from crl.modules import CompressorVLAPolicy  # noqa: E402
+from crl.modules.factory import policy_from_config  # noqa: E402
 from crl.pipeline import check_config, load_demos, resolve_policy_dir, train_config  # noqa: E402
 from crl.trainer import BCTrainer  # noqa: E402
 from instruction_following import PICK_TASKS, measure_policy  # noqa: E402
@@ -67,17 +67,17 @@ def other_task_phrasing(index: int, num_instructions: int) -> int:
 @torch.no_grad()
 def instruction_loss(policy, dataset: DemoDataset, batch_size: int = 256) -> dict:
     """The L1 loss (normalised chunks) of every row under its own instruction, and under the next pick
-    instruction in turn (same frame and state): the gap is what the instruction is worth to the policy."""
-    policy.eval()
+    instruction in turn (same frame and state): the gap is what the instruction is worth to the policy
+    (in eval mode)."""
     names = dataset.instructions
     totals = {"own": 0.0, "other": 0.0}
     for start in range(0, dataset.data.shape[0], batch_size):
         batch = dataset.data[start : start + batch_size]
         target = policy.model.normalise_actions(batch[keys.ACTION_CHUNK_KEY])
         valid = (~batch["action_is_pad"]).unsqueeze(-1).float()
+        images = {cam: batch["observation", "image", cam] for cam in policy.config.cameras}
         own = batch[keys.INSTRUCTION_ID_KEY].tolist()
         for which, ids in (("own", own), ("other", [other_task_phrasing(i, len(names)) for i in own])):
-            images = {cam: batch["observation", "image", cam] for cam in policy.config.cameras}
             pred = policy.model(images, batch[keys.STATE_KEY], [names[i] for i in ids])
             per_row = ((pred - target).abs() * valid).mean(-1).sum(-1) / valid[..., 0].sum(-1).clamp_min(1)  # as ChunkBCLoss: unpadded steps
             totals[which] += float(per_row.sum())

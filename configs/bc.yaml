@@ -44,8 +44,9 @@ train:
   eval_episodes: 10
   checkpoint_every: 500
   first_steps_share: 0.0 # > 0: this share of each batch (in expectation) from the rows of each demo's first
-  first_steps: 4         # train.first_steps steps (frames every 4 steps: the first frame), where only the instruction
-                         # says which cube to go to (the colour suite); 0: every row equally likely
+                         # train.first_steps steps, where only the instruction says which cube to go to (the colour
+                         # suite); 0: every row equally likely
+  first_steps: 4         # with frames every 4 steps (data.frame_stride): each demo's first frame
   keep_every: null       # N: also keep the policy of every N-th step in <checkpoint_dir>/steps/step-<N>/ (to measure a run along its way)
   replan_interval: null  # null: execute whole chunks (8 of 8 beat 4 of 8 for the reference policy)
   precision: fp32        # or bf16: autocast (the 7B config on a GPU); weights and optimizer state stay fp32

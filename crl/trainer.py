@@ -432,7 +432,7 @@ class BCTrainer:
     def keep_policy(self) -> Path | None:
         """Write the policy evaluation would run (the moving average where there is one) to
         :meth:`kept_policy_dir`, atomically, for measuring a run along its way (a policy directory:
-        ``from_pretrained``, ``rollout_eval.py policy=...`` and the benchmarks read it). Under
+        ``from_pretrained``, ``rollout_eval.py checkpoint=...`` and the benchmarks read it). Under
         ``fsdp`` a collective; rank 0 writes."""
         policy = self.evaluation_policy()
         if policy is None:

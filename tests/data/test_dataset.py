@@ -1,6 +1,7 @@
 """Demos from ManiSkill's motion planner (converted) or crl's expert, rendered into a cached TensorDict dataset."""
 
 import json
+from contextlib import contextmanager
 
 import h5py
 import pytest
@@ -197,20 +198,30 @@ class TestExpertDemos:
         assert DemoDatasetSpec(task="PegInsertionSide", num_demos=1, image_size=64, control_mode="pd_ee_delta_pos").source == "planner"
 
 
+@contextmanager
+def maniskill_env(env_id: str, **kwargs):
+    """A raw ManiSkill env on the CPU simulator (crl's own tasks registered), closed afterwards."""
+    import gymnasium as gym
+
+    from crl.envs.registered import register_tasks
+    from crl.envs.vulkan import configure_vulkan
+
+    configure_vulkan()
+    register_tasks()
+    env = gym.make(env_id, sim_backend="physx_cpu", render_backend="cpu", **kwargs)
+    try:
+        yield env
+    finally:
+        env.close()
+
+
 class TestExpertNoise:
     """``data.expert_noise`` (DART): the env executes the expert's action plus noise; the file records the action as given."""
 
     def test_noise_moves_the_arms_never_the_grippers_and_repeats_with_the_seed(self):
-        import gymnasium as gym
-
         from crl.data.demos import execution_noise
-        from crl.envs.registered import register_tasks
-        from crl.envs.vulkan import configure_vulkan
 
-        configure_vulkan()
-        register_tasks()
-        env = gym.make("PickCube-v1", obs_mode="state", control_mode="pd_ee_delta_pos", sim_backend="physx_cpu", render_backend="cpu")
-        try:
+        with maniskill_env("PickCube-v1", obs_mode="state", control_mode="pd_ee_delta_pos") as env:
             noisy = execution_noise(env, 0.5)
             noisy.generator.manual_seed(3)
             first = noisy.action(torch.zeros(4))
@@ -225,8 +236,6 @@ class TestExpertNoise:
             assert [bool(brief.action(torch.zeros(4)).any()) for _ in range(3)] == [True, True, False]
             brief.reset(seed=0)
             assert brief.action(torch.zeros(4)).any()  # counted per episode
-        finally:
-            env.close()
 
     def test_noise_is_refused_where_it_cannot_apply(self):
         with pytest.raises(ValueError, match=r"data.expert_noise=0.2: a standard deviation >= 0 for data.source=expert .*data.source=planner"):
@@ -240,17 +249,10 @@ class TestExpertDetour:
     """``data.expert_detour``: the first k steps reach toward a cube the task does not name; the file records the expert's action."""
 
     def test_the_arm_heads_for_another_cube_then_the_expert_recovers(self):
-        import gymnasium as gym
-
         from crl.data.demos import execution_detour
-        from crl.envs.registered import register_tasks
-        from crl.envs.vulkan import configure_vulkan
         from crl.experts import make_expert
 
-        configure_vulkan()
-        register_tasks()
-        env = gym.make("PickRedCube-v2", obs_mode="state_dict", control_mode="pd_ee_delta_pos", sim_backend="physx_cpu", render_backend="cpu")
-        try:
+        with maniskill_env("PickRedCube-v2", obs_mode="state_dict", control_mode="pd_ee_delta_pos") as env:
             detour, expert = execution_detour(env, 8), make_expert("PickRedCube-v2")
             drawn, solved = [], 0
             for seed in range(4):
@@ -279,14 +281,9 @@ class TestExpertDetour:
             detour.generator.manual_seed(0)
             detour.reset(seed=0)
             assert (detour.steps, detour.decoy.name) == drawn[0]  # and repeats with it
-        finally:
-            env.close()
-        with pytest.raises(ValueError, match=r"data.expert_detour needs a scene with cubes the task does not name .*PickCube-v1"):
-            plain = gym.make("PickCube-v1", obs_mode="state", sim_backend="physx_cpu", render_backend="cpu")
-            try:
+        with maniskill_env("PickCube-v1", obs_mode="state") as plain:
+            with pytest.raises(ValueError, match=r"data.expert_detour needs a scene with cubes the task does not name .*PickCube-v1"):
                 execution_detour(plain, 4)
-            finally:
-                plain.close()
 
     def test_detours_are_refused_where_they_cannot_apply(self):
         with pytest.raises(ValueError, match=r"data.expert_detour=4: .*here PickCube with data.source=expert"):
