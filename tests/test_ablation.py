@@ -18,6 +18,9 @@ def test_bad_arguments_before_any_work(benchmark, tmp_path, capsys):
     assert "--variants ['nope']: expected some of" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         benchmark.main(["--steps", "0", "--runs", str(tmp_path / "runs")])
+    with pytest.raises(SystemExit):  # the rows set the compressor: a shared override of it would make every row one variant
+        benchmark.main(["--set", "compressor=none", "--runs", str(tmp_path / "runs")])
+    assert "--set ['compressor=none']: expected KEY=VALUE overrides of the shared budget" in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
 
 
@@ -44,10 +47,12 @@ def test_another_budget_never_reuses_rows(benchmark):
     import json
     from argparse import Namespace
 
-    budget = dict(suite="ColorSuite", tasks=None, demos=1, steps=4, episodes=50, train_eval_episodes=0, seed=0, text_encoder=None)
+    budget = dict(suite="ColorSuite", tasks=None, demos=1, steps=4, episodes=50, train_eval_episodes=0, seed=0, text_encoder=None,
+                  set=[])
     assert benchmark.budget_key(Namespace(**budget)) == benchmark.budget_key(Namespace(**budget))
-    # rows measured before --text-encoder existed keep their directory: no text_encoder field in the hash
-    before = {k: v for k, v in budget.items() if k != "text_encoder"}
+    # rows measured before --text-encoder and --set existed keep their directory: neither field in the hash
+    before = {k: v for k, v in budget.items() if k not in ("text_encoder", "set")}
     assert benchmark.budget_key(Namespace(**budget)) == hashlib.sha1(json.dumps(before, sort_keys=True).encode()).hexdigest()[:8]
-    for change in (dict(steps=5), dict(demos=2), dict(tasks=["PickBlueCube"]), dict(seed=1), dict(text_encoder="all-minilm-l6-v2")):
+    for change in (dict(steps=5), dict(demos=2), dict(tasks=["PickBlueCube"]), dict(seed=1), dict(text_encoder="all-minilm-l6-v2"),
+                   dict(set=["train.first_steps_share=0.5"])):
         assert benchmark.budget_key(Namespace(**{**budget, **change})) != benchmark.budget_key(Namespace(**budget)), change
