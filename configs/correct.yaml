@@ -23,7 +23,8 @@ correct:
   warmup_steps: 0         # linear from 10% of lr over round 1's first steps (a fresh optimizer); 0: none
   ema_decay: ${train.ema_decay}  # > 0: each round evaluates and publishes a moving average of the weights
                          # (collection runs the iterate); the BC run's setting unless given
-  collectors: 1           # simulator processes per round (TorchRL MultiSyncCollector when > 1; ~1.2 GB each)
+  collectors: 1           # simulator processes per round and task (TorchRL MultiSyncCollector when > 1; ~1.2 GB each;
+                          # a suite keeps tasks x collectors of them)
   collector: local        # local: the collectors run in this job; distributed: TorchRL's DistributedCollector, one
                           # worker per collector, in its own torch.distributed group (not under torchrun)
   launcher: mp            # distributed workers: mp (processes on this machine) or submitit (SLURM jobs on other nodes)

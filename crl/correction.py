@@ -58,14 +58,15 @@ from tqdm import tqdm
 from crl import keys
 from crl.data.dataset import DemoDataset, instruction_ids
 from crl.distributed import Distributed
-from crl.envs import ManiSkillEnv
+from crl.envs import ManiSkillEnv, get_task
+from crl.envs.tasks import get_suite
 from crl.evaluation import format_rates, policy_env_kwargs
 from crl.experts import ExpertLabels, ExpertMixer
 from crl.modules.policy import instruction_list
 from crl.objectives import ChunkBCLoss
 from crl.trainer import BCTrainer, TrainConfig
 
-__all__ = ["CorrectionConfig", "DemoAndCorrectionReplay", "correction_rows", "row_instructions", "encode_rows", "make_correction_env",
+__all__ = ["CorrectionConfig", "DemoAndCorrectionReplay", "correction_rows", "row_instructions", "collection_phrasings", "encode_rows", "make_correction_env",
            "correction_env_factory", "make_correction_collector", "DAgger",
            "REPLAY_MODES"]
 
@@ -78,6 +79,9 @@ DISTRIBUTED_UNDER_TORCHRUN = (
     "correct.collector=distributed: TorchRL's DistributedCollector makes its own torch.distributed group (this process and its "
     "collector workers), which cannot coexist with torchrun's training group in the same process; run correct.py as one "
     "process (the workers collect elsewhere), or correct.collector=local under torchrun (each rank collects its own share)")
+DISTRIBUTED_ONE_INSTRUCTION = (
+    "correct.collector=distributed sends the workers' rows as tensors, without their instruction (the buffer takes the "
+    "task's one instruction); {task} is collected under the phrasings {instructions}: use correct.collector=local")
 FSDP_REFUSED = ("train.strategy=fsdp: the correction rounds evaluate and checkpoint on rank 0 alone, which a sharded policy "
                 "cannot do; run them with train.strategy=ddp (the BC stage can be sharded: scripts/bc.py, then init=)")
 
@@ -140,17 +144,26 @@ class CorrectionConfig:
 
         return cls(**OmegaConf.to_container(cfg.correct, resolve=True), capacity=cfg.buffer.capacity, seed=cfg.seed)
 
-    def check_processes(self, world_size: int, strategy: str) -> None:
-        """Refuse what a job of ``world_size`` torchrun processes cannot run: fsdp (see
-        :data:`FSDP_REFUSED`), or a round that does not split evenly over every process's collectors."""
+    def check_processes(self, world_size: int, strategy: str, tasks: Sequence[str] = ()) -> None:
+        """Refuse what a job of ``world_size`` torchrun processes collecting ``tasks`` (a suite's, or one)
+        cannot run: fsdp (see :data:`FSDP_REFUSED`), a round that does not split evenly over every
+        process's collectors (one set of ``collectors`` per task), or the distributed collector for rows
+        whose instruction varies (several tasks, or a task's several phrasings: it ships tensors only)."""
         if world_size > 1 and strategy == "fsdp":
             raise ValueError(FSDP_REFUSED)
         if world_size > 1 and self.collector == "distributed":
             raise ValueError(DISTRIBUTED_UNDER_TORCHRUN)
-        shares = self.collectors * world_size
+        if self.frames_per_round and self.collector == "distributed":
+            if len(tasks) > 1:
+                raise ValueError(f"correct.collector=distributed collects one task, not {list(tasks)}: use correct.collector=local "
+                                 "(one collector per task)")
+            for name in tasks:
+                if len(get_task(name).instructions) > 1:  # the phrasings its demos carry and its episodes take in turn
+                    raise ValueError(DISTRIBUTED_ONE_INSTRUCTION.format(task=name, instructions=list(get_task(name).instructions)))
+        shares = self.collectors * world_size * max(1, len(tasks))
         if self.frames_per_round % shares:
             raise ValueError(f"correct.frames_per_round={self.frames_per_round} must be divisible by correct.collectors={self.collectors} "
-                             f"x {world_size} processes = {shares}")
+                             f"x {world_size} processes" + (f" x {len(tasks)} tasks" if len(tasks) > 1 else "") + f" = {shares}")
 
     def beta_at(self, round_: int) -> float:
         return self.beta * self.beta_decay**round_
@@ -248,21 +261,34 @@ def encode_rows(policy, rows: TensorDictBase, instructions: str | Sequence[str],
     return torch.cat(parts)
 
 
+def collection_phrasings(task: str, instructions: Sequence[str]) -> tuple[str, ...] | None:
+    """The phrasings a task's correction episodes take in turn: its training phrasings that the demos
+    carry (``instructions``, the dataset's list), so that every collected row has an instruction the
+    policy was trained on; ``None`` (the env's own instruction) where the demos carry none of them,
+    which :func:`correction_rows` then refuses, naming it."""
+    phrasings = tuple(text for text in get_task(task).phrasings("train") if text in instructions)
+    return phrasings or None
+
+
 def row_bytes(rows: TensorDictBase) -> int:
     """Bytes one row of ``rows`` occupies in a buffer (every tensor entry)."""
     return sum(t[0].numel() * t.element_size() for t in rows.values(True, True))
 
 
-def make_correction_env(task: str, policy, env_kwargs: dict | None = None) -> TransformedEnv:
+def make_correction_env(task: str, policy, env_kwargs: dict | None = None, *, instructions: Sequence[str] | None = None) -> TransformedEnv:
     """The task's env as the policy sees it (cameras, views, proprio), with ``InitTracker`` and the
-    expert's labels on every observation."""
-    return correction_env_factory(task, policy, env_kwargs)()
+    expert's labels on every observation; ``instructions``: the phrasings its episodes take in turn
+    (``None``: the task's instruction)."""
+    return correction_env_factory(task, policy, env_kwargs, instructions=instructions)()
 
 
-def correction_env_factory(task: str, policy, env_kwargs: dict | None = None, *, seed: int | None = None) -> partial:
+def correction_env_factory(task: str, policy, env_kwargs: dict | None = None, *, seed: int | None = None,
+                           instructions: Sequence[str] | None = None) -> partial:
     """A picklable ``() -> env`` of :func:`make_correction_env`: what a collector worker process builds
     (seeded with ``seed`` when given, before its first reset)."""
     kwargs = dict(image_size=policy.config.vision.image_size, cameras=list(policy.config.cameras), **policy_env_kwargs(policy, env_kwargs))
+    if instructions is not None:
+        kwargs["instruction"] = list(instructions)
     return partial(_correction_env, task, policy.config.chunk_size, kwargs, seed)
 
 
@@ -275,7 +301,7 @@ def _correction_env(task: str, chunk_size: int, kwargs: dict, seed: int | None =
 
 def make_correction_collector(task: str, policy, actor, env_kwargs: dict | None = None, *, frames_per_batch: int,
                               total_frames: int, collectors: int = 1, seed: int = 0, backend: str = "local",
-                              launcher: str = "mp", slurm: dict | None = None):
+                              launcher: str = "mp", slurm: dict | None = None, instructions: Sequence[str] | None = None):
     """TorchRL's ``Collector`` over one correction env, or its ``MultiSyncCollector`` over
     ``collectors`` of them, one simulator (and labeller) per spawned process; with
     ``backend="distributed"``, TorchRL's ``DistributedCollector`` over ``collectors`` workers.
@@ -293,11 +319,16 @@ def make_correction_collector(task: str, policy, actor, env_kwargs: dict | None 
     ``"submitit"`` as SLURM jobs on other nodes (``slurm``: the submitit executor's parameters,
     over TorchRL's defaults: partition ``train``, 32 CPUs, 10 minutes). Its rows travel as
     tensors: the instruction string is not sent, and every worker's env carries the task's one
-    instruction, which the receiving buffer already holds. It first runs one batch in this
-    process to learn the layout (TorchRL builds its receive buffer so), then closes that env.
+    instruction, which the receiving buffer already holds (so it refuses several ``instructions``).
+    It first runs one batch in this process to learn the layout (TorchRL builds its receive buffer
+    so), then closes that env.
+
+    ``instructions``: the phrasings the envs' episodes take in turn (``None``: the task's instruction).
     """
+    if backend == "distributed" and instructions is not None and len(instructions) > 1:
+        raise ValueError(DISTRIBUTED_ONE_INSTRUCTION.format(task=task, instructions=list(instructions)))
     if collectors == 1 and backend == "local":
-        env = make_correction_env(task, policy, env_kwargs)
+        env = make_correction_env(task, policy, env_kwargs, instructions=instructions)
         env.set_seed(seed)
         return Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=total_frames)
     # Tensors (the actor) reach the spawned workers through shared memory. With torch's default
@@ -310,12 +341,17 @@ def make_correction_collector(task: str, policy, actor, env_kwargs: dict | None 
         from torchrl.collectors.distributed import DistributedCollector
 
         # each worker's env seeded where it is built, before its collector's first reset, from its own block of seeds
-        factories = [correction_env_factory(task, policy, env_kwargs, seed=seed + WORKER_SEED_STRIDE * i) for i in range(collectors)]
+        factories = [correction_env_factory(task, policy, env_kwargs, seed=seed + WORKER_SEED_STRIDE * i, instructions=instructions)
+                     for i in range(collectors)]
         return DistributedCollector(factories, actor, frames_per_batch=frames_per_batch, total_frames=total_frames, sync=True,
                                     launcher=launcher, backend="gloo", slurm_kwargs=slurm or None)
-    collector = MultiSyncCollector([correction_env_factory(task, policy, env_kwargs)] * collectors, actor,
+    # use_buffers=False: every batch travels whole. With TorchRL's shared buffers (the default for static specs) only
+    # the tensors are refreshed after the first batch, and each row's instruction, a Python string, kept the first
+    # batch's: wrong from the second batch on once episodes take several phrasings in turn
+    collector = MultiSyncCollector([correction_env_factory(task, policy, env_kwargs, instructions=instructions)] * collectors, actor,
                                    frames_per_batch=frames_per_batch, total_frames=total_frames, cat_results="stack",
-                                   num_threads=torch.get_num_threads(), num_sub_threads=1)  # keep the trainer's threads
+                                   num_threads=torch.get_num_threads(), num_sub_threads=1,  # keep the trainer's threads
+                                   use_buffers=False)
     collector.set_seed(seed)
     return collector
 
@@ -330,7 +366,12 @@ class DAgger:
         train_cfg: optimisation settings (batch, weight decay, clip, augmentation); its ``lr`` and
             schedule are replaced by ``cfg.lr``, constant.
         run_dir: checkpoints, the buffer, ``rounds.csv`` and ``correction_curve.png``.
+        task: the run's task or suite (its checkpoints are refused by another's run).
         evaluate: ``evaluate(policy, episodes) -> dict`` (``success_rate``, ``subgoal_rates``): on held-out seeds.
+        tasks: the tasks collected and labelled (``None``: ``task`` alone); a suite's: each round's frames
+            are split evenly over them, one collector per task, every task's episodes taking in turn
+            the training phrasings its demos carry, from the same seeds (so the tasks share their scenes,
+            as a suite's demos do).
         replay: ``"images"`` or ``"tokens"`` (see the module docstring).
         dist: this process's place in a ``torchrun`` job (see the module docstring).
 
@@ -341,16 +382,20 @@ class DAgger:
     """
 
     def __init__(self, policy, dataset: DemoDataset, cfg: CorrectionConfig, train_cfg: TrainConfig, *, run_dir, task: str,
-                 evaluate, logger=None, env_kwargs: dict | None = None, replay: str = "images", device: torch.device | str = "cpu",
-                 dist: Distributed | None = None):
+                 evaluate, tasks: Sequence[str] | None = None, logger=None, env_kwargs: dict | None = None, replay: str = "images",
+                 device: torch.device | str = "cpu", dist: Distributed | None = None):
         if replay not in REPLAY_MODES:
             raise ValueError(f"replay={replay!r}; expected one of {list(REPLAY_MODES)}")
         self.dist = dist or Distributed()
-        cfg.check_processes(self.dist.world_size, train_cfg.strategy)
+        self.tasks = tuple(tasks) if tasks is not None else get_suite(task)  # a task: itself alone
+        cfg.check_processes(self.dist.world_size, train_cfg.strategy, self.tasks)
         self.policy, self.cfg, self.task, self.evaluate_fn, self.mode = policy, cfg, task, evaluate, replay
         self.instructions = dataset.instructions
         self.run_dir = Path(run_dir)
         self.env_kwargs = env_kwargs or {}
+        # an instruction given in env_kwargs is every episode's (correction_rows checks the demos carry it)
+        self.phrasings = {name: None if "instruction" in self.env_kwargs else collection_phrasings(name, self.instructions)
+                          for name in self.tasks}
         if replay == "tokens":  # the encoder is frozen (below): the tokens of a row never go stale
             demos = encode_rows(policy, dataset.data, dataset.instructions)
             scratch = self.run_dir / TOKEN_DIR / (f"rank{self.dist.rank}" if self.dist.enabled else "")
@@ -369,7 +414,7 @@ class DAgger:
                                    # > 0: the average is what the rounds evaluate and publish; the iterate collects and trains
                                    "ema_decay": cfg.ema_decay})
         tokens = replay == "tokens"
-        self.trainer = BCTrainer(policy, dataset, train_cfg, run_dir=self.run_dir, task=task, seed=cfg.seed, logger=logger,
+        self.trainer = BCTrainer(policy, dataset, train_cfg, run_dir=self.run_dir, task=task, tasks=tasks, seed=cfg.seed, logger=logger,
                                  buffer=self.replay, normalise=False, loss=ChunkBCLoss(policy.decoder) if tokens else None,
                                  frozen=policy.encoder if tokens else None, device=device, dist=self.dist)
         self.trainer.checkpoint_extras = self._save_round
@@ -414,33 +459,37 @@ class DAgger:
         # this round's beta from the start: the workers of a multi-process collector get the actor as it is now
         mixer = ExpertMixer(self.cfg.beta_at(self.round), seed=self.cfg.seed + self.round + 1000 * rank)
         actor = ExpertMixer.chunked_actor(self.policy, mixer, self.trainer.cfg.replan_interval)
-        # correction seeds: from 0 up, far below the evaluation's; each rank starts its own sequence
-        share = self.cfg.frames_per_round // world
+        # correction seeds: from 0 up, far below the evaluation's; each rank starts its own sequence; a suite's
+        # tasks the same one (their scenes paired, as the demos' are)
+        share = self.cfg.frames_per_round // world // len(self.tasks)
         # frames_per_round=0: no collector, every round trains on the demos alone (the same steps, rate and
         # evaluations as a correction run: what continued training does without correction data)
-        collector = make_correction_collector(self.task, self.policy, actor, self.env_kwargs, frames_per_batch=share,
-                                              total_frames=share * (self.cfg.rounds - self.round),
-                                              collectors=self.cfg.collectors, backend=self.cfg.collector,
-                                              launcher=self.cfg.launcher, slurm=self.cfg.slurm,
-                                              seed=self.cfg.seed + 1000 * self.round + rank) if share else None
+        collectors = [make_correction_collector(name, self.policy, actor, self.env_kwargs, frames_per_batch=share,
+                                                total_frames=share * (self.cfg.rounds - self.round),
+                                                collectors=self.cfg.collectors, backend=self.cfg.collector,
+                                                launcher=self.cfg.launcher, slurm=self.cfg.slurm,
+                                                seed=self.cfg.seed + 1000 * self.round + rank, instructions=self.phrasings[name])
+                      for name in self.tasks] if share else []
         try:
-            batches = iter(collector) if collector is not None else None
+            iterators = [iter(collector) for collector in collectors]
             while self.round < self.cfg.rounds:
                 mixer.beta = self.cfg.beta_at(self.round)
                 self.policy.eval()
                 start = time.perf_counter()
                 collected, expert_share = 0, 0.0
-                if collector is not None:
+                if collectors:
                     if self.cfg.collectors > 1 or self.cfg.collector == "distributed":  # the workers' copies: this round's weights and beta
-                        collector.update_policy_weights_()
-                    batch = next(batches)
-                    rows = correction_rows(batch, self.policy.config.cameras, self.instructions)
+                        for collector in collectors:
+                            collector.update_policy_weights_()
+                    batches = [next(iterator) for iterator in iterators]  # each task's share, in turn
+                    rows = torch.cat([correction_rows(batch, self.policy.config.cameras, self.instructions) for batch in batches])
                     if self.mode == "tokens":
                         rows = encode_rows(self.policy, rows, self.instructions)
                     rows = self.dist.gather(rows)  # every rank's share, in rank order, on every rank
                     self.replay.extend(rows)
                     collected = rows.shape[0]
-                    expert_share = self.dist.mean(float(batch.get(keys.EXPERT_ACTED_KEY).float().mean()))
+                    acted = torch.cat([batch.get(keys.EXPERT_ACTED_KEY).reshape(-1).float() for batch in batches])
+                    expert_share = self.dist.mean(float(acted.mean()))
                 collect_s = time.perf_counter() - start
                 self.round += 1
                 start = time.perf_counter()
@@ -451,7 +500,7 @@ class DAgger:
                 if self.dist.is_main:  # the round, atomically: policy, optimizer, RNG, buffer, records
                     self.trainer.save_checkpoint()
         finally:
-            if collector is not None:
+            for collector in collectors:
                 collector.shutdown()
         return self.rounds
 

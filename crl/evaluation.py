@@ -20,7 +20,7 @@ from crl.envs import make_env
 from crl.envs.tasks import get_suite, get_task
 from crl.modules.policy import CompressorVLAPolicy, make_closed_loop_actor, with_init_tracker
 
-__all__ = ["evaluate", "evaluate_suite", "EpisodeRecording", "policy_env_kwargs", "subgoal_rates", "format_rates", "EVAL_SEED_BASE"]
+__all__ = ["evaluate", "evaluate_suite", "with_task_success", "EpisodeRecording", "policy_env_kwargs", "subgoal_rates", "format_rates", "EVAL_SEED_BASE"]
 
 #: evaluation seeds start here; motion-planned demos use seeds from 0 up
 EVAL_SEED_BASE = 1_000_000
@@ -233,6 +233,12 @@ def _evaluate_in_processes(policy, task, seeds, num_envs, *, record, **kwargs) -
         "flags_per_episode": flags,
         "recordings": [r for part in parts for r in part["recordings"]],
     }
+
+
+def with_task_success(result: dict) -> dict:
+    """An :func:`evaluate_suite` result whose ``subgoal_rates`` are each task's success
+    (``<task>_success``): what training curves and round records plot for a suite."""
+    return {**result, "subgoal_rates": {f"{name}_success": t["success_rate"] for name, t in result["tasks"].items()}}
 
 
 def evaluate_suite(

@@ -22,14 +22,15 @@ from crl.data.dataset import DemoDataset, DemoDatasetSpec, build_demo_dataset, c
 from crl.distributed import Distributed, resolve_device
 from crl.envs import get_task
 from crl.envs.tasks import INSTRUCTION_SETS, get_suite, is_suite
-from crl.evaluation import SUCCESS_REPORTED, evaluate, evaluate_suite
+from crl.evaluation import SUCCESS_REPORTED, evaluate, evaluate_suite, format_rates
 from crl.io import write_text_atomic
 from crl.loggers import make_logger
 from crl.modules import CompressorVLAPolicy
 from crl.modules.factory import policy_from_config
 from crl.trainer import BCTrainer, TrainConfig, plot_history, write_history_csv
 
-__all__ = ["check_config", "check_run_directory", "CheckRunDirectory", "train_config", "demo_spec", "demo_specs", "suite_tasks", "eval_instruction_sets", "load_demos", "eval_env_kwargs", "behaviour_cloning", "resolve_policy_dir"]
+__all__ = ["check_config", "check_run_directory", "CheckRunDirectory", "train_config", "demo_spec", "demo_specs", "suite_tasks", "eval_instruction_sets", "load_demos", "eval_env_kwargs", "final_evaluation",
+           "instruction_set_results", "print_results", "behaviour_cloning", "resolve_policy_dir"]
 
 
 def resolve_policy_dir(path: str | Path) -> Path:
@@ -215,6 +216,42 @@ def eval_env_kwargs(spec: DemoDatasetSpec) -> dict:
     return {"control_mode": spec.control_mode, "robot_uids": spec.robot_uids}
 
 
+def final_evaluation(policy, cfg: DictConfig, dataset: DemoDataset, env_kwargs: dict) -> tuple[dict, dict | None]:
+    """A run's final evaluation: ``eval.episodes`` held-out episodes from ``eval.seed`` (the demos' seeds
+    excluded). One task with one instruction: :func:`~crl.evaluation.evaluate`, and ``None``; a suite
+    (or held-out phrasings asked for): :func:`~crl.evaluation.evaluate_suite` on every task for each phrasing
+    set of ``eval.instructions``, ``eval.episodes`` per task, and the results by set (the first set's is
+    returned first: its rates are the tasks' means, its ``subgoal_rates`` the success of each task)."""
+    common = dict(episodes=cfg.eval.episodes, seed=cfg.eval.seed, replan_interval=cfg.train.replan_interval,
+                  exclude_seeds=dataset.seeds, stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs,
+                  num_envs=cfg.eval.num_envs)
+    sets = eval_instruction_sets(cfg)
+    if is_suite(cfg.env.id) or sets != ["train"] or len(get_task(suite_tasks(cfg)[0]).instructions) > 1:
+        by_set = {which: evaluate_suite(policy, suite_tasks(cfg), instructions=which, **common) for which in sets}
+        return by_set[sets[0]], by_set
+    return evaluate(policy, cfg.env.id, **common), None
+
+
+def instruction_set_results(by_set: dict) -> dict:
+    """``results.json``'s ``instruction_sets``: per phrasing set, the average and each task's results."""
+    return {which: {"success_rate": r["success_rate"], "tasks": r["tasks"]} for which, r in by_set.items()}
+
+
+def print_results(results: dict) -> None:
+    """A run's figures as its last lines: success over the held-out seeds, then per phrasing set and task
+    (a suite, or several phrasings) or the subgoals reached, then the checkpoint."""
+    first, last = results["eval_seeds"]
+    print(f"success rate {results['success_rate']:.1%} over {results['episodes']} episodes (seeds {first}..{last})")
+    if "instruction_sets" in results:  # a suite or several phrasings: success per task, for each phrasing set
+        for which, entry in results["instruction_sets"].items():
+            print(f"{which} phrasings: mean success {entry['success_rate']:.1%}")
+            for name, task in entry["tasks"].items():
+                print(f"  {name}: {task['success_rate']:.0%} (reached: {format_rates(task['subgoal_rates'])})")
+    else:
+        print(f"episodes reaching each subgoal: {format_rates(results['subgoal_rates'])}")
+    print(f"checkpoint: {results['checkpoint']}")
+
+
 def behaviour_cloning(cfg: DictConfig, run_dir: Path, dist: Distributed | None = None) -> dict | None:
     """Demos -> trained policy in ``run_dir`` (resuming its last checkpoint) -> held-out success.
 
@@ -253,16 +290,8 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path, dist: Distributed | None =
     else:  # what the in-training evaluations ran: the policy, or its moving average (train.ema_decay)
         policy = trainer.evaluation_policy()
 
-    common = dict(episodes=cfg.eval.episodes, seed=cfg.eval.seed, replan_interval=cfg.train.replan_interval,
-                  exclude_seeds=dataset.seeds, stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs,
-                  num_envs=cfg.eval.num_envs)
-    sets = eval_instruction_sets(cfg)
-    suite = is_suite(cfg.env.id) or sets != ["train"] or len(task.instructions) > 1
-    if suite:  # per task and phrasing set: success on each, and on average
-        by_set = {which: evaluate_suite(policy, suite_tasks(cfg), instructions=which, **common) for which in sets}
-        final = by_set[sets[0]]  # its rates are the tasks' means; subgoal_rates: a suite's success per task
-    else:
-        final = evaluate(policy, cfg.env.id, **common)
+    final, by_set = final_evaluation(policy, cfg, dataset, env_kwargs)
+    suite = by_set is not None
     write_history_csv(trainer.history, run_dir / "history.csv")
     plot_history(trainer.history, run_dir / "training_curve.png")
     results = {
@@ -280,7 +309,7 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path, dist: Distributed | None =
         "checkpoint": str(trainer.last_checkpoint / "policy"), "config": OmegaConf.to_container(cfg, resolve=True),
     }
     if suite:  # success per task, per phrasing, for each phrasing set (success_rate: the first set's average)
-        results["instruction_sets"] = {which: {"success_rate": r["success_rate"], "tasks": r["tasks"]} for which, r in by_set.items()}
+        results["instruction_sets"] = instruction_set_results(by_set)
     write_text_atomic(run_dir / "results.json", json.dumps(results, indent=2))
     logger.close()
     return results

@@ -28,7 +28,7 @@ from crl.data.samplers import WeightedSampler, first_steps_weights
 from crl.distributed import (CHECKPOINT_FORMATS, PRECISIONS, STRATEGIES, Distributed, autocast, full_state_dicts, fully_shard_policy,
                              load_full_state_dicts, load_sharded, save_sharded)
 from crl.envs.tasks import is_suite
-from crl.evaluation import EVAL_SEED_BASE, evaluate, evaluate_suite, format_rates
+from crl.evaluation import EVAL_SEED_BASE, evaluate, evaluate_suite, format_rates, with_task_success
 from crl.io import recover_directory, replace_directory
 from crl.modules.policy import CompressorVLAPolicy
 from crl.modules.vla import SHARDED_WEIGHTS_DIR, CompressorVLA
@@ -464,7 +464,7 @@ class BCTrainer:
                 stop_on_success=stop_on_success, exclude_seeds=self.dataset.seeds, env_kwargs=self.env_kwargs,
                 num_envs=self.eval_processes,
             )
-            return {**result, "subgoal_rates": {f"{name}_success": t["success_rate"] for name, t in result["tasks"].items()}}
+            return with_task_success(result)
         return evaluate(
             policy, self.task, episodes=episodes, seed=seed, replan_interval=self.cfg.replan_interval,
             stop_on_success=stop_on_success, exclude_seeds=self.dataset.seeds, env_kwargs=self.env_kwargs,

@@ -16,8 +16,7 @@ import hydra
 from omegaconf import DictConfig
 
 from crl.distributed import Distributed
-from crl.evaluation import format_rates
-from crl.pipeline import behaviour_cloning, check_config
+from crl.pipeline import behaviour_cloning, check_config, print_results
 
 
 @hydra.main(config_path="../configs", config_name="bc", version_base="1.3")
@@ -31,17 +30,7 @@ def main(cfg: DictConfig) -> None:
         dist.close()
     if results is None:  # a rank other than 0: it trained; rank 0 evaluates and reports
         return
-    first, last = results["eval_seeds"]
-    print(f"success rate {results['success_rate']:.1%} over {results['episodes']} episodes (seeds {first}..{last})")
-    if "instruction_sets" in results:  # a suite or several phrasings: success per task, for each phrasing set
-        for which, entry in results["instruction_sets"].items():
-            print(f"{which} phrasings: mean success {entry['success_rate']:.1%}")
-            for name, task in entry["tasks"].items():
-                print(f"  {name}: {task['success_rate']:.0%} (reached: {format_rates(task['subgoal_rates'])})")
-    else:
-        print(f"episodes reaching each subgoal: {format_rates(results['subgoal_rates'])}")
-    print(f"checkpoint: {results['checkpoint']}")
-
+    print_results(results)
 
 if __name__ == "__main__":
     main()

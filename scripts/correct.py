@@ -1,9 +1,13 @@
 """Closed-loop correction (DAgger) of a behaviour-cloned policy, through a TorchRL collector.
 
     python scripts/correct.py env=StackCube [init=runs/bc/<run>] [correct.rounds=4] [buffer.capacity=N]
+    python scripts/correct.py env=ColorSuite init=runs/bc/<suite run>   # a suite: every task's share of each round
     torchrun --nproc_per_node=2 scripts/correct.py env=StackCube      # every rank collects its share, trains data-parallel
 
-Without init= it first runs the BC defaults (scripts/bc.py's run, in bc_dir). Each round collects
+Without init= it first runs the BC defaults (scripts/bc.py's run, in bc_dir). On a suite (``env.tasks``:
+some of its tasks) each round's frames are split evenly over the tasks, one collector each, their
+episodes taking the training phrasings in turn; rounds evaluate correct.eval_episodes over all the tasks,
+the final evaluation eval.episodes per task and phrasing set, as scripts/bc.py's does. Each round collects
 with the policy beta-mixed with the privileged expert, labels every visited state with the
 expert's chunk, trains on demos + labels, evaluates on held-out seeds, and checkpoints (policy,
 optimizer, buffer, round) atomically: rerunning resumes after the last completed round. Ends with
@@ -26,25 +30,26 @@ from crl.correction import REPLAY_MODES, CorrectionConfig, DAgger, plot_rounds, 
 from crl.distributed import Distributed, resolve_device
 from crl.envs import get_task
 from crl.experts import check_expert
-from crl.envs.tasks import get_suite, is_suite
-from crl.evaluation import SUCCESS_REPORTED, evaluate, format_rates
+from crl.envs.tasks import is_suite
+from crl.evaluation import SUCCESS_REPORTED, evaluate, evaluate_suite, with_task_success
 from crl.io import write_text_atomic
 from crl.loggers import make_logger
 from crl.modules import CompressorVLAPolicy
-from crl.pipeline import behaviour_cloning, check_config, eval_env_kwargs, load_demos, resolve_policy_dir, train_config
+from crl.pipeline import (behaviour_cloning, check_config, eval_env_kwargs, final_evaluation, instruction_set_results, load_demos,
+                          print_results, resolve_policy_dir, suite_tasks, train_config)
 
 
 @hydra.main(config_path="../configs", config_name="correct", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     started = time.perf_counter()
     run_dir = Path(hydra.utils.to_absolute_path(cfg.checkpoint_dir))
-    if is_suite(cfg.env.id):  # before any work
-        raise ValueError(f"env={cfg.env.id} is a suite: correct.py corrects one task at a time (env=<one of {list(get_suite(cfg.env.id))}>)")
-    task = get_task(cfg.env.id)  # an unknown env fails here, naming the known ones
+    tasks = suite_tasks(cfg)  # an unknown env fails here, naming the known ones
     # the expert labels every state: checked before the BC stage, not after it (none are collected with
     # correct.frames_per_round=0, the demos-only control)
     if cfg.correct.frames_per_round:
-        check_expert(task.env_id, cfg.env.control_mode or task.control_mode, what=f"correct.py env={cfg.env.id}", labels=True)
+        for name in tasks:
+            task = get_task(name)
+            check_expert(task.env_id, cfg.env.control_mode or task.control_mode, what=f"correct.py env={name}", labels=True)
     check_config(cfg, script="correct.py")
     if not cfg.init:  # the BC run it makes first
         check_config(OmegaConf.merge(cfg, {"checkpoint_dir": cfg.bc_dir}), script="correct.py")
@@ -53,7 +58,7 @@ def main(cfg: DictConfig) -> None:
     # checked now, before any demo or training; the corrections' share of the capacity is known once the demos are
     correct_cfg = CorrectionConfig.from_config(cfg)
     train_cfg = train_config(cfg)
-    correct_cfg.check_processes(int(os.environ.get("WORLD_SIZE", "1")), train_cfg.strategy)  # before the BC stage, not after it
+    correct_cfg.check_processes(int(os.environ.get("WORLD_SIZE", "1")), train_cfg.strategy, tasks)  # before the BC stage, not after it
     dist = Distributed.from_environment(cfg.device)  # one process, or this rank of a torchrun job
     try:
         correct(cfg, run_dir, correct_cfg, train_cfg, dist, started)
@@ -62,7 +67,8 @@ def main(cfg: DictConfig) -> None:
 
 
 def correct(cfg: DictConfig, run_dir: Path, correct_cfg: CorrectionConfig, train_cfg, dist: Distributed, started: float) -> None:
-    task = get_task(cfg.env.id)
+    tasks, suite = suite_tasks(cfg), is_suite(cfg.env.id)
+    task = get_task(tasks[0])
     if cfg.init:
         init = resolve_policy_dir(hydra.utils.to_absolute_path(cfg.init))
     else:
@@ -86,12 +92,16 @@ def correct(cfg: DictConfig, run_dir: Path, correct_cfg: CorrectionConfig, train
 
     env_kwargs = eval_env_kwargs(spec)
 
-    def held_out(p, episodes):
-        return evaluate(p, cfg.env.id, episodes=episodes, seed=cfg.eval.seed, replan_interval=cfg.train.replan_interval,
-                        exclude_seeds=dataset.seeds, stop_on_success=True, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
+    def held_out(p, episodes):  # a suite: the episodes split over its tasks
+        common = dict(seed=cfg.eval.seed, replan_interval=cfg.train.replan_interval, exclude_seeds=dataset.seeds,
+                      stop_on_success=True, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
+        if suite:  # at least one per task (more than asked where episodes < tasks), over its phrasings in turn
+            return with_task_success(evaluate_suite(p, tasks, episodes=max(1, episodes // len(tasks)), **common))
+        return evaluate(p, cfg.env.id, episodes=episodes, **common)
 
     logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project) if dist.is_main else None
-    dagger = DAgger(policy, dataset, correct_cfg, train_cfg, run_dir=run_dir, task=cfg.env.id, evaluate=held_out,
+    dagger = DAgger(policy, dataset, correct_cfg, train_cfg, run_dir=run_dir, task=cfg.env.id, tasks=tasks if suite else None,
+                    evaluate=held_out,
                     logger=logger, env_kwargs=env_kwargs, replay=cfg.replay,
                     device=resolve_device(cfg.device, local_rank=dist.local_rank), dist=dist)
     dagger.maybe_resume()
@@ -103,11 +113,10 @@ def correct(cfg: DictConfig, run_dir: Path, correct_cfg: CorrectionConfig, train
     plot_rounds(rounds, run_dir / "correction_curve.png")
 
     # the policy, or its moving average (correct.ema_decay)
-    final = evaluate(dagger.trainer.evaluation_policy(), cfg.env.id, episodes=cfg.eval.episodes, seed=cfg.eval.seed,
-                     replan_interval=cfg.train.replan_interval, exclude_seeds=dataset.seeds,
-                     stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
+    final, by_set = final_evaluation(dagger.trainer.evaluation_policy(), cfg, dataset, env_kwargs)
     results = {
-        "task": cfg.env.id, "instruction": task.instruction, "compressor": cfg.compressor.variant, "init": str(init),
+        "task": cfg.env.id, "instruction": task.instruction if by_set is None else dataset.instructions,
+        "compressor": cfg.compressor.variant, "init": str(init),
         "replay": cfg.replay, "processes": dist.world_size, "success_rate": final["success_rate"], "success": SUCCESS_REPORTED,
         "success_at_end": final["success_at_end"] if cfg.eval.full_episodes else None, "episodes": final["episodes"],
         "subgoal_rates": final["subgoal_rates"], "mean_episode_length": final["mean_episode_length"],
@@ -118,12 +127,11 @@ def correct(cfg: DictConfig, run_dir: Path, correct_cfg: CorrectionConfig, train
                    "total": time.perf_counter() - started},
         "checkpoint": str(dagger.trainer.last_checkpoint / "policy"), "config": OmegaConf.to_container(cfg, resolve=True),
     }
+    if by_set is not None:  # success per task, per phrasing, for each phrasing set (success_rate: the first set's average)
+        results["instruction_sets"] = instruction_set_results(by_set)
     write_text_atomic(run_dir / "results.json", json.dumps(results, indent=2))
     logger.close()
-    print(f"success rate {final['success_rate']:.1%} over {final['episodes']} episodes "
-          f"(seeds {final['seeds'][0]}..{final['seeds'][-1]})")
-    print(f"episodes reaching each subgoal: {format_rates(final['subgoal_rates'])}")
-    print(f"checkpoint: {dagger.trainer.last_checkpoint / 'policy'}")
+    print_results(results)
 
 
 if __name__ == "__main__":

@@ -325,6 +325,71 @@ class TestDAgger:
                 CorrectionConfig(collector="distributed", launcher="submitit")
 
 
+SUITE_TASKS = ("PickBlueCube", "PickRedCube")
+
+
+@pytest.fixture(scope="module")
+def suite_dataset(demo_root):
+    """Two colour-suite tasks, two expert demos each, every row with its phrasing (as load_demos builds a suite's)."""
+    from crl.data.dataset import DemoDatasetSpec, build_demo_dataset, combine_datasets
+
+    parts = []
+    for name in SUITE_TASKS:
+        cache = build_demo_dataset(DemoDatasetSpec(task=name, num_demos=2, image_size=64, frame_stride=8, source="expert"), demo_root)
+        parts.append((load_demo_dataset(cache, chunk_size=8, proprio=get_task(name).proprio), get_task(name).instructions))
+    return combine_datasets(parts)
+
+
+class TestSuiteCorrection:
+    def test_a_round_collects_every_task_under_its_phrasings(self, suite_dataset, tmp_path):
+        """Each task collects its share in its own env, episodes taking the task's phrasings in turn, from
+        the same seeds (the tasks' scenes paired, as the demos' are); every row keeps its instruction id."""
+        policy = smoke_policy(suite_dataset)
+        cfg = CorrectionConfig(rounds=1, frames_per_round=12, steps_per_round=2, eval_episodes=0, capacity=100)
+        dagger = DAgger(policy, suite_dataset, cfg, TrainConfig(batch_size=4, log_every=1), run_dir=tmp_path, task="ColorSuite",
+                        tasks=SUITE_TASKS, evaluate=None, env_kwargs={"max_episode_steps": 3})
+        rounds = dagger.run()
+        assert rounds[0]["collected"] == 12 and dagger.trainer.step == 2
+        rows = dagger.replay.corrections.storage[:12]
+        told = [suite_dataset.instructions[i] for i in rows[keys.INSTRUCTION_ID_KEY].tolist()]
+        (blue_a, blue_b), (red_a, red_b) = (get_task(name).phrasings("train") for name in SUITE_TASKS)
+        assert told == [blue_a] * 3 + [blue_b] * 3 + [red_a] * 3 + [red_b] * 3  # 6 steps per task: two 3-step episodes
+        frames = rows[(*keys.IMAGE_KEY, "base_camera")]
+        assert torch.equal(frames[0], frames[6]) and torch.equal(frames[3], frames[9])  # each reset: one scene for both tasks
+        assert not torch.equal(frames[0], frames[3])
+
+    @pytest.mark.slow  # two simulator processes, two batches
+    def test_collector_processes_keep_each_rows_phrasing(self, suite_dataset):
+        """Through TorchRL's MultiSyncCollector too, every batch's rows carry their episode's phrasing (with
+        its shared buffers the strings stayed the first batch's)."""
+        from crl.correction import make_correction_collector, row_instructions
+
+        policy = smoke_policy(suite_dataset)
+        a, b = get_task("PickBlueCube").phrasings("train")
+        collector = make_correction_collector("PickBlueCube", policy, ExpertMixer.chunked_actor(policy, ExpertMixer(0.0)),
+                                              {"max_episode_steps": 3}, frames_per_batch=8, total_frames=16, collectors=2, seed=0,
+                                              instructions=[a, b])
+        try:
+            batches = list(collector)
+        finally:
+            collector.shutdown()
+        assert [batch.shape for batch in batches] == [(2, 4), (2, 4)]  # [workers, steps]
+        for batch, told in zip(batches, ([a, a, a, b], [b, b, a, a])):  # 3-step episodes over two 4-step batches
+            assert [row_instructions(batch[worker]) for worker in range(2)] == [told, told]
+
+    def test_refusals(self, suite_dataset, tmp_path):
+        policy = smoke_policy(suite_dataset)
+        with pytest.raises(ValueError, match=r"frames_per_round=9 must be divisible by correct.collectors=1 x 1 processes x 2 tasks = 2"):
+            DAgger(policy, suite_dataset, CorrectionConfig(frames_per_round=9), TrainConfig(batch_size=4), run_dir=tmp_path,
+                   task="ColorSuite", tasks=SUITE_TASKS, evaluate=None)
+        distributed = CorrectionConfig(frames_per_round=12, collectors=2, collector="distributed")
+        with pytest.raises(ValueError, match=r"correct.collector=distributed collects one task, not \['PickBlueCube', 'PickRedCube'\]"):
+            DAgger(policy, suite_dataset, distributed, TrainConfig(batch_size=4), run_dir=tmp_path, task="ColorSuite", tasks=SUITE_TASKS,
+                   evaluate=None)
+        with pytest.raises(ValueError, match="PickBlueCube is collected under the phrasings"):  # the rows travel without their text
+            DAgger(policy, suite_dataset, distributed, TrainConfig(batch_size=4), run_dir=tmp_path, task="PickBlueCube", evaluate=None)
+
+
 def test_the_composed_config_builds_the_rounds_settings():
     """What correct.py builds from configs/correct.yaml: correct.ema_decay follows train.ema_decay unless given."""
     from tests.scripts.test_bc import compose_bc

@@ -44,7 +44,9 @@ class ManiSkillWrapper(_EnvWrapper):
         env: the ManiSkill env (``gym.make(...)``), ``obs_mode`` ``"rgb"`` or ``"state"``.
 
     Keyword Args:
-        instruction: the language instruction written at ``language_instruction``.
+        instruction: the language instruction written at ``language_instruction``; a sequence of
+            them: the episodes take them in turn from the first reset (as a suite's demos take
+            their task's phrasings), each constant within its episode.
         cameras: cameras exposed under ``("observation", "image")``, in order. ``None``: all the
             env renders. A camera the env does not render is an error naming the ones it does.
         proprio: names of the ``agent`` / ``extra`` observation entries concatenated into
@@ -75,13 +77,17 @@ class ManiSkillWrapper(_EnvWrapper):
         self,
         env=None,
         *,
-        instruction: str = "",
+        instruction: str | Sequence[str] = "",
         cameras: Sequence[str] | None = None,
         proprio: Sequence[str] | None = None,
         ignore_terminations: bool = False,
         **kwargs,
     ):
-        self.instruction = instruction
+        self.instructions = (instruction,) if isinstance(instruction, str) else tuple(instruction)
+        if not self.instructions or not all(isinstance(text, str) for text in self.instructions):
+            raise ValueError(f"instruction={instruction!r}: expected a string or a non-empty sequence of strings")
+        self.instruction = self.instructions[0]  # the current episode's
+        self._episodes = 0  # resets so far: episode e has instructions[e % len(instructions)]
         self.cameras = tuple(cameras) if cameras is not None else None
         self.proprio = tuple(proprio) if proprio is not None else None
         self.ignore_terminations = ignore_terminations
@@ -208,6 +214,7 @@ class ManiSkillWrapper(_EnvWrapper):
         # ManiSkill seeds at reset: the next reset draws its scene from `seed`, later resets from
         # the sequence that seed starts, so the same seed replays the same episodes.
         self._next_seed = None if seed is None else int(seed)
+        self._episodes = 0  # and the instructions start their turn again: the same seed, the same episodes, as told
 
     def _check_open(self) -> None:
         if self.is_closed:
@@ -223,6 +230,8 @@ class ManiSkillWrapper(_EnvWrapper):
         obs, info = self._env.reset(seed=self._next_seed)
         self._next_seed = None
         self.episode_flags = {}
+        self.instruction = self.instructions[self._episodes % len(self.instructions)]
+        self._episodes += 1
         out = self._read_obs(obs)
         out[keys.SUCCESS_KEY] = _as_flag(info.get("success", False))
         out = TensorDict(out, batch_size=[], device=self.device)
@@ -318,7 +327,8 @@ class ManiSkillEnv(ManiSkillWrapper):
         obs_mode: ``"rgb"`` (cameras + proprio) or ``"state"`` (ManiSkill's privileged state vector).
         image_size: camera resolution, an int or ``(height, width)``.
         cameras, control_mode, max_episode_steps, robot_uids, instruction, camera_views, proprio:
-            override the task's registered settings (see :class:`crl.envs.tasks.TaskSpec`).
+            override the task's registered settings (see :class:`crl.envs.tasks.TaskSpec`);
+            ``instruction`` may be a sequence, which the episodes take in turn.
         reward_mode: ManiSkill reward (``"sparse"``, ``"dense"``, ``"normalized_dense"``);
             ``None`` keeps ManiSkill's default.
         shader: camera shader; ``"minimal"`` is the fastest on the CPU renderer.
@@ -343,7 +353,7 @@ class ManiSkillEnv(ManiSkillWrapper):
         control_mode: str | None = None,
         max_episode_steps: int | None = None,
         robot_uids: str | Sequence[str] | None = None,
-        instruction: str | None = None,
+        instruction: str | Sequence[str] | None = None,
         camera_views: dict | None = None,
         proprio: Sequence[str] | None = None,
         reward_mode: str | None = None,
@@ -353,12 +363,15 @@ class ManiSkillEnv(ManiSkillWrapper):
         env_kwargs: dict[str, Any] | None = None,
         **kwargs,
     ):
+        phrasings = None if instruction is None or isinstance(instruction, str) else tuple(instruction)
+        if phrasings is not None and not phrasings:
+            raise ValueError("instruction=[]: expected a string or a non-empty sequence of strings (None: the task's)")
         overrides = dict(
             cameras=cameras,
             control_mode=control_mode,
             max_episode_steps=max_episode_steps,
             robot_uids=robot_uids,
-            instruction=instruction,
+            instruction=phrasings[0] if phrasings else instruction,  # the spec's: the first episode's
             camera_views=camera_views,
             proprio=proprio,
         )
@@ -390,7 +403,7 @@ class ManiSkillEnv(ManiSkillWrapper):
         )
         super().__init__(
             env=None,
-            instruction=self.task.instruction,
+            instruction=phrasings or self.task.instruction,
             cameras=self.task.cameras if obs_mode == "rgb" else (),
             proprio=self.task.proprio if obs_mode == "rgb" else None,  # "state": ManiSkill's flat vector
             ignore_terminations=ignore_terminations,

@@ -91,6 +91,21 @@ class TestManiSkillEnv:
         finally:
             env.close()
 
+    def test_episodes_take_several_instructions_in_turn(self):
+        """``instruction=[a, b]``: episode e is told ``[a, b][e % 2]`` at every step (how correction collects
+        a suite task under its phrasings, as its demos take them); one string stays every episode's."""
+        a, b = get_task("PickBlueCube").phrasings("train")
+        env = ManiSkillEnv("PickBlueCube", obs_mode="state", max_episode_steps=2, instruction=[a, b])
+        try:
+            assert env.task.instruction == a  # the spec's: the first episode's
+            td = env.rollout(6, break_when_any_done=False)  # three episodes of 2 steps, reset in between
+            assert td.shape == (6,) and td["next", keys.TRUNCATED_KEY].reshape(-1).tolist() == [False, True] * 3
+            assert list(td[keys.INSTRUCTION_KEY]) == [a, a, b, b, a, a]
+        finally:
+            env.close()
+        with pytest.raises(ValueError, match=r"instruction=\[\]: expected a string or a non-empty sequence of strings"):
+            ManiSkillEnv("PickBlueCube", obs_mode="state", instruction=[])
+
     def test_ignore_terminations_runs_past_success(self):
         """ManiSkill's evaluation protocol: success does not end the episode; success_once stays counted."""
         from crl.experts import make_expert

@@ -91,10 +91,10 @@ class TestBCScript:
         rounds = json.loads((tmp_path / "correct" / "results.json").read_text())
         assert rounds["correction_rows"] == 24 and rounds["rounds"][-1]["collected"] == 24
 
-    @pytest.mark.slow  # ~5 minutes alone: two tasks' expert demos, training, and evaluation on 2 phrasing sets
+    @pytest.mark.slow  # ~7 minutes alone: two tasks' expert demos, training, evaluation on 2 phrasing sets, a correction round
     def test_suite_smoke_run_and_heldout_evaluation(self, tmp_path):
         """One policy on two colour tasks, every row with its own phrasing; evaluated per task, on training
-        phrasings and held-out paraphrases; then rollout_eval.py with instructions=heldout."""
+        phrasings and held-out paraphrases; then rollout_eval.py with instructions=heldout; then correct.py on the suite."""
         run, tasks = tmp_path / "run", ["PickBlueCube", "StackRedOnYellow"]
         result = bc("env=ColorSuite", f"env.tasks=[{','.join(tasks)}]", "+experiment=smoke", "data.num_demos=2",
                     f"data.dir={tmp_path / 'data'}", f"checkpoint_dir={run}", "logger.backend=csv", timeout=900)
@@ -118,6 +118,18 @@ class TestBCScript:
         assert report["episodes"] == 2 and report["instructions"] == "heldout"
         assert sorted(report["tasks"]["PickBlueCube"]["phrasings"]) == sorted(get_task("PickBlueCube").heldout_instructions)
         assert len(report["videos"]) == 1
+        # the same suite corrected: every task's share of the round, rounds evaluated over the tasks, the final
+        # evaluation per task and phrasing set as bc.py's
+        corrected = subprocess.run([sys.executable, str(ROOT / "scripts" / "correct.py"), "env=ColorSuite", f"env.tasks=[{','.join(tasks)}]",
+                                    "+experiment=smoke", "logger.backend=csv", f"init={run}", f"data.dir={tmp_path / 'data'}",
+                                    "data.num_demos=2", f"checkpoint_dir={tmp_path / 'correct'}", "correct.rounds=1",
+                                    "correct.frames_per_round=8", "correct.steps_per_round=2", "correct.eval_episodes=2"],
+                                   capture_output=True, text=True, timeout=900, cwd=ROOT)
+        assert corrected.returncode == 0, corrected.stderr[-3000:]
+        results = json.loads((tmp_path / "correct" / "results.json").read_text())
+        assert results["task"] == "ColorSuite" and results["correction_rows"] == 8 and len(results["instruction"]) == 4
+        assert sorted(results["rounds"][-1]["subgoal_rates"]) == sorted(f"{t}_success" for t in tasks)  # one episode per task
+        assert sorted(results["instruction_sets"]["heldout"]["tasks"]) == sorted(tasks)
 
     def test_a_task_subset_of_a_suite_is_checked_before_any_work(self, tmp_path):
         result = bc("env=ColorSuite", "env.tasks=[PickBlueCube,PickCube]", "+experiment=smoke", f"checkpoint_dir={tmp_path}",
