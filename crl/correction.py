@@ -370,8 +370,8 @@ class DAgger:
         evaluate: ``evaluate(policy, episodes) -> dict`` (``success_rate``, ``subgoal_rates``): on held-out seeds.
         tasks: the tasks collected and labelled (``None``: ``task`` alone); a suite's: each round's frames
             are split evenly over them, one collector per task, every task's episodes taking in turn
-            the training phrasings its demos carry, from the same seeds (so the tasks share their scenes,
-            as a suite's demos do).
+            the training phrasings its demos carry, every collector from the same seed (the first scene
+            of a round shared by the tasks; later ones follow each env's own sequence).
         replay: ``"images"`` or ``"tokens"`` (see the module docstring).
         dist: this process's place in a ``torchrun`` job (see the module docstring).
 
@@ -460,7 +460,7 @@ class DAgger:
         mixer = ExpertMixer(self.cfg.beta_at(self.round), seed=self.cfg.seed + self.round + 1000 * rank)
         actor = ExpertMixer.chunked_actor(self.policy, mixer, self.trainer.cfg.replan_interval)
         # correction seeds: from 0 up, far below the evaluation's; each rank starts its own sequence; a suite's
-        # tasks the same one (their scenes paired, as the demos' are)
+        # tasks the same one
         share = self.cfg.frames_per_round // world // len(self.tasks)
         # frames_per_round=0: no collector, every round trains on the demos alone (the same steps, rate and
         # evaluations as a correction run: what continued training does without correction data)

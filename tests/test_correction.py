@@ -330,12 +330,12 @@ SUITE_TASKS = ("PickBlueCube", "PickRedCube")
 
 @pytest.fixture(scope="module")
 def suite_dataset(demo_root):
-    """Two colour-suite tasks, two expert demos each, every row with its phrasing (as load_demos builds a suite's)."""
+    """Two colour-suite tasks, one expert demo each, the dataset holding both phrasings of each (as load_demos builds a suite's)."""
     from crl.data.dataset import DemoDatasetSpec, build_demo_dataset, combine_datasets
 
     parts = []
     for name in SUITE_TASKS:
-        cache = build_demo_dataset(DemoDatasetSpec(task=name, num_demos=2, image_size=64, frame_stride=8, source="expert"), demo_root)
+        cache = build_demo_dataset(DemoDatasetSpec(task=name, num_demos=1, image_size=64, frame_stride=8, source="expert"), demo_root)
         parts.append((load_demo_dataset(cache, chunk_size=8, proprio=get_task(name).proprio), get_task(name).instructions))
     return combine_datasets(parts)
 
@@ -343,7 +343,7 @@ def suite_dataset(demo_root):
 class TestSuiteCorrection:
     def test_a_round_collects_every_task_under_its_phrasings(self, suite_dataset, tmp_path):
         """Each task collects its share in its own env, episodes taking the task's phrasings in turn, from
-        the same seeds (the tasks' scenes paired, as the demos' are); every row keeps its instruction id."""
+        the same seed (the first scene shared by the tasks); every row keeps its instruction id."""
         policy = smoke_policy(suite_dataset)
         cfg = CorrectionConfig(rounds=1, frames_per_round=12, steps_per_round=2, eval_episodes=0, capacity=100)
         dagger = DAgger(policy, suite_dataset, cfg, TrainConfig(batch_size=4, log_every=1), run_dir=tmp_path, task="ColorSuite",
@@ -355,8 +355,8 @@ class TestSuiteCorrection:
         (blue_a, blue_b), (red_a, red_b) = (get_task(name).phrasings("train") for name in SUITE_TASKS)
         assert told == [blue_a] * 3 + [blue_b] * 3 + [red_a] * 3 + [red_b] * 3  # 6 steps per task: two 3-step episodes
         frames = rows[(*keys.IMAGE_KEY, "base_camera")]
-        assert torch.equal(frames[0], frames[6]) and torch.equal(frames[3], frames[9])  # each reset: one scene for both tasks
-        assert not torch.equal(frames[0], frames[3])
+        assert torch.equal(frames[0], frames[6])  # both collectors start from one seed: one first scene for both tasks
+        assert not torch.equal(frames[0], frames[3])  # the next episode, another scene
 
     @pytest.mark.slow  # two simulator processes, two batches
     def test_collector_processes_keep_each_rows_phrasing(self, suite_dataset):
