@@ -140,7 +140,8 @@ class TestBCTrainer:
 class TestKeptSteps:
     def test_every_nth_step_keeps_the_policy_it_had_then(self, smoke_cache, tmp_path):
         """``keep_every``: ``steps/step-<N>/`` holds the policy of step N (the run's ``last/`` moves on)."""
-        trainer = make_trainer(smoke_cache, tmp_path, steps=4, keep_every=2, checkpoint_every=4)
+        # eval_episodes=0: each run() below would end in a 10-episode evaluation (380 s of a 24-minute tier in session 21)
+        trainer = make_trainer(smoke_cache, tmp_path, steps=4, keep_every=2, checkpoint_every=4, eval_episodes=0)
         name = next(n for n, p in trainer.policy.model.named_parameters() if n.startswith("action_head") and p.ndim == 2)
         at = {}
         for step in (1, 2, 3, 4):  # what run() does, step by step
