@@ -53,6 +53,7 @@ from tensordict import NonTensorStack, TensorDict, TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, ReplayBuffer, TensorStorage
 from torchrl.envs import Compose, InitTracker, TransformedEnv
+from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
 from crl import keys
@@ -345,13 +346,17 @@ def make_correction_collector(task: str, policy, actor, env_kwargs: dict | None 
                      for i in range(collectors)]
         return DistributedCollector(factories, actor, frames_per_batch=frames_per_batch, total_frames=total_frames, sync=True,
                                     launcher=launcher, backend="gloo", slurm_kwargs=slurm or None)
+    # atomic=True (TorchRL 0.16's default, given now: 0.15 warns without it): each worker keeps its own copy of the
+    # weights and takes the trainer's at update_policy_weights_(), which every round calls before collecting. The
+    # batches are those of atomic=False (workers reading the trainer's parameters in place), since MultiSyncCollector's
+    # workers wait while the trainer steps (they start a batch at next()); the explicit choice keeps it so after 0.16.
     # use_buffers=False: every batch travels whole. With TorchRL's shared buffers (the default for static specs) only
     # the tensors are refreshed after the first batch, and each row's instruction, a Python string, kept the first
     # batch's: wrong from the second batch on once episodes take several phrasings in turn
     collector = MultiSyncCollector([correction_env_factory(task, policy, env_kwargs, instructions=instructions)] * collectors, actor,
                                    frames_per_batch=frames_per_batch, total_frames=total_frames, cat_results="stack",
                                    num_threads=torch.get_num_threads(), num_sub_threads=1,  # keep the trainer's threads
-                                   use_buffers=False)
+                                   use_buffers=False, weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
     collector.set_seed(seed)
     return collector
 
