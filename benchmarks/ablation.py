@@ -46,6 +46,16 @@ VARIANTS = ("stc_src", "stc_src_film", "no_guidance", "stc_only", "src_only", "n
 SWEEP = (("stc_src", 8, 2), ("stc_src", 32, 2), ("stc_src", 16, 4), ("stc_src", 16, 8))
 
 
+#: the keys each row's bc.py command sets, and the option that sets them: ``--set`` may not give them
+OWNED_KEYS = {"env": "--suite", "env.tasks": "--tasks", "compressor": "the rows (their variant)", "checkpoint_dir": "--runs",
+              "data.num_demos": "--demos", "train.steps": "--steps", "eval.episodes": "--episodes",
+              "train.eval_episodes": "--train-eval-episodes", "seed": "--seed", "data.dir": "--data",
+              "logger.backend": "the benchmark (csv)", "eval.instructions": "the benchmark ([train,heldout])",
+              "model.text_encoder.pretrained": "--text-encoder"}
+#: what a quick look (``--steps`` < 500) sets besides
+QUICK_LOOK_KEYS = ("train.warmup_steps", "train.checkpoint_every", "train.log_every", "train.eval_every")
+
+
 def row_name(variant: str, k: int, w: int) -> str:
     return variant if (k, w) == (16, 2) else f"{variant}-k{k}-w{w}"
 
@@ -57,8 +67,8 @@ def budget_key(args) -> str:
               "episodes": args.episodes, "train_eval_episodes": args.train_eval_episodes, "seed": args.seed}
     if args.text_encoder:  # only when set, so the budgets of earlier rows keep their hash
         fields["text_encoder"] = args.text_encoder
-    if args.set:  # likewise
-        fields["set"] = list(args.set)
+    if args.set:  # likewise; in any order the same budget
+        fields["set"] = sorted(args.set)
     return hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:8]
 
 
@@ -187,11 +197,14 @@ def main(argv=None) -> dict:
     for name in ("demos", "steps", "episodes"):
         if getattr(args, name) < 1:
             parser.error(f"--{name}={getattr(args, name)} must be >= 1")
-    row_keys = [o for o in args.set if o.split("=")[0].lstrip("+~").split(".")[0] in ("compressor", "env", "checkpoint_dir")
-                or "=" not in o]
-    if row_keys:
-        parser.error(f"--set {row_keys}: expected KEY=VALUE overrides of the shared budget (the rows set compressor, "
-                     "--tasks sets env.tasks, --runs the run directories)")
+    malformed = [o for o in args.set if "=" not in o]
+    if malformed:
+        parser.error(f"--set {malformed}: expected KEY=VALUE overrides of the shared budget")
+    for override in args.set:  # Hydra's last value of a key wins: a shared key would silently replace the row's
+        key = override.split("=")[0].lstrip("+~")
+        owner = OWNED_KEYS.get(key) or ("the rows (their variant)" if key.split(".")[0] == "compressor" else None)
+        if owner or (args.steps < 500 and key in QUICK_LOOK_KEYS):
+            parser.error(f"--set {override}: {key} is set by {owner or '--steps < 500 (a quick look)'}, not by a shared override")
     rows = [(v, 16, 2) for v in args.variants] + (list(SWEEP) if args.sweep else [])
     budget = (f"{args.demos} demos over {'the suite' if not args.tasks else ', '.join(args.tasks)}, {args.steps} steps "
               f"(batch 64), {args.episodes} held-out episodes per task and phrasing set, seed {args.seed}"

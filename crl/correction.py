@@ -263,10 +263,11 @@ def encode_rows(policy, rows: TensorDictBase, instructions: str | Sequence[str],
 
 
 def collection_phrasings(task: str, instructions: Sequence[str]) -> tuple[str, ...] | None:
-    """The phrasings a task's correction episodes take in turn: its training phrasings that the demos
-    carry (``instructions``, the dataset's list), so that every collected row has an instruction the
-    policy was trained on; ``None`` (the env's own instruction) where the demos carry none of them,
-    which :func:`correction_rows` then refuses, naming it."""
+    """The phrasings a task's correction episodes take in turn: its training phrasings among
+    ``instructions`` (the dataset's list, every phrasing of its tasks: demo ``i`` of a task carries
+    phrasing ``i mod n``, so with as many demos as phrasings every one is trained on), so that each
+    collected row has an instruction id the buffer knows; ``None`` (the env's own instruction) where
+    the list has none of them, which :func:`correction_rows` then refuses, naming it."""
     phrasings = tuple(text for text in get_task(task).phrasings("train") if text in instructions)
     return phrasings or None
 
@@ -376,7 +377,8 @@ class DAgger:
         tasks: the tasks collected and labelled (``None``: ``task`` alone); a suite's: each round's frames
             are split evenly over them, one collector per task, every task's episodes taking in turn
             the training phrasings its demos carry, every collector from the same seed (the first scene
-            of a round shared by the tasks; later ones follow each env's own sequence).
+            of the run, or of the round it resumed at, shared by the tasks; later ones, in that round and
+            the next, follow each env's own sequence: the collectors live for the whole run).
         replay: ``"images"`` or ``"tokens"`` (see the module docstring).
         dist: this process's place in a ``torchrun`` job (see the module docstring).
 

@@ -221,7 +221,8 @@ def final_evaluation(policy, cfg: DictConfig, dataset: DemoDataset, env_kwargs: 
     excluded). One task with one instruction: :func:`~crl.evaluation.evaluate`, and ``None``; a suite
     (or held-out phrasings asked for): :func:`~crl.evaluation.evaluate_suite` on every task for each phrasing
     set of ``eval.instructions``, ``eval.episodes`` per task, and the results by set (the first set's is
-    returned first: its rates are the tasks' means, its ``subgoal_rates`` the success of each task)."""
+    returned first: its rates are the tasks' means, its ``subgoal_rates`` the success of each task, or
+    for one task under several phrasings that task's subgoals)."""
     common = dict(episodes=cfg.eval.episodes, seed=cfg.eval.seed, replan_interval=cfg.train.replan_interval,
                   exclude_seeds=dataset.seeds, stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs,
                   num_envs=cfg.eval.num_envs)

@@ -6,7 +6,7 @@
 
 Without init= it first runs the BC defaults (scripts/bc.py's run, in bc_dir). On a suite (``env.tasks``:
 some of its tasks) each round's frames are split evenly over the tasks, one collector each, their
-episodes taking the training phrasings in turn; rounds evaluate correct.eval_episodes over all the tasks,
+episodes taking the training phrasings in turn; rounds evaluate correct.eval_episodes over all the tasks (rounded up to a multiple of their number),
 the final evaluation eval.episodes per task and phrasing set, as scripts/bc.py's does. Each round collects
 with the policy beta-mixed with the privileged expert, labels every visited state with the
 expert's chunk, trains on demos + labels, evaluates on held-out seeds, and checkpoints (policy,
@@ -95,8 +95,8 @@ def correct(cfg: DictConfig, run_dir: Path, correct_cfg: CorrectionConfig, train
     def held_out(p, episodes):  # a suite: the episodes split over its tasks
         common = dict(seed=cfg.eval.seed, replan_interval=cfg.train.replan_interval, exclude_seeds=dataset.seeds,
                       stop_on_success=True, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
-        if suite:  # at least one per task (more than asked where episodes < tasks), over its phrasings in turn
-            return with_task_success(evaluate_suite(p, tasks, episodes=max(1, episodes // len(tasks)), **common))
+        if suite:  # at least the episodes asked, the same number per task (20 over 6 tasks: 4 each), over its phrasings in turn
+            return with_task_success(evaluate_suite(p, tasks, episodes=-(-episodes // len(tasks)), **common))
         return evaluate(p, cfg.env.id, episodes=episodes, **common)
 
     logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project) if dist.is_main else None

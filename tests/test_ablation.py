@@ -18,9 +18,19 @@ def test_bad_arguments_before_any_work(benchmark, tmp_path, capsys):
     assert "--variants ['nope']: expected some of" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         benchmark.main(["--steps", "0", "--runs", str(tmp_path / "runs")])
-    with pytest.raises(SystemExit):  # the rows set the compressor: a shared override of it would make every row one variant
-        benchmark.main(["--set", "compressor=none", "--runs", str(tmp_path / "runs")])
-    assert "--set ['compressor=none']: expected KEY=VALUE overrides of the shared budget" in capsys.readouterr().err
+    # Hydra keeps a key's last value: a shared override of a key the rows set would replace it unseen (every row one
+    # variant; another step count than the budget's hash and description say)
+    for override, owner in (("compressor=none", "the rows (their variant)"), ("compressor.k=8", "the rows (their variant)"),
+                            ("train.steps=100", "--steps"), ("+data.num_demos=3", "--demos")):
+        with pytest.raises(SystemExit):
+            benchmark.main(["--set", override, "--runs", str(tmp_path / "runs")])
+        assert f"--set {override}: {override.split('=')[0].lstrip('+')} is set by {owner}, not by a shared override" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a quick look sets its own warm-up
+        benchmark.main(["--steps", "10", "--set", "train.warmup_steps=5", "--runs", str(tmp_path / "runs")])
+    assert "is set by --steps < 500 (a quick look)" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        benchmark.main(["--set", "train.first_steps_share", "--runs", str(tmp_path / "runs")])
+    assert "expected KEY=VALUE overrides of the shared budget" in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
 
 
@@ -56,3 +66,5 @@ def test_another_budget_never_reuses_rows(benchmark):
     for change in (dict(steps=5), dict(demos=2), dict(tasks=["PickBlueCube"]), dict(seed=1), dict(text_encoder="all-minilm-l6-v2"),
                    dict(set=["train.first_steps_share=0.5"])):
         assert benchmark.budget_key(Namespace(**{**budget, **change})) != benchmark.budget_key(Namespace(**budget)), change
+    two = ["train.first_steps_share=0.5", "optim.lr=1e-4"]  # the same overrides in another order: the same budget
+    assert benchmark.budget_key(Namespace(**{**budget, "set": two})) == benchmark.budget_key(Namespace(**{**budget, "set": two[::-1]}))

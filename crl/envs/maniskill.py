@@ -46,7 +46,9 @@ class ManiSkillWrapper(_EnvWrapper):
     Keyword Args:
         instruction: the language instruction written at ``language_instruction``; a sequence of
             them: the episodes take them in turn from the first reset (as a suite's demos take
-            their task's phrasings), each constant within its episode.
+            their task's phrasings), each constant within its episode; seeding (``set_seed``, or
+            ``reset(seed=...)``) starts the turn again, so a caller that seeds every reset always
+            gets the first.
         cameras: cameras exposed under ``("observation", "image")``, in order. ``None``: all the
             env renders. A camera the env does not render is an error naming the ones it does.
         proprio: names of the ``agent`` / ``extra`` observation entries concatenated into
