@@ -52,8 +52,6 @@ OWNED_KEYS = {"env": "--suite", "env.tasks": "--tasks", "compressor": "the rows 
               "train.eval_episodes": "--train-eval-episodes", "seed": "--seed", "data.dir": "--data",
               "logger.backend": "the benchmark (csv)", "eval.instructions": "the benchmark ([train,heldout])",
               "model.text_encoder.pretrained": "--text-encoder"}
-#: what a quick look (``--steps`` < 500) sets besides
-QUICK_LOOK_KEYS = ("train.warmup_steps", "train.checkpoint_every", "train.log_every", "train.eval_every")
 
 
 def row_name(variant: str, k: int, w: int) -> str:
@@ -72,12 +70,9 @@ def budget_key(args) -> str:
     return hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:8]
 
 
-def train_row(variant: str, k: int, w: int, args, run: Path) -> dict:
-    """The row's results.json: read if the run finished, else bc.py trains (or resumes) and evaluates."""
-    results = run / "results.json"
-    if results.is_file():
-        print(f"[ablation] {run.name}: finished earlier, reading {results}", flush=True)
-        return json.loads(results.read_text())
+def row_overrides(variant: str, k: int, w: int, args, run: Path) -> tuple[list[str], list[str]]:
+    """A row's own bc.py overrides (keys in :data:`OWNED_KEYS`), and those of a quick look (``--steps`` < 500:
+    warm up and checkpoint within the budget), which follow ``--set``."""
     overrides = [f"env={args.suite}", f"compressor={variant}", f"compressor.k={k}", f"compressor.w={w}",
                  f"data.num_demos={args.demos}", f"train.steps={args.steps}", f"eval.episodes={args.episodes}",
                  f"train.eval_episodes={args.train_eval_episodes}", f"seed={args.seed}", f"checkpoint_dir={run}",
@@ -86,10 +81,19 @@ def train_row(variant: str, k: int, w: int, args, run: Path) -> dict:
         overrides.append(f"env.tasks=[{','.join(args.tasks)}]")
     if args.text_encoder:
         overrides.append(f"model.text_encoder.pretrained={args.text_encoder}")
-    overrides += args.set  # after the row's own keys: a budget setting, never the variant
-    if args.steps < 500:  # a quick look: warm up and checkpoint within the budget
-        overrides += [f"train.warmup_steps={max(1, args.steps // 10)}", f"train.checkpoint_every={max(1, args.steps // 2)}",
-                      f"train.log_every={max(1, args.steps // 10)}", f"train.eval_every={args.steps}"]
+    quick = [] if args.steps >= 500 else [f"train.warmup_steps={max(1, args.steps // 10)}", f"train.checkpoint_every={max(1, args.steps // 2)}",
+                                         f"train.log_every={max(1, args.steps // 10)}", f"train.eval_every={args.steps}"]
+    return overrides, quick
+
+
+def train_row(variant: str, k: int, w: int, args, run: Path) -> dict:
+    """The row's results.json: read if the run finished, else bc.py trains (or resumes) and evaluates."""
+    results = run / "results.json"
+    if results.is_file():
+        print(f"[ablation] {run.name}: finished earlier, reading {results}", flush=True)
+        return json.loads(results.read_text())
+    own, quick = row_overrides(variant, k, w, args, run)
+    overrides = [*own, *args.set, *quick]  # --set after the row's own keys: a budget setting, never the variant
     print(f"[ablation] {run.name}: python scripts/bc.py {' '.join(overrides)}", flush=True)
     started = time.perf_counter()
     done = subprocess.run([sys.executable, str(ROOT / "scripts" / "bc.py"), *overrides], cwd=ROOT)
@@ -200,10 +204,11 @@ def main(argv=None) -> dict:
     malformed = [o for o in args.set if "=" not in o]
     if malformed:
         parser.error(f"--set {malformed}: expected KEY=VALUE overrides of the shared budget")
+    quick_keys = {o.split("=")[0] for o in row_overrides(args.variants[0], 16, 2, args, args.runs)[1]}
     for override in args.set:  # Hydra's last value of a key wins: a shared key would silently replace the row's
         key = override.split("=")[0].lstrip("+~")
         owner = OWNED_KEYS.get(key) or ("the rows (their variant)" if key.split(".")[0] == "compressor" else None)
-        if owner or (args.steps < 500 and key in QUICK_LOOK_KEYS):
+        if owner or key in quick_keys:
             parser.error(f"--set {override}: {key} is set by {owner or '--steps < 500 (a quick look)'}, not by a shared override")
     rows = [(v, 16, 2) for v in args.variants] + (list(SWEEP) if args.sweep else [])
     budget = (f"{args.demos} demos over {'the suite' if not args.tasks else ', '.join(args.tasks)}, {args.steps} steps "

@@ -52,6 +52,18 @@ def test_two_rows_then_resume_reads_them(benchmark, tmp_path, capsys):
     assert len(budgets) == 1 and sorted(p.name for p in budgets[0].iterdir()) == ["none", "stc_src"]
 
 
+def test_every_key_a_row_sets_is_refused_in_set(benchmark, tmp_path):
+    """OWNED_KEYS (what --set may not give) covers every key of a row's own command, so the two cannot drift apart."""
+    from argparse import Namespace
+
+    args = Namespace(suite="ColorSuite", tasks=["PickBlueCube"], demos=1, steps=4, episodes=2, train_eval_episodes=0, seed=0,
+                     data=tmp_path, text_encoder="all-minilm-l6-v2", set=[])
+    own, quick = benchmark.row_overrides("stc_src", 16, 2, args, tmp_path)
+    keys = {o.split("=")[0] for o in own}
+    assert {k for k in keys if k not in benchmark.OWNED_KEYS and k.split(".")[0] != "compressor"} == set()
+    assert len(quick) == 4 and not benchmark.row_overrides("stc_src", 16, 2, Namespace(**{**vars(args), "steps": 500}), tmp_path)[1]
+
+
 def test_another_budget_never_reuses_rows(benchmark):
     import hashlib
     import json
