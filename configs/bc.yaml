@@ -42,6 +42,8 @@ train:
   log_every: 50
   eval_every: 2000
   eval_episodes: 10
+  eval_seed: 2000000     # the in-training evaluations' seeds from here: a validation block, disjoint from the demos'
+                         # (0 up) and the final evaluation's (eval.seed up), so curve and reported figure share no episode
   checkpoint_every: 500
   first_steps_share: 0.0 # > 0: this share of each batch (in expectation) from the rows of each demo's first
                          # train.first_steps steps, where only the instruction says which cube to go to (the colour

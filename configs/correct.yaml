@@ -18,7 +18,7 @@ correct:
   steps_per_round: 1000   # training steps on demos + corrections after each collection
   beta: 0.5               # probability that a chunk is the expert's in round 0, x beta_decay per round
   beta_decay: 0.5
-  eval_episodes: 20       # held-out episodes after each round (seeds from eval.seed)
+  eval_episodes: 20       # held-out episodes after each round, on the validation seeds (from train.eval_seed)
   lr: 1e-4                # constant during correction (after the warm-up)
   warmup_steps: 0         # linear from 10% of lr over round 1's first steps (a fresh optimizer); 0: none
   ema_decay: ${train.ema_decay}  # > 0: each round evaluates and publishes a moving average of the weights

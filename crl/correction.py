@@ -161,10 +161,21 @@ class CorrectionConfig:
             for name in tasks:
                 if len(get_task(name).instructions) > 1:  # the phrasings its demos carry and its episodes take in turn
                     raise ValueError(DISTRIBUTED_ONE_INSTRUCTION.format(task=name, instructions=list(get_task(name).instructions)))
-        shares = self.collectors * world_size * max(1, len(tasks))
+        shares = self.collectors * world_size
         if self.frames_per_round % shares:
             raise ValueError(f"correct.frames_per_round={self.frames_per_round} must be divisible by correct.collectors={self.collectors} "
-                             f"x {world_size} processes" + (f" x {len(tasks)} tasks" if len(tasks) > 1 else "") + f" = {shares}")
+                             f"x {world_size} processes = {shares}")
+        if self.frames_per_round and self.frames_per_round < shares * len(tasks):
+            raise ValueError(f"correct.frames_per_round={self.frames_per_round} gives some of the {len(tasks)} tasks no frames: "
+                             f"expected at least {shares * len(tasks)} (correct.collectors={self.collectors} x {world_size} "
+                             f"processes x {len(tasks)} tasks), or 0")
+
+    def task_shares(self, world_size: int, tasks: int) -> list[int]:
+        """Each task's frames of a round on one process: ``frames_per_round`` split over the processes,
+        then as evenly as the collectors allow over the tasks (the first tasks take one more collector
+        batch where it does not divide: 1,000 frames over 6 tasks are 167 x 4 + 166 x 2)."""
+        units, rest = divmod(self.frames_per_round // world_size // self.collectors, tasks)
+        return [self.collectors * (units + (i < rest)) for i in range(tasks)]
 
     def beta_at(self, round_: int) -> float:
         return self.beta * self.beta_decay**round_
@@ -468,7 +479,7 @@ class DAgger:
         actor = ExpertMixer.chunked_actor(self.policy, mixer, self.trainer.cfg.replan_interval)
         # correction seeds: from 0 up, far below the evaluation's; each rank starts its own sequence; a suite's
         # tasks the same one
-        share = self.cfg.frames_per_round // world // len(self.tasks)
+        shares = self.cfg.task_shares(world, len(self.tasks))
         # frames_per_round=0: no collector, every round trains on the demos alone (the same steps, rate and
         # evaluations as a correction run: what continued training does without correction data)
         collectors = [make_correction_collector(name, self.policy, actor, self.env_kwargs, frames_per_batch=share,
@@ -476,7 +487,7 @@ class DAgger:
                                                 collectors=self.cfg.collectors, backend=self.cfg.collector,
                                                 launcher=self.cfg.launcher, slurm=self.cfg.slurm,
                                                 seed=self.cfg.seed + 1000 * self.round + rank, instructions=self.phrasings[name])
-                      for name in self.tasks] if share else []
+                      for name, share in zip(self.tasks, shares)] if self.cfg.frames_per_round else []
         try:
             iterators = [iter(collector) for collector in collectors]
             while self.round < self.cfg.rounds:
@@ -520,7 +531,8 @@ class DAgger:
                "step": self.trainer.step, **info, "eval_s": time.perf_counter() - start,
                "wall_s": time.perf_counter() - self.started}
         if result is not None:
-            row.update(success_rate=result["success_rate"], subgoal_rates=result["subgoal_rates"])
+            row.update(success_rate=result["success_rate"], subgoal_rates=result["subgoal_rates"],
+                       eval_seeds=[min(result["seeds"]), max(result["seeds"])])
         self.rounds.append(row)
         if self.trainer.logger is not None:
             for name in ("success_rate", "buffer_corrections", "expert_share", "collect_s", "train_s"):

@@ -20,10 +20,14 @@ from crl.envs import make_env
 from crl.envs.tasks import get_suite, get_task
 from crl.modules.policy import CompressorVLAPolicy, make_closed_loop_actor, with_init_tracker
 
-__all__ = ["evaluate", "evaluate_suite", "with_task_success", "EpisodeRecording", "policy_env_kwargs", "subgoal_rates", "format_rates", "EVAL_SEED_BASE"]
+__all__ = ["evaluate", "evaluate_suite", "with_task_success", "EpisodeRecording", "policy_env_kwargs", "subgoal_rates", "format_rates", "EVAL_SEED_BASE",
+           "VALIDATION_SEED_BASE"]
 
-#: evaluation seeds start here; motion-planned demos use seeds from 0 up
+#: the final (test) evaluation's seeds start here; demos use seeds from 0 up
 EVAL_SEED_BASE = 1_000_000
+#: in-training and per-round evaluations (``train.eval_seed``) start here: a validation block, so that the
+#: curves a run is watched by and the figure it reports never share an episode
+VALIDATION_SEED_BASE = 2_000_000
 
 
 def policy_env_kwargs(policy: CompressorVLAPolicy, env_kwargs: dict | None = None) -> dict:

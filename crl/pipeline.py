@@ -109,6 +109,7 @@ def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
     for key in ("episodes", "num_envs"):
         if cfg.eval[key] < 1:
             raise ValueError(f"eval.{key}={cfg.eval[key]} must be >= 1")
+    check_seed_blocks(cfg)
     if cfg.logger.backend not in ("wandb", "csv"):
         raise ValueError(f"logger.backend={cfg.logger.backend!r}; expected 'wandb' or 'csv'")
     run_dir = check_run_directory(hydra.utils.to_absolute_path(cfg.checkpoint_dir))
@@ -116,6 +117,24 @@ def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
     if last.exists() and not last.is_dir():
         raise NotADirectoryError(f"checkpoint_dir={cfg.checkpoint_dir}: {last} is a file, where the run keeps its last "
                                  "checkpoint (a directory); move it away or choose another checkpoint_dir")
+
+
+def check_seed_blocks(cfg: DictConfig) -> None:
+    """The three seed blocks of a run kept apart: demos from 0 up (each task's; the expert may try up
+    to twice its demo count before it gives up), the in-training and per-round evaluations from
+    ``train.eval_seed`` (validation) and the final evaluation from ``eval.seed`` (test)."""
+    val_episodes = max(cfg.train.eval_episodes, cfg.get("correct", {}).get("eval_episodes", 0))
+    blocks = {"train.eval_seed": (cfg.train.eval_seed, val_episodes), "eval.seed": (cfg.eval.seed, cfg.eval.episodes)}
+    demo_end = 2 * max(spec.num_demos for spec in demo_specs(cfg))
+    for key, (first, count) in blocks.items():
+        if first < demo_end:
+            raise ValueError(f"{key}={first} lies among the demos' seeds (0 up to twice the demo count: {demo_end}); "
+                             f"expected a seed >= {demo_end}")
+    (a, n), (b, m) = blocks.values()
+    if a < b + m and b < a + n:
+        raise ValueError(f"train.eval_seed={a} (validation: {n} episodes) overlaps eval.seed={b} (test: {m} episodes): "
+                         "the curves and the reported figure would share episodes; expected disjoint blocks "
+                         "(the defaults: 2000000 and 1000000)")
 
 
 def train_config(cfg: DictConfig) -> TrainConfig:

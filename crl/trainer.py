@@ -28,7 +28,7 @@ from crl.data.samplers import WeightedSampler, first_steps_weights
 from crl.distributed import (CHECKPOINT_FORMATS, PRECISIONS, STRATEGIES, Distributed, autocast, full_state_dicts, fully_shard_policy,
                              load_full_state_dicts, load_sharded, save_sharded)
 from crl.envs.tasks import is_suite
-from crl.evaluation import EVAL_SEED_BASE, evaluate, evaluate_suite, format_rates, with_task_success
+from crl.evaluation import EVAL_SEED_BASE, VALIDATION_SEED_BASE, evaluate, evaluate_suite, format_rates, with_task_success
 from crl.io import recover_directory, replace_directory
 from crl.modules.policy import CompressorVLAPolicy
 from crl.modules.vla import SHARDED_WEIGHTS_DIR, CompressorVLA
@@ -56,6 +56,7 @@ class TrainConfig:
     log_every: int = 50
     eval_every: int = 2_000
     eval_episodes: int = 10  # 0: no evaluation inside run() (the caller evaluates)
+    eval_seed: int = VALIDATION_SEED_BASE  # the in-training evaluations' first seed (not the final evaluation's)
     checkpoint_every: int = 1_000
     replan_interval: int | None = None
     precision: str = "fp32"  # or "bf16": autocast for the forward and loss (the 7B config's)
@@ -502,13 +503,14 @@ class BCTrainer:
                 evaluates = self.cfg.eval_episodes and (self.step % self.cfg.eval_every == 0 or self.step == self.cfg.steps)
                 policy = self.evaluation_policy() if evaluates and (main or self.fsdp) else None  # fsdp: every rank gathers
                 if main and evaluates:
-                    result = self.evaluate(self.cfg.eval_episodes, stop_on_success=True, policy=policy)
+                    result = self.evaluate(self.cfg.eval_episodes, stop_on_success=True, seed=self.cfg.eval_seed, policy=policy)
                     del policy  # fsdp: the unsharded copy, freed before training goes on
                     subgoals = {k: v for k, v in result["subgoal_rates"].items() if k != "success"}
                     self.log({"step": self.step, "eval_success": result["success_rate"],
                               **{f"eval_{k}": v for k, v in subgoals.items()}})
                     bar.write(f"[crl.train] step {self.step}: success {result['success_rate']:.0%} over {result['episodes']} "
-                              f"episodes" + (f" (reached: {format_rates(subgoals)})" if subgoals else ""))
+                              f"validation episodes (seeds {min(result['seeds'])}..{max(result['seeds'])})"
+                              + (f" (reached: {format_rates(subgoals)})" if subgoals else ""))
                     tick = time.perf_counter()
                 if (main or self.fsdp) and (self.step % self.cfg.checkpoint_every == 0 or (save_at_end and self.step == self.cfg.steps)):
                     self.save_checkpoint()

@@ -5,11 +5,13 @@
     torchrun --nproc_per_node=2 scripts/correct.py env=StackCube      # every rank collects its share, trains data-parallel
 
 Without init= it first runs the BC defaults (scripts/bc.py's run, in bc_dir). On a suite (``env.tasks``:
-some of its tasks) each round's frames are split evenly over the tasks, one collector each, their
-episodes taking the training phrasings in turn; rounds evaluate correct.eval_episodes over all the tasks (rounded up to a multiple of their number),
-the final evaluation eval.episodes per task and phrasing set, as scripts/bc.py's does. Each round collects
-with the policy beta-mixed with the privileged expert, labels every visited state with the
-expert's chunk, trains on demos + labels, evaluates on held-out seeds, and checkpoints (policy,
+some of its tasks) each round's frames are split over the tasks as evenly as the collectors allow, one
+collector each, their episodes taking the training phrasings in turn; rounds evaluate correct.eval_episodes
+over all the tasks (rounded up to a multiple of their number), the final evaluation eval.episodes per task
+and phrasing set, as scripts/bc.py's does. Each round collects with the policy beta-mixed with the
+privileged expert, labels every visited state with the expert's chunk, trains on demos + labels,
+evaluates on the validation seeds (from train.eval_seed; the final evaluation's from eval.seed never
+share an episode with them), and checkpoints (policy,
 optimizer, buffer, round) atomically: rerunning resumes after the last completed round. Ends with
 eval.episodes held-out episodes; writes results.json, rounds.csv and correction_curve.png. Under
 torchrun, rank 0 alone evaluates, logs and checkpoints (see crl.correction).
@@ -92,8 +94,8 @@ def correct(cfg: DictConfig, run_dir: Path, correct_cfg: CorrectionConfig, train
 
     env_kwargs = eval_env_kwargs(spec)
 
-    def held_out(p, episodes):  # a suite: the episodes split over its tasks
-        common = dict(seed=cfg.eval.seed, replan_interval=cfg.train.replan_interval, exclude_seeds=dataset.seeds,
+    def held_out(p, episodes):  # each round's, on the validation seeds; a suite: the episodes split over its tasks
+        common = dict(seed=cfg.train.eval_seed, replan_interval=cfg.train.replan_interval, exclude_seeds=dataset.seeds,
                       stop_on_success=True, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
         if suite:  # at least the episodes asked, the same number per task (20 over 6 tasks: 4 each), over its phrasings in turn
             return with_task_success(evaluate_suite(p, tasks, episodes=-(-episodes // len(tasks)), **common))

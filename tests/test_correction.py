@@ -19,6 +19,7 @@ from crl.correction import CorrectionConfig, DAgger, DemoAndCorrectionReplay, co
 from crl.data.dataset import load_demo_dataset
 from crl.distributed import Distributed
 from crl.envs import get_task
+from crl.envs.tasks import get_suite
 from crl.experts import ExpertMixer
 from crl.modules import CompressorVLA
 from crl.modules.factory import load_config_group, policy_from_config
@@ -377,10 +378,19 @@ class TestSuiteCorrection:
         for batch, told in zip(batches, ([a, a, a, b], [b, b, a, a])):  # 3-step episodes over two 4-step batches
             assert [row_instructions(batch[worker]) for worker in range(2)] == [told, told]
 
+    def test_a_round_splits_over_the_tasks_as_evenly_as_the_collectors_allow(self):
+        """The suite's default round (1,000 frames) over its 6 tasks: the first tasks take one frame more."""
+        assert CorrectionConfig(frames_per_round=1000).task_shares(1, 6) == [167] * 4 + [166] * 2
+        assert CorrectionConfig(frames_per_round=12).task_shares(1, 2) == [6, 6]
+        # 2 processes x 2 collectors: each process's 500 frames in batches of 2, one per collector
+        shares = CorrectionConfig(frames_per_round=1000, collectors=2).task_shares(2, 6)
+        assert shares == [84] * 4 + [82] * 2 and sum(shares) == 500
+        CorrectionConfig(frames_per_round=1000).check_processes(1, "ddp", get_suite("ColorSuite"))  # no longer refused
+
     def test_refusals(self, suite_dataset, tmp_path):
         policy = smoke_policy(suite_dataset)
-        with pytest.raises(ValueError, match=r"frames_per_round=9 must be divisible by correct.collectors=1 x 1 processes x 2 tasks = 2"):
-            DAgger(policy, suite_dataset, CorrectionConfig(frames_per_round=9), TrainConfig(batch_size=4), run_dir=tmp_path,
+        with pytest.raises(ValueError, match=r"frames_per_round=1 gives some of the 2 tasks no frames: expected at least 2"):
+            DAgger(policy, suite_dataset, CorrectionConfig(frames_per_round=1), TrainConfig(batch_size=4), run_dir=tmp_path,
                    task="ColorSuite", tasks=SUITE_TASKS, evaluate=None)
         distributed = CorrectionConfig(frames_per_round=12, collectors=2, collector="distributed")
         with pytest.raises(ValueError, match=r"correct.collector=distributed collects one task, not \['PickBlueCube', 'PickRedCube'\]"):

@@ -28,6 +28,9 @@ class TestBCScript:
         last = result.stdout.strip().splitlines()[-3:]  # the run's end is readable: its figures are the last lines
         assert last[0].startswith("success rate") and last[1].startswith("episodes reaching each subgoal")
         assert last[2] == f"checkpoint: {run}/last/policy"
+        # the in-training evaluation on the validation seeds, the final one on the test seeds
+        assert "[crl.train] step 20: success" in result.stdout and "over 1 validation episodes (seeds 2000000..2000000)" in result.stdout
+        assert "(seeds 1000000..1000001)" in last[0]
         assert list((run / "wandb").glob("offline-run-*/run-*.wandb")) and (run / "csv").is_dir()
         policy = CompressorVLAPolicy.from_pretrained(run / "last" / "policy")
         assert policy.config.action_dim == 4 and policy.config.proprio_dim == 20
@@ -129,6 +132,8 @@ class TestBCScript:
         results = json.loads((tmp_path / "correct" / "results.json").read_text())
         assert results["task"] == "ColorSuite" and results["correction_rows"] == 8 and len(results["instruction"]) == 4
         assert sorted(results["rounds"][-1]["subgoal_rates"]) == sorted(f"{t}_success" for t in tasks)  # one episode per task
+        assert results["rounds"][-1]["eval_seeds"] == [2_000_000, 2_000_000]  # on the validation seeds, not the final evaluation's
+        assert results["eval_seeds"][0] == 1_000_000
         assert sorted(results["instruction_sets"]["heldout"]["tasks"]) == sorted(tasks)
 
     def test_a_task_subset_of_a_suite_is_checked_before_any_work(self, tmp_path):
@@ -186,6 +191,8 @@ class TestCheckConfig:
             ("optim.backbone_lr=-1", "optim.backbone_lr=-1 must be positive"),
             ("eval.episodes=0", "eval.episodes=0 must be >= 1"),
             ("logger.backend=tensorboard", "logger.backend='tensorboard'; expected 'wandb' or 'csv'"),
+            ("train.eval_seed=1000001", "train.eval_seed=1000001 (validation: 1 episodes) overlaps eval.seed=1000000 (test: 2 episodes)"),
+            ("eval.seed=3", "eval.seed=3 lies among the demos' seeds (0 up to twice the demo count: 8); expected a seed >= 8"),
         ],
     )
     def test_bad_config_values(self, override, message, tmp_path):
