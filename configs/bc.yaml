@@ -34,7 +34,7 @@ optim:
   backbone_lr: null      # the pretrained vision tower's and LLM's rate (LoRA adapters); null: optim.lr
 
 train:
-  steps: null            # null: the task's (crl/envs/tasks.py TaskSpec.train_steps: 6000, StackCube 5000, TwoRobotStackCube 10000)
+  steps: null            # null: the task's (crl/envs/tasks.py TaskSpec.train_steps: 6000, StackCube and TwoRobotStackCube 10000)
   warmup_steps: 500
   decay_at: 0.667
   decay_factor: 0.1

@@ -215,8 +215,10 @@ TASKS: dict[str, TaskSpec] = {
         proprio=("qpos", "tcp_pose"),  # no qvel, as PickCube (StackCube has no is_grasped / goal_pos)
         demo_source="expert",
         # 6,000 steps: 65% held-out in a ~68-min run (session 14); 5,000 (the x0.1 decay at 3,333):
-        # 63% in 53 min from nothing (session 17; README, "StackCube with its recipe")
-        train_steps=5000,
+        # 63% in 53 min from nothing (session 17), 47% (session 21); 10,000-10,427 on a ~2x faster
+        # machine: 76% (session 22, seed 0) and 71% in 37.7 min from nothing (session 23, seed 1)
+        # (README, "StackCube with its recipe")
+        train_steps=10000,
     ),
     "PushCube": TaskSpec(
         env_id="PushCube-v1",

@@ -226,11 +226,11 @@ class TestCheckConfig:
 
         assert compose_bc("env=PickCube").train.steps is None  # the config defers to the task registry
         assert train_config(compose_bc("env=PickCube")).steps == get_task("PickCube").train_steps == 6000
-        assert train_config(compose_bc("env=StackCube")).steps == get_task("StackCube").train_steps == 5000
+        assert train_config(compose_bc("env=StackCube")).steps == get_task("StackCube").train_steps == 10000
         assert train_config(compose_bc("env=TwoRobotStackCube")).steps == get_task("TwoRobotStackCube").train_steps == 10000
         assert train_config(compose_bc("env=StackCube", "train.steps=25")).steps == 25  # an explicit value wins
         assert train_config(compose_bc("env=ColorSuite")).steps == 6000  # a suite: its longest task's
-        assert train_config(compose_bc("env=StackCube", name="correct")).steps == 5000  # correct.py's BC stage alike
+        assert train_config(compose_bc("env=StackCube", name="correct")).steps == 10000  # correct.py's BC stage alike
 
     def test_demo_counts_default_to_each_tasks_own(self):
         from crl.pipeline import demo_spec, demo_specs
