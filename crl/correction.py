@@ -531,8 +531,9 @@ class DAgger:
                "step": self.trainer.step, **info, "eval_s": time.perf_counter() - start,
                "wall_s": time.perf_counter() - self.started}
         if result is not None:
-            row.update(success_rate=result["success_rate"], subgoal_rates=result["subgoal_rates"],
-                       eval_seeds=[min(result["seeds"]), max(result["seeds"])])
+            row.update(success_rate=result["success_rate"], subgoal_rates=result["subgoal_rates"])
+            if result.get("seeds"):  # crl.evaluation's results name them; a caller's own evaluate may not
+                row["eval_seeds"] = [min(result["seeds"]), max(result["seeds"])]
         self.rounds.append(row)
         if self.trainer.logger is not None:
             for name in ("success_rate", "buffer_corrections", "expert_share", "collect_s", "train_s"):
