@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import hydra
@@ -19,6 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from crl import keys
 from crl.data.dataset import DemoDataset, DemoDatasetSpec, build_demo_dataset, combine_datasets, load_demo_dataset
+from crl.data.demos import expert_seed_limit
 from crl.distributed import Distributed, resolve_device
 from crl.envs import get_task
 from crl.envs.tasks import INSTRUCTION_SETS, get_suite, is_suite
@@ -93,7 +95,8 @@ def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
         raise ValueError(f"env.num_envs={cfg.env.num_envs}: scripts/{script} trains in one process and does not read it; "
                          f"set eval.num_envs=N for N evaluation processes")
     train_config(cfg)  # steps, batch, rates
-    spec = demo_specs(cfg)[0]  # source, counts, demo_path, cameras and views (every task of a suite alike)
+    specs = demo_specs(cfg)  # source, counts, demo_path, cameras and views (every task of a suite alike)
+    spec = specs[0]
     sets = eval_instruction_sets(cfg)
     for name in suite_tasks(cfg):
         for which in sets:
@@ -109,7 +112,7 @@ def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
     for key in ("episodes", "num_envs"):
         if cfg.eval[key] < 1:
             raise ValueError(f"eval.{key}={cfg.eval[key]} must be >= 1")
-    check_seed_blocks(cfg)
+    check_seed_blocks(cfg, specs)
     if cfg.logger.backend not in ("wandb", "csv"):
         raise ValueError(f"logger.backend={cfg.logger.backend!r}; expected 'wandb' or 'csv'")
     run_dir = check_run_directory(hydra.utils.to_absolute_path(cfg.checkpoint_dir))
@@ -119,16 +122,17 @@ def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
                                  "checkpoint (a directory); move it away or choose another checkpoint_dir")
 
 
-def check_seed_blocks(cfg: DictConfig) -> None:
-    """The three seed blocks of a run kept apart: demos from 0 up (each task's; the expert may try up
-    to twice its demo count before it gives up), the in-training and per-round evaluations from
-    ``train.eval_seed`` (validation) and the final evaluation from ``eval.seed`` (test)."""
+def check_seed_blocks(cfg: DictConfig, specs: Sequence[DemoDatasetSpec]) -> None:
+    """The three seed blocks of a run kept apart: the demos' (each task's ``specs``, from 0 up, as far
+    as the expert may try: :func:`crl.data.demos.expert_seed_limit`), the in-training and per-round
+    evaluations' from ``train.eval_seed`` (validation) and the final evaluation's from ``eval.seed`` (test)."""
     val_episodes = max(cfg.train.eval_episodes, cfg.get("correct", {}).get("eval_episodes", 0))
     blocks = {"train.eval_seed": (cfg.train.eval_seed, val_episodes), "eval.seed": (cfg.eval.seed, cfg.eval.episodes)}
-    demo_end = 2 * max(spec.num_demos for spec in demo_specs(cfg))
+    demos = max(spec.num_demos for spec in specs)
+    demo_end = expert_seed_limit(demos)
     for key, (first, count) in blocks.items():
         if first < demo_end:
-            raise ValueError(f"{key}={first} lies among the demos' seeds (0 up to twice the demo count: {demo_end}); "
+            raise ValueError(f"{key}={first} lies among the seeds the demos may use (0..{demo_end - 1} for {demos} demos); "
                              f"expected a seed >= {demo_end}")
     (a, n), (b, m) = blocks.values()
     if a < b + m and b < a + n:

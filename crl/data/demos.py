@@ -31,8 +31,8 @@ from tqdm import tqdm
 from crl.envs.tasks import TaskSpec
 from crl.envs.vulkan import configure_vulkan
 
-__all__ = ["MOTION_PLANNED_TASKS", "DEMO_SOURCES", "plan_demos", "convert_demos", "expert_demos", "demo_seeds", "execution_noise",
-           "execution_detour"]
+__all__ = ["MOTION_PLANNED_TASKS", "DEMO_SOURCES", "plan_demos", "convert_demos", "expert_demos", "expert_seed_limit", "demo_seeds",
+           "execution_noise", "execution_detour"]
 
 #: ManiSkill ships motion-planning solutions for these (no two-robot task has one).
 MOTION_PLANNED_TASKS = ("PickCube-v1", "StackCube-v1", "PushCube-v1", "PegInsertionSide-v1")
@@ -100,6 +100,16 @@ def demo_seeds(traj_path: Path) -> dict[str, int]:
 
 #: seeds per worker job of :func:`expert_demos` (one progress update each)
 SEEDS_PER_JOB = 20
+#: :func:`expert_demos` gives up once it has solved fewer than this share of the seeds it tried
+GIVE_UP_SHARE = 0.5
+
+
+def expert_seed_limit(num_demos: int) -> int:
+    """How many seeds from its first :func:`expert_demos` can try for ``num_demos`` demos without giving
+    up: its last pass starts with at most ``(num_demos - w) / GIVE_UP_SHARE`` tried and adds
+    ``w + max(2, ceil(0.05 w))`` for the ``w`` demos still wanted, at most this for a share <= 0.5."""
+    return int(num_demos / GIVE_UP_SHARE) + 1
+
 
 
 def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int = 2, first_seed: int = 0,
@@ -163,7 +173,7 @@ def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int =
                     bar.update(len(job[1]))
                     bar.set_postfix(solved=len(solved))
             next_seed += count
-            if len(solved) < 0.5 * (next_seed - first_seed):
+            if len(solved) < GIVE_UP_SHARE * (next_seed - first_seed):
                 raise RuntimeError(f"the {task.env_id} expert solved only {len(solved)} of {next_seed - first_seed} seeds")
     merged = out_dir / "demos.h5"
     merge_trajectories(str(merged), [str(p) for p in parts])

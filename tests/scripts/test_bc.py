@@ -192,7 +192,7 @@ class TestCheckConfig:
             ("eval.episodes=0", "eval.episodes=0 must be >= 1"),
             ("logger.backend=tensorboard", "logger.backend='tensorboard'; expected 'wandb' or 'csv'"),
             ("train.eval_seed=1000001", "train.eval_seed=1000001 (validation: 1 episodes) overlaps eval.seed=1000000 (test: 2 episodes)"),
-            ("eval.seed=3", "eval.seed=3 lies among the demos' seeds (0 up to twice the demo count: 8); expected a seed >= 8"),
+            ("eval.seed=8", "eval.seed=8 lies among the seeds the demos may use (0..8 for 4 demos); expected a seed >= 9"),
         ],
     )
     def test_bad_config_values(self, override, message, tmp_path):
