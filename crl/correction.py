@@ -557,7 +557,8 @@ def write_rounds_csv(rounds: list[dict], path: Path) -> None:
 
 
 def plot_rounds(rounds: list[dict], path: Path) -> None:
-    """Success against round and against wall time, as a PNG."""
+    """Success against round and against wall time, as a PNG; the axis names the rounds' seeds where
+    every round evaluated the same block."""
     import os
 
     import matplotlib
@@ -569,7 +570,9 @@ def plot_rounds(rounds: list[dict], path: Path) -> None:
     fig, (by_round, by_time) = plt.subplots(1, 2, figsize=(9, 3.5), sharey=True)
     by_round.plot([r["round"] for r in evals], [r["success_rate"] for r in evals], "o-", color="tab:green")
     by_round.set_xlabel("correction round (0: the starting policy)")
-    by_round.set_ylabel("held-out success")
+    seeds = {tuple(r["eval_seeds"]) for r in evals if "eval_seeds" in r}
+    # the rounds' evaluation block (the validation seeds under scripts/correct.py), not the final test block
+    by_round.set_ylabel("success, seeds {}..{}".format(*seeds.pop()) if len(seeds) == 1 else "round evaluation success")
     by_round.set_ylim(-0.02, 1.02)
     by_time.plot([r["wall_s"] / 60 for r in evals], [r["success_rate"] for r in evals], "o-", color="tab:green")
     by_time.set_xlabel("wall time of the correction phase (min)")
