@@ -565,10 +565,12 @@ def plot_rounds(rounds: list[dict], path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     evals = [r for r in rounds if "success_rate" in r]
     fig, (by_round, by_time) = plt.subplots(1, 2, figsize=(9, 3.5), sharey=True)
     by_round.plot([r["round"] for r in evals], [r["success_rate"] for r in evals], "o-", color="tab:green")
+    by_round.xaxis.set_major_locator(MaxNLocator(integer=True))  # rounds, not fractions of one
     by_round.set_xlabel("correction round (0: the starting policy)")
     seeds = {tuple(r["eval_seeds"]) for r in evals if "eval_seeds" in r}
     # the rounds' evaluation block (the validation seeds under scripts/correct.py), not the final test block
