@@ -556,9 +556,17 @@ def write_rounds_csv(rounds: list[dict], path: Path) -> None:
     write_history_csv(flat, path)
 
 
+def round_success_label(rounds: list[dict]) -> str:
+    """The round curve's axis: the seed block every round evaluated (the validation seeds under
+    ``scripts/correct.py``, not the final test block), where they all name the same one."""
+    seeds = {tuple(r.get("eval_seeds", ())) for r in rounds}
+    if len(seeds) == 1 and len(first_last := seeds.pop()) == 2:
+        return f"success, seeds {first_last[0]}..{first_last[1]}"
+    return "round evaluation success"
+
+
 def plot_rounds(rounds: list[dict], path: Path) -> None:
-    """Success against round and against wall time, as a PNG; the axis names the rounds' seeds where
-    every round evaluated the same block."""
+    """Success against round and against wall time, as a PNG."""
     import os
 
     import matplotlib
@@ -572,9 +580,7 @@ def plot_rounds(rounds: list[dict], path: Path) -> None:
     by_round.plot([r["round"] for r in evals], [r["success_rate"] for r in evals], "o-", color="tab:green")
     by_round.xaxis.set_major_locator(MaxNLocator(integer=True))  # rounds, not fractions of one
     by_round.set_xlabel("correction round (0: the starting policy)")
-    seeds = {tuple(r["eval_seeds"]) for r in evals if "eval_seeds" in r}
-    # the rounds' evaluation block (the validation seeds under scripts/correct.py), not the final test block
-    by_round.set_ylabel("success, seeds {}..{}".format(*seeds.pop()) if len(seeds) == 1 else "round evaluation success")
+    by_round.set_ylabel(round_success_label(evals))
     by_round.set_ylim(-0.02, 1.02)
     by_time.plot([r["wall_s"] / 60 for r in evals], [r["success_rate"] for r in evals], "o-", color="tab:green")
     by_time.set_xlabel("wall time of the correction phase (min)")

@@ -15,7 +15,8 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
 
 from crl import keys
-from crl.correction import CorrectionConfig, DAgger, DemoAndCorrectionReplay, correction_rows, make_correction_env
+from crl.correction import (CorrectionConfig, DAgger, DemoAndCorrectionReplay, correction_rows, make_correction_env, plot_rounds,
+                            round_success_label)
 from crl.data.dataset import load_demo_dataset
 from crl.distributed import Distributed
 from crl.envs import get_task
@@ -408,6 +409,16 @@ def test_the_composed_config_builds_the_rounds_settings():
     assert CorrectionConfig.from_config(compose_bc("train.ema_decay=0.999", "correct.ema_decay=0", name="correct")).ema_decay == 0.0
     cfg = CorrectionConfig.from_config(compose_bc("correct.collector=distributed", "buffer.capacity=5000", "seed=3", name="correct"))
     assert (cfg.collector, cfg.launcher, cfg.capacity, cfg.seed, cfg.slurm) == ("distributed", "mp", 5000, 3, {"timeout_min": 240})
+
+
+def test_the_round_curve_names_the_seed_block_its_rounds_evaluated(tmp_path):
+    """The rounds evaluate the validation block, not the final test block: the axis says which seeds."""
+    rounds = [{"round": i, "wall_s": 60.0 * i, "success_rate": 0.5 + 0.1 * i, "eval_seeds": [2_000_000, 2_000_019]} for i in range(3)]
+    assert round_success_label(rounds) == "success, seeds 2000000..2000019"
+    assert round_success_label([*rounds[:2], {**rounds[2], "eval_seeds": [5, 9]}]) == "round evaluation success"
+    assert round_success_label([{k: v for k, v in r.items() if k != "eval_seeds"} for r in rounds]) == "round evaluation success"
+    plot_rounds([*rounds, {"round": 3, "wall_s": 200.0}], tmp_path / "curve.png")  # a round without an evaluation is skipped
+    assert (tmp_path / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not list(tmp_path.glob("*.tmp.png"))
 
 
 def correct(*overrides, timeout=300):
