@@ -274,7 +274,7 @@ TASKS: dict[str, TaskSpec] = {
         demo_source="expert",  # ManiSkill has no motion-planning solution for any two-robot task
         # 6,000 steps learnt the right arm's phase only: 5% held-out (session 12); 10,000 (the x0.1 decay at
         # 6,667): 18%, the left arm's grasp 29% -> 56%, in 58.5 min from nothing at ~4.2 steps/s (session 23;
-        # README, "Two arms"); the loss still falling at the end
+        # README, "Two arms"); 15,000 (session 24): 21%, within noise, for ~23 min more
         train_steps=10000,
     ),
 }
