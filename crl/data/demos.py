@@ -111,7 +111,6 @@ def expert_seed_limit(num_demos: int) -> int:
     return int(num_demos / GIVE_UP_SHARE) + 1
 
 
-
 def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int = 2, first_seed: int = 0,
                  noise: float = 0.0, noise_steps: int | None = 20, detour: int = 0) -> Path:
     """Record ``num_demos`` successful episodes of the task's scripted expert; returns the ``.h5`` path.
