@@ -23,6 +23,9 @@ correct:
   warmup_steps: 0         # linear from 10% of lr over round 1's first steps (a fresh optimizer); 0: none
   ema_decay: ${train.ema_decay}  # > 0: each round evaluates and publishes a moving average of the weights
                          # (collection runs the iterate); the BC run's setting unless given
+  correction_share: null  # null: each batch uniform over demo and correction rows (a collected row is every env step, a
+                          # demo row every data.frame_stride-th, so corrections outweigh demos per episode); a number in
+                          # [0, 1]: that share of every batch from the corrections once there are any
   collectors: 1           # simulator processes per round and task (TorchRL MultiSyncCollector when > 1; ~1.2 GB each;
                           # a suite keeps tasks x collectors of them)
   collector: local        # local: the collectors run in this job; distributed: TorchRL's DistributedCollector, one

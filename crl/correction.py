@@ -106,6 +106,9 @@ class CorrectionConfig:
     launcher: str = "mp"  # the distributed collector's workers: mp (processes on this machine) or submitit (SLURM jobs)
     slurm: dict = field(default_factory=dict)  # launcher=submitit: the executor's parameters, over TorchRL's DEFAULT_SLURM_CONF
     ema_decay: float = 0.0  # > 0: rounds evaluate and publish a moving average of the weights (collection runs the iterate)
+    # None: every batch uniform over demo and correction rows (the corrections' share grows with the buffer);
+    # a number in [0, 1]: that share of every batch from the corrections once there are any (RLPD's 0.5, fixed)
+    correction_share: float | None = None
 
     def __post_init__(self):
         for name in ("rounds", "steps_per_round", "capacity", "collectors"):
@@ -136,6 +139,9 @@ class CorrectionConfig:
             raise ValueError(f"correct.ema_decay={self.ema_decay} must be in [0, 1) (e.g. 0.999; 0 turns the average off)")
         if self.frames_per_round % self.collectors:
             raise ValueError(f"correct.frames_per_round={self.frames_per_round} must be divisible by correct.collectors={self.collectors}")
+        if self.correction_share is not None and not 0.0 <= self.correction_share <= 1.0:
+            raise ValueError(f"correct.correction_share={self.correction_share} must be in [0, 1] (the share of every batch drawn "
+                             "from the corrections), or null (uniform over all rows)")
 
     @classmethod
     def from_config(cls, cfg) -> CorrectionConfig:
@@ -182,21 +188,27 @@ class CorrectionConfig:
 
 
 class DemoAndCorrectionReplay:
-    """Samples uniformly over the demo rows and the correction rows, as one buffer over both would;
-    two TorchRL buffers underneath so that capacity evicts corrections only.
+    """Samples over the demo rows and the correction rows: uniformly, as one buffer over both would, or
+    a fixed share of every batch from the corrections; two TorchRL buffers underneath so that capacity
+    evicts corrections only.
 
     Args:
         demos: the demo rows (a :class:`~crl.data.dataset.DemoDataset`'s ``data``).
         capacity: correction rows kept; older ones are overwritten first (TorchRL's round-robin writer).
         batch_size: rows per :meth:`sample`.
+        correction_share: ``None``: each row of a batch is a correction with probability (correction
+            rows / all rows), so corrections gain weight as rounds add them (a collected row is every
+            env step, a demo row every ``data.frame_stride``-th); a number: each row is a correction
+            with that probability whenever there are corrections (RLPD samples half and half).
     """
 
-    def __init__(self, demos: TensorDictBase, capacity: int, batch_size: int, *, seed: int = 0, storage=None):
+    def __init__(self, demos: TensorDictBase, capacity: int, batch_size: int, *, seed: int = 0, storage=None,
+                 correction_share: float | None = None):
         self.keys = [k for k in demos.keys(True, True) if k not in ("episode", "step")]
         self.demos = ReplayBuffer(storage=TensorStorage(demos.select(*self.keys)), sampler=RandomSampler())
         self.corrections = ReplayBuffer(storage=storage if storage is not None else LazyTensorStorage(capacity),
                                         sampler=RandomSampler())
-        self.batch_size = batch_size
+        self.batch_size, self.correction_share = batch_size, correction_share
         self.generator = torch.Generator().manual_seed(seed)
 
     def __len__(self) -> int:
@@ -210,8 +222,9 @@ class DemoAndCorrectionReplay:
 
     def sample(self) -> TensorDictBase:
         n_corr = len(self.corrections)
-        from_corrections = int(torch.binomial(torch.tensor(float(self.batch_size)),
-                                              torch.tensor(n_corr / len(self)), generator=self.generator)) if n_corr else 0
+        share = n_corr / len(self) if self.correction_share is None else self.correction_share
+        from_corrections = int(torch.binomial(torch.tensor(float(self.batch_size)), torch.tensor(share),
+                                              generator=self.generator)) if n_corr else 0
         parts = [self.demos.sample(self.batch_size - from_corrections)] if from_corrections < self.batch_size else []
         if from_corrections:
             parts.append(self.corrections.sample(from_corrections))
@@ -423,7 +436,8 @@ class DAgger:
             storage = LazyMemmapStorage(cfg.capacity, scratch_dir=scratch)  # each rank its own files
         else:
             demos, storage = dataset.data, None
-        self.replay = DemoAndCorrectionReplay(demos, cfg.capacity, train_cfg.batch_size, seed=cfg.seed, storage=storage)
+        self.replay = DemoAndCorrectionReplay(demos, cfg.capacity, train_cfg.batch_size, seed=cfg.seed, storage=storage,
+                                              correction_share=cfg.correction_share)
         self.bytes_per_row = row_bytes(demos.select(*self.replay.keys)[:1])
         steps = cfg.rounds * cfg.steps_per_round
         train_cfg = TrainConfig(**{**asdict(train_cfg), "steps": steps, "lr": cfg.lr, "warmup_steps": cfg.warmup_steps, "decay_at": 1.0,

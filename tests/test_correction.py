@@ -186,6 +186,19 @@ class TestDemoAndCorrectionReplay:
         assert 0.55 < float((sample == 0).float().mean()) < 0.70  # uniform over the 16 rows: the 10 demos are 62.5%
         assert set(sample.tolist()) == {0.0, 1.0, 2.0}
 
+    def test_a_fixed_correction_share_sets_each_batch_whatever_the_buffer_holds(self):
+        replay = DemoAndCorrectionReplay(self.rows(10, 0), capacity=100, batch_size=2000, correction_share=0.2)
+        assert (replay.sample()[keys.STATE_KEY][:, 0] == 0).all()  # no corrections yet: demos only
+        replay.extend(self.rows(90, 1))  # uniform would draw 90% corrections
+        share = float((replay.sample()[keys.STATE_KEY][:, 0] == 1).float().mean())
+        assert 0.17 < share < 0.23
+        replay.correction_share = 1.0
+        assert (replay.sample()[keys.STATE_KEY][:, 0] == 1).all()
+
+    def test_a_correction_share_outside_zero_to_one_is_refused(self):
+        with pytest.raises(ValueError, match=r"correct.correction_share=1.5 must be in \[0, 1\]"):
+            CorrectionConfig(correction_share=1.5)
+
     def test_rows_need_the_demo_keys(self):
         replay = DemoAndCorrectionReplay(self.rows(4, 0), capacity=4, batch_size=2)
         with pytest.raises(KeyError, match="correction rows lack"):
