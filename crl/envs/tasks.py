@@ -276,6 +276,9 @@ TASKS: dict[str, TaskSpec] = {
         # 6,667): 18%, the left arm's grasp 29% -> 56%, in 58.5 min from nothing at ~4.2 steps/s (session 23;
         # README, "Two arms"); 15,000 (session 24): 21%, within noise, for ~23 min more
         train_steps=10000,
+        # 800 demos (session 25): 23% against 400's 18%, every subgoal up (green placed 53 -> 64%, blue grasped
+        # 56 -> 68%), 57.2 min from nothing (data 11.5: +4.7; the same 10,000 steps): more placing examples help
+        num_demos=800,
     ),
 }
 

@@ -237,6 +237,7 @@ class TestCheckConfig:
 
         assert compose_bc("env=PickCube").data.num_demos is None  # the config defers to the task registry
         assert demo_spec(compose_bc("env=PickCube")).num_demos == 400
+        assert demo_spec(compose_bc("env=TwoRobotStackCube")).num_demos == 800  # its placing phase needs more
         assert [s.num_demos for s in demo_specs(compose_bc("env=ColorSuite"))] == [150] * 6  # each colour task's own
         assert [s.num_demos for s in demo_specs(compose_bc("env=ColorSuite", "data.num_demos=13"))] == [3] * 6  # N split, rounded up
         assert demo_spec(compose_bc("env=PickCube", "data.num_demos=7")).num_demos == 7
