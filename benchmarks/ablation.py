@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from crl.envs.tasks import SUITES  # noqa: E402
-from crl.io import write_text_atomic  # noqa: E402
+from crl.io import with_extension, write_text_atomic  # noqa: E402
 from crl.modules.factory import load_config_group, policy_config  # noqa: E402
 from crl.modules.flops import count_macs  # noqa: E402
 
@@ -220,10 +220,10 @@ def main(argv=None) -> dict:
         results = train_row(variant, k, w, args, args.runs / f"budget-{budget_key(args)}" / row_name(variant, k, w))
         out["rows"].append(summarise(variant, k, w, results, args.follow_scenes))
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(args.out.with_suffix(".json"), json.dumps(out, indent=2))
-        write_text_atomic(args.out.with_suffix(".md"), markdown(out["rows"], budget))
+        write_text_atomic(with_extension(args.out, ".json"), json.dumps(out, indent=2))
+        write_text_atomic(with_extension(args.out, ".md"), markdown(out["rows"], budget))
     print(markdown(out["rows"], budget))
-    print(f"wrote {args.out.with_suffix('.json')} and {args.out.with_suffix('.md')}")
+    print(f"wrote {with_extension(args.out, '.json')} and {with_extension(args.out, '.md')}")
     return out
 
 

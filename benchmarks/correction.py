@@ -38,7 +38,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from crl.io import write_text_atomic  # noqa: E402
+from crl.io import with_extension, write_text_atomic  # noqa: E402
 
 ARMS = ("bc", "tokens", "images", "bc_continued", "bc_longer")
 
@@ -173,8 +173,8 @@ def main(argv=None) -> dict:
         arms[arm] = results
         out["rows"].append(summarise(arm, results))
         out_path.parent.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(out_path.with_suffix(".json"), json.dumps(out, indent=2))
-        write_text_atomic(out_path.with_suffix(".md"), markdown(out["rows"], budget))
+        write_text_atomic(with_extension(out_path, ".json"), json.dumps(out, indent=2))
+        write_text_atomic(with_extension(out_path, ".md"), markdown(out["rows"], budget))
 
     # the BC run is every other arm's starting point (and bc_longer's yardstick): always read or made
     record("bc", run_script("bc.py", [*common, f"checkpoint_dir={bc_run}"], bc_run / "results.json", "bc"))
@@ -198,7 +198,7 @@ def main(argv=None) -> dict:
         record("bc_longer", run_script("bc.py", [*common, f"train.steps={steps}", f"checkpoint_dir={run}"], run / "results.json",
                                        f"bc_longer ({steps} steps: the BC run's plus {extra_s / 60:.1f} min at its rate)"))
     print(markdown(out["rows"], budget))
-    print(f"wrote {out_path.with_suffix('.json')} and {out_path.with_suffix('.md')}")
+    print(f"wrote {with_extension(out_path, '.json')} and {with_extension(out_path, '.md')}")
     return out
 
 

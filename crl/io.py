@@ -6,7 +6,7 @@ import os
 import shutil
 from pathlib import Path
 
-__all__ = ["write_text_atomic", "replace_directory", "recover_directory"]
+__all__ = ["write_text_atomic", "replace_directory", "recover_directory", "with_extension"]
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
@@ -17,6 +17,16 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     tmp.write_text(text)
     os.replace(tmp, path)
     return path
+
+
+def with_extension(stem: str | os.PathLike, extension: str) -> Path:
+    """``stem`` + ``extension`` (e.g. ``".json"``), keeping every dot of ``stem``: a results stem such
+    as ``correction-PickCube-share0.1`` is not a file name with suffix ``.1``, as ``Path.with_suffix``
+    would take it. A stem that already ends in ``.json`` or ``.md`` has that extension replaced."""
+    stem = Path(stem)
+    if stem.suffix in (".json", ".md"):
+        stem = stem.with_suffix("")
+    return stem.with_name(stem.name + extension)
 
 
 def _old_copies(final: Path) -> list[Path]:
