@@ -50,7 +50,7 @@ train:
                          # suite); 0: every row equally likely
   first_steps: 4         # with frames every 4 steps (data.frame_stride): each demo's first frame
   keep_every: null       # N: also keep the policy of every N-th step in <checkpoint_dir>/steps/step-<N>/ (to measure a run along its way)
-  replan_interval: null  # null: execute whole chunks (8 of 8 beat 4 of 8 for the reference policy)
+  replan_interval: null  # null: the task's (TaskSpec.replan_interval): whole chunks (8 of 8 beat 4 of 8 on PickCube), 4 on TwoRobotStackCube
   precision: fp32        # or bf16: autocast (the 7B config on a GPU); weights and optimizer state stay fp32
   ema_decay: 0.0         # > 0 (e.g. 0.999): evaluate and publish a moving average of the weights (trainer.pt keeps the iterate); 0: the last iterate
   strategy: ddp          # under torchrun: ddp (each process holds the policy) or fsdp (sharded: a backbone too big for one device)

@@ -141,12 +141,23 @@ def check_seed_blocks(cfg: DictConfig, specs: Sequence[DemoDatasetSpec]) -> None
                          "(the defaults: 2000000 and 1000000)")
 
 
+def task_replan_interval(tasks, value: int | None = None) -> int | None:
+    """``value`` where given; else the tasks' ``TaskSpec.replan_interval`` where they all share one,
+    or ``None`` (whole chunks) where they differ."""
+    if value is not None:
+        return value
+    found = {get_task(name).replan_interval for name in ([tasks] if isinstance(tasks, str) else tasks)}
+    return found.pop() if len(found) == 1 else None
+
+
 def train_config(cfg: DictConfig) -> TrainConfig:
     """``train.*`` and ``optim.*`` as a :class:`TrainConfig`; ``train.steps: null`` takes the task's
-    (``TaskSpec.train_steps``; a suite's longest)."""
+    (``TaskSpec.train_steps``; a suite's longest), ``train.replan_interval: null`` the task's
+    (``TaskSpec.replan_interval``, see :func:`task_replan_interval`)."""
     train = OmegaConf.to_container(cfg.train)
     if train["steps"] is None:
         train["steps"] = max(get_task(name).train_steps for name in suite_tasks(cfg))
+    train["replan_interval"] = task_replan_interval(suite_tasks(cfg), train.get("replan_interval"))
     return TrainConfig(**train, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay,
                        batch_size=cfg.optim.batch_size, grad_clip=cfg.optim.grad_clip, backbone_lr=cfg.optim.get("backbone_lr"))
 
@@ -246,7 +257,8 @@ def final_evaluation(policy, cfg: DictConfig, dataset: DemoDataset, env_kwargs: 
     set of ``eval.instructions``, ``eval.episodes`` per task, and the results by set (the first set's is
     returned first: its rates are the tasks' means, its ``subgoal_rates`` the success of each task, or
     for one task under several phrasings that task's subgoals)."""
-    common = dict(episodes=cfg.eval.episodes, seed=cfg.eval.seed, replan_interval=cfg.train.replan_interval,
+    common = dict(episodes=cfg.eval.episodes, seed=cfg.eval.seed,
+                  replan_interval=task_replan_interval(suite_tasks(cfg), cfg.train.replan_interval),
                   exclude_seeds=dataset.seeds, stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs,
                   num_envs=cfg.eval.num_envs)
     sets = eval_instruction_sets(cfg)

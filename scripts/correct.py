@@ -38,7 +38,7 @@ from crl.io import write_text_atomic
 from crl.loggers import make_logger
 from crl.modules import CompressorVLAPolicy
 from crl.pipeline import (behaviour_cloning, check_config, eval_env_kwargs, final_evaluation, instruction_set_results, load_demos,
-                          print_results, resolve_policy_dir, suite_tasks, train_config)
+                          print_results, resolve_policy_dir, suite_tasks, task_replan_interval, train_config)
 
 
 @hydra.main(config_path="../configs", config_name="correct", version_base="1.3")
@@ -95,8 +95,8 @@ def correct(cfg: DictConfig, run_dir: Path, correct_cfg: CorrectionConfig, train
     env_kwargs = eval_env_kwargs(spec)
 
     def held_out(p, episodes):  # each round's, on the validation seeds; a suite: the episodes split over its tasks
-        common = dict(seed=cfg.train.eval_seed, replan_interval=cfg.train.replan_interval, exclude_seeds=dataset.seeds,
-                      stop_on_success=True, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
+        common = dict(seed=cfg.train.eval_seed, replan_interval=task_replan_interval(tasks, cfg.train.replan_interval),
+                      exclude_seeds=dataset.seeds, stop_on_success=True, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
         if suite:  # at least the episodes asked, the same number per task (20 over 6 tasks: 4 each), over its phrasings in turn
             return with_task_success(evaluate_suite(p, tasks, episodes=-(-episodes // len(tasks)), **common))
         return evaluate(p, cfg.env.id, episodes=episodes, **common)

@@ -28,7 +28,7 @@ from crl.evaluation import SUCCESS_REPORTED, evaluate, evaluate_suite, format_ra
 from crl.modules import CompressorVLAPolicy
 from crl.modules.flops import count_macs
 from crl.modules.vla import CONFIG_FILE
-from crl.pipeline import resolve_policy_dir
+from crl.pipeline import resolve_policy_dir, task_replan_interval
 from crl.visualize import attention_figure, write_video
 
 
@@ -66,7 +66,8 @@ def main(cfg: DictConfig) -> None:
         env.close()
         raise ValueError(f"checkpoint {checkpoint} predicts {policy.config.action_dim}-D actions; "
                          f"env {tasks[0]} takes {env.action_spec.shape[-1]}-D actions")
-    common = dict(episodes=cfg.episodes, seed=cfg.seed, replan_interval=cfg.replan_interval,
+    replan = task_replan_interval(tasks, cfg.replan_interval)  # null: the task's (TaskSpec.replan_interval)
+    common = dict(episodes=cfg.episodes, seed=cfg.seed, replan_interval=replan,
                   stop_on_success=not cfg.full_episodes, record=max(cfg.videos, 1))
     if cfg.env.get("instruction") is not None and (is_suite(cfg.env.id) or cfg.instructions != "train"):
         env.close()
@@ -96,7 +97,7 @@ def main(cfg: DictConfig) -> None:
         "policy_latency_ms": result["policy_latency_ms"], "actions_per_s": chunk / (result["policy_latency_ms"] / 1e3),
         "visual_tokens": policy.config.visual_tokens, "gmacs_per_chunk": macs["total"] / 1e9,
         "gflops_per_chunk": 2 * macs["total"] / 1e9, "seeds": result["seeds"],
-        "replan_interval": cfg.replan_interval, "success_per_episode": result["success_per_episode"],
+        "replan_interval": replan, "success_per_episode": result["success_per_episode"],
     }
     if "tasks" in result:  # per task and phrasing
         report["tasks"] = result["tasks"]

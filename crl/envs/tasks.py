@@ -129,6 +129,9 @@ class TaskSpec:
             a suite trains for the longest of its tasks').
         num_demos: the default run's demos (``data.num_demos: null``; a suite takes each of its
             tasks' own, so a suite of six colour tasks trains on six times one task's count).
+        replan_interval: steps of each predicted chunk executed before the policy plans again, when
+            ``train.replan_interval`` (and ``scripts/rollout_eval.py``'s ``replan_interval``) is null;
+            ``None``: the whole chunk (OpenVLA-OFT's open-loop chunks; 8 of 8 beat 4 of 8 on PickCube).
 
     The two-robot tasks register ``panda_wristcam`` arms only; crl defaults them to ``panda``
     (same kinematics, no wrist cameras to render: ~3x faster on the CPU renderer). Override
@@ -149,6 +152,7 @@ class TaskSpec:
     heldout_instructions: tuple[str, ...] = ()
     train_steps: int = 6000
     num_demos: int = 400
+    replan_interval: int | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "camera_views", normalise_camera_views(self.camera_views, self.cameras))
@@ -279,6 +283,10 @@ TASKS: dict[str, TaskSpec] = {
         # 800 demos (session 25): 23% against 400's 18%, every subgoal up (green placed 53 -> 64%, blue grasped
         # 56 -> 68%), 57.2 min from nothing (data 11.5: +4.7; the same 10,000 steps): more placing examples help
         num_demos=800,
+        # re-planning every 4 steps of the 8-step chunk (session 25, the 800-demo policy, the same 100 held-out
+        # seeds): 35% against 23% for whole chunks, the stack 23 -> 36%: the placing and stacking need feedback
+        # within a chunk (README, "Two arms")
+        replan_interval=4,
     ),
 }
 

@@ -232,6 +232,16 @@ class TestCheckConfig:
         assert train_config(compose_bc("env=ColorSuite")).steps == 6000  # a suite: its longest task's
         assert train_config(compose_bc("env=StackCube", name="correct")).steps == 10000  # correct.py's BC stage alike
 
+    def test_replanning_defaults_to_the_tasks_recipe(self):
+        from crl.pipeline import task_replan_interval, train_config
+
+        assert train_config(compose_bc("env=PickCube")).replan_interval is None  # whole chunks
+        assert train_config(compose_bc("env=TwoRobotStackCube")).replan_interval == 4
+        assert train_config(compose_bc("env=TwoRobotStackCube", name="correct")).replan_interval == 4  # its collector too
+        assert train_config(compose_bc("env=TwoRobotStackCube", "train.replan_interval=8")).replan_interval == 8
+        assert task_replan_interval(["TwoRobotStackCube", "PickCube"]) is None  # tasks that differ: whole chunks
+        assert task_replan_interval("TwoRobotStackCube") == 4
+
     def test_demo_counts_default_to_each_tasks_own(self):
         from crl.pipeline import demo_spec, demo_specs
 
