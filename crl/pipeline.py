@@ -141,13 +141,15 @@ def check_seed_blocks(cfg: DictConfig, specs: Sequence[DemoDatasetSpec]) -> None
                          "(the defaults: 2000000 and 1000000)")
 
 
-def task_replan_interval(tasks, value: int | None = None) -> int | None:
-    """``value`` where given; else the tasks' ``TaskSpec.replan_interval`` where they all share one,
-    or ``None`` (whole chunks) where they differ."""
+def task_replan_interval(tasks, value: int | None = None, chunk_size: int | None = None) -> int | None:
+    """``value`` where given; else the tasks' ``TaskSpec.replan_interval`` where they all share one
+    shorter than ``chunk_size`` (a policy of shorter chunks than the recipe's runs them whole), or
+    ``None`` (whole chunks)."""
     if value is not None:
         return value
     found = {get_task(name).replan_interval for name in ([tasks] if isinstance(tasks, str) else tasks)}
-    return found.pop() if len(found) == 1 else None
+    interval = found.pop() if len(found) == 1 else None
+    return None if interval is not None and chunk_size is not None and interval >= chunk_size else interval
 
 
 def train_config(cfg: DictConfig) -> TrainConfig:
@@ -157,7 +159,11 @@ def train_config(cfg: DictConfig) -> TrainConfig:
     train = OmegaConf.to_container(cfg.train)
     if train["steps"] is None:
         train["steps"] = max(get_task(name).train_steps for name in suite_tasks(cfg))
-    train["replan_interval"] = task_replan_interval(suite_tasks(cfg), train.get("replan_interval"))
+    chunk = cfg.model.chunk_size
+    if train.get("replan_interval") is not None and not 1 <= train["replan_interval"] <= chunk:
+        raise ValueError(f"train.replan_interval={train['replan_interval']} must be in [1, model.chunk_size={chunk}] "
+                         "(steps of each chunk executed before re-planning), or null (the task's)")
+    train["replan_interval"] = task_replan_interval(suite_tasks(cfg), train.get("replan_interval"), chunk)
     return TrainConfig(**train, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay,
                        batch_size=cfg.optim.batch_size, grad_clip=cfg.optim.grad_clip, backbone_lr=cfg.optim.get("backbone_lr"))
 
@@ -258,7 +264,7 @@ def final_evaluation(policy, cfg: DictConfig, dataset: DemoDataset, env_kwargs: 
     returned first: its rates are the tasks' means, its ``subgoal_rates`` the success of each task, or
     for one task under several phrasings that task's subgoals)."""
     common = dict(episodes=cfg.eval.episodes, seed=cfg.eval.seed,
-                  replan_interval=task_replan_interval(suite_tasks(cfg), cfg.train.replan_interval),
+                  replan_interval=task_replan_interval(suite_tasks(cfg), cfg.train.replan_interval, policy.config.chunk_size),
                   exclude_seeds=dataset.seeds, stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs,
                   num_envs=cfg.eval.num_envs)
     sets = eval_instruction_sets(cfg)

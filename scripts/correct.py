@@ -95,7 +95,7 @@ def correct(cfg: DictConfig, run_dir: Path, correct_cfg: CorrectionConfig, train
     env_kwargs = eval_env_kwargs(spec)
 
     def held_out(p, episodes):  # each round's, on the validation seeds; a suite: the episodes split over its tasks
-        common = dict(seed=cfg.train.eval_seed, replan_interval=task_replan_interval(tasks, cfg.train.replan_interval),
+        common = dict(seed=cfg.train.eval_seed, replan_interval=task_replan_interval(tasks, cfg.train.replan_interval, p.config.chunk_size),
                       exclude_seeds=dataset.seeds, stop_on_success=True, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
         if suite:  # at least the episodes asked, the same number per task (20 over 6 tasks: 4 each), over its phrasings in turn
             return with_task_success(evaluate_suite(p, tasks, episodes=-(-episodes // len(tasks)), **common))

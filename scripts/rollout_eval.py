@@ -66,7 +66,7 @@ def main(cfg: DictConfig) -> None:
         env.close()
         raise ValueError(f"checkpoint {checkpoint} predicts {policy.config.action_dim}-D actions; "
                          f"env {tasks[0]} takes {env.action_spec.shape[-1]}-D actions")
-    replan = task_replan_interval(tasks, cfg.replan_interval)  # null: the task's (TaskSpec.replan_interval)
+    replan = task_replan_interval(tasks, cfg.replan_interval, policy.config.chunk_size)  # null: the task's (TaskSpec.replan_interval)
     common = dict(episodes=cfg.episodes, seed=cfg.seed, replan_interval=replan,
                   stop_on_success=not cfg.full_episodes, record=max(cfg.videos, 1))
     if cfg.env.get("instruction") is not None and (is_suite(cfg.env.id) or cfg.instructions != "train"):

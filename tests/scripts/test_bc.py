@@ -241,6 +241,9 @@ class TestCheckConfig:
         assert train_config(compose_bc("env=TwoRobotStackCube", "train.replan_interval=8")).replan_interval == 8
         assert task_replan_interval(["TwoRobotStackCube", "PickCube"]) is None  # tasks that differ: whole chunks
         assert task_replan_interval("TwoRobotStackCube") == 4
+        assert train_config(compose_bc("env=TwoRobotStackCube", "model.chunk_size=4")).replan_interval is None  # whole chunks
+        with pytest.raises(ValueError, match=re.escape("train.replan_interval=9 must be in [1, model.chunk_size=8]")):
+            train_config(compose_bc("env=PickCube", "train.replan_interval=9"))
 
     def test_demo_counts_default_to_each_tasks_own(self):
         from crl.pipeline import demo_spec, demo_specs
