@@ -32,7 +32,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from crl.io import write_text_atomic  # noqa: E402
+from crl.io import with_extension, write_text_atomic  # noqa: E402
 
 
 def camera_sets(task: str) -> list[dict]:
@@ -101,15 +101,16 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--steps", type=int, default=100, help="timed steps per run, after 10 warm-up steps")
     parser.add_argument("--image-size", type=int, default=64, help="every camera's resolution (crl's default: 64)")
     parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=None, help="JSON path (.md beside it); default "
-                        "benchmarks/results/camera_cost-<task>.json")
+    parser.add_argument("--out", type=Path, default=None, help="results stem or JSON path (.json and .md "
+                        "beside each other); default benchmarks/results/camera_cost-<task>")
     args = parser.parse_args(argv)
     if args.steps < 1 or args.repeats < 1:
         raise ValueError(f"--steps={args.steps} and --repeats={args.repeats} must be >= 1")
     from crl.envs import get_task
 
     spec = get_task(args.task)  # an unknown task fails here, naming the known ones
-    out = args.out or ROOT / "benchmarks" / "results" / f"camera_cost-{args.task}.json"
+    out = with_extension(args.out or ROOT / "benchmarks" / "results" / f"camera_cost-{args.task}", ".json")
+    md = with_extension(out, ".md")
     rows = camera_sets(args.task)
     runs: dict[str, list[dict]] = {r["name"]: [] for r in rows}
     for repeat in range(args.repeats):
@@ -128,8 +129,8 @@ def main(argv: list[str] | None = None) -> dict:
               "command": "python benchmarks/camera_cost.py " + " ".join(sys.argv[1:] if argv is None else argv)}
     print("\n" + markdown(result))
     write_text_atomic(out, json.dumps(result, indent=2))
-    write_text_atomic(out.with_suffix(".md"), markdown(result))
-    print(f"wrote {out} and {out.with_suffix('.md')}")
+    write_text_atomic(md, markdown(result))
+    print(f"wrote {out} and {md}")
     return result
 
 
