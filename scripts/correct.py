@@ -51,7 +51,7 @@ def main(cfg: DictConfig) -> None:
     if cfg.correct.frames_per_round:
         for name in tasks:
             task = get_task(name)
-            check_expert(task.env_id, cfg.env.control_mode or task.control_mode, what=f"correct.py env={name}", labels=True)
+            check_expert(task.env_id, cfg.env.control_mode or task.control_mode, what=f"correct.py env={name}")
     check_config(cfg, script="correct.py")
     if not cfg.init:  # the BC run it makes first
         check_config(OmegaConf.merge(cfg, {"checkpoint_dir": cfg.bc_dir}), script="correct.py")

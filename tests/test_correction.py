@@ -447,8 +447,9 @@ class TestCorrectScript:
         common = [f"data.dir={demo_root}", f"checkpoint_dir={tmp_path / 'run'}"]
         result = correct(*common, f"init={tmp_path / 'two_arms'}")
         assert result.returncode != 0 and "is a policy for 8-D actions" in result.stderr and "was it trained on another task?" in result.stderr
-        result = correct(*common, "env=PegInsertionSide")  # no init=: refused before its BC stage
-        assert result.returncode != 0 and "correct.py env=PegInsertionSide: the PegInsertionSide-v1 expert cannot label states" in result.stderr
+        result = correct(*common, "env=PegInsertionSide", "env.control_mode=pd_ee_delta_pos")  # no init=: refused before its BC stage
+        assert result.returncode != 0 and ("correct.py env=PegInsertionSide: the PegInsertionSide-v1 expert acts in pd_ee_delta_pose, "
+                                           "not control_mode=pd_ee_delta_pos") in result.stderr
         result = correct(*common, "replay=frames", f"init={tmp_path / 'two_arms'}")
         assert result.returncode != 0 and "replay='frames'; expected one of ['images', 'tokens']" in result.stderr
         smoke_policy(dataset).save_pretrained(tmp_path / "pick")

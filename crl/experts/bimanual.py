@@ -69,7 +69,6 @@ class _TwoArmExpert:
     env_ids: tuple[str, ...] = ()
     #: each arm's control mode
     control_mode = "pd_ee_delta_pos"
-    no_labels = None
 
     def __init__(self, gain: float = 1.0, tolerance: float = 0.01):
         if not 0 < gain <= 2:

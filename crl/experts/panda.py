@@ -42,8 +42,6 @@ class PandaExpert:
     env_ids: tuple[str, ...] = ()
     #: the control mode its actions are in (the task's ``control_mode`` must be this one)
     control_mode: str = EXPERT_CONTROL_MODE
-    #: why it cannot act on a state-only copy of the scene (``ExpertLabeller``), or None where it can
-    no_labels: str | None = None
 
     def __init__(self, gain: float = 0.5, tolerance: float = 0.01):
         if not 0 < gain <= 2:

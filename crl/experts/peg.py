@@ -20,9 +20,9 @@ without it the hand settles off the axis by more than the clearance and 2 of 10 
 
 Like the other experts it keeps no memory, but it reads that one piece of controller state
 besides the scene's poses, which ``get_state_dict`` does not carry; and the task rebuilds the peg
-and box with new sizes at every reset, which a state dict does not carry either. So it acts in a
-live env (demos, take-over, evaluation), not on a state-only copy: :class:`~crl.experts.ExpertLabeller`
-refuses the task (no DAgger labels here).
+and box with new sizes at every reset, which a state dict does not carry either. Both travel in
+:func:`~crl.experts.labeller.scene_state` (the episode's seed, from which the copy builds the same peg
+and box, and the controllers' targets), so :class:`~crl.experts.ExpertLabeller` labels this task too.
 
 Actions are ``[dx, dy, dz, rx, ry, rz, gripper]`` in ``[-1, 1]``: a translation (1 = 10 cm) in the
 robot's base frame and a rotation (1 = 0.1 rad) about axes aligned with it.
@@ -59,8 +59,6 @@ class PegInsertionSideExpert(PandaExpert):
 
     env_ids = ("PegInsertionSide-v1",)
     control_mode = "pd_ee_delta_pose"
-    no_labels = ("the task rebuilds the peg and box with new sizes at every reset and a state dict does not carry them, "
-                 "nor the arm controller's last target the expert reads")
     #: how far short of the box's face the head waits before the push (metres)
     PRE_INSERT = 0.02
     #: how far past the hole's centre the push aims (success needs the head within 1.5 cm of it)

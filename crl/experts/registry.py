@@ -34,13 +34,11 @@ def make_expert(env_id: str, **kwargs) -> Callable:
     return EXPERTS[env_id](**kwargs)
 
 
-def check_expert(env_id: str, control_mode: str | None = None, what: str = "data.source=expert", *, labels: bool = False) -> None:
+def check_expert(env_id: str, control_mode: str | None = None, what: str = "data.source=expert") -> None:
     """Raise, naming what is missing, unless an expert solves ``env_id`` (acting in ``control_mode``,
-    where given; and, with ``labels``, able to label states on a state-only copy, as DAgger needs)."""
+    where given)."""
     if env_id not in EXPERTS:
         raise ValueError(f"{what}: no scripted expert for {env_id}; experts exist for {sorted(EXPERTS)}")
     expert = EXPERTS[env_id]
     if control_mode is not None and expert.control_mode != control_mode:
         raise ValueError(f"{what}: the {env_id} expert acts in {expert.control_mode}, not control_mode={control_mode}")
-    if labels and expert.no_labels:
-        raise ValueError(f"{what}: the {env_id} expert cannot label states on a state-only copy of the scene: {expert.no_labels}")

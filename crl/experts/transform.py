@@ -20,7 +20,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import Transform
 
 from crl import keys
-from crl.experts.labeller import ExpertLabeller
+from crl.experts.labeller import ExpertLabeller, scene_state
 
 __all__ = ["ExpertLabels", "ExpertMixer"]
 
@@ -33,7 +33,7 @@ class ExpertLabels(Transform):
         expert: the expert (default: the task's, :func:`crl.experts.make_expert`).
 
     The parent's base env must be a :class:`crl.envs.ManiSkillWrapper` in this process: the
-    labeller reads its simulator state (``get_state_dict``) and replays the expert on a
+    labeller reads its simulator state (:func:`~crl.experts.labeller.scene_state`) and replays the expert on a
     render-free copy of the scene built on first use (:class:`ExpertLabeller`). In a
     multi-process env, put the transform inside each worker's env.
     """
@@ -57,7 +57,7 @@ class ExpertLabels(Transform):
 
     def _label(self, out: TensorDictBase) -> TensorDictBase:
         simulator = self._simulator()  # builds the labeller on first use
-        label = self._labeller.label(simulator.get_state_dict())
+        label = self._labeller.label(scene_state(simulator))
         out.set(keys.EXPERT_CHUNK_KEY, label[keys.ACTION_CHUNK_KEY])
         out.set(keys.EXPERT_IS_PAD_KEY, label[keys.ACTION_IS_PAD_KEY])
         return out

@@ -6,7 +6,7 @@ import torch
 
 from crl import keys
 from crl.envs import ManiSkillEnv
-from crl.experts import EXPERTS, ExpertLabeller, PickCubeExpert, check_expert, make_expert
+from crl.experts import EXPERTS, ExpertLabeller, PickCubeExpert, check_expert, make_expert, scene_state
 
 TASKS = ["PickCube", "StackCube", "PushCube", "PegInsertionSide"]
 
@@ -75,9 +75,6 @@ class TestPandaExperts:
             make_expert("PlugCharger-v1")
         with pytest.raises(ValueError, match="the PegInsertionSide-v1 expert acts in pd_ee_delta_pose, not control_mode=pd_ee_delta_pos"):
             check_expert("PegInsertionSide-v1", "pd_ee_delta_pos")
-        # its peg and box are rebuilt with new sizes at every reset: a state-only copy cannot be the same scene
-        with pytest.raises(ValueError, match="ExpertLabeller: the PegInsertionSide-v1 expert cannot label states on a state-only copy"):
-            ExpertLabeller("PegInsertionSide", chunk_size=4)
         with pytest.raises(ValueError, match=r"gain=0 must be in \(0, 2\]"):
             PickCubeExpert(gain=0)
         env = ManiSkillEnv("PushCube", obs_mode="state")
@@ -100,7 +97,7 @@ class TestExpertLabeller:
             td = env.reset()
             grippers = []
             for start in (0, 8, 16):  # reach, descend, grasp (the gripper closing) and carry
-                label = labeller.label(env._env.unwrapped.get_state_dict())
+                label = labeller.label(scene_state(env._env.unwrapped))
                 executed = []
                 for _ in range(8):
                     executed.append(expert(env._env))
@@ -133,6 +130,54 @@ class TestExpertLabeller:
         assert label["expert_success"].item()
         chunk = label[keys.ACTION_CHUNK_KEY]
         assert torch.equal(chunk[3:], chunk[2:3].expand(5, -1))  # pads repeat the last action
+
+    def test_peg_labels_rebuild_the_episodes_peg_and_box_and_take_the_arms_target(self):
+        """PegInsertionSide builds a new peg and box at every reset: the copy builds the live episode's own
+        (from its seed) and takes the arm controller's last target (the expert corrects the hand's sag under
+        the peg from it), so a label is what the expert then does in the live env, in two episodes with
+        different pegs, through the grasp and the carry; without the target the carry's label is not."""
+        env = ManiSkillEnv("PegInsertionSide", obs_mode="state")
+        labeller = ExpertLabeller("PegInsertionSide", chunk_size=8)
+        expert = make_expert("PegInsertionSide-v1")
+        sizes, target_mattered = [], False
+        try:
+            for seed in (1_000_000, 1_000_001):
+                env.set_seed(seed)
+                td = env.reset()
+                with pytest.raises(ValueError, match="PegInsertionSide-v1 builds new objects at every reset: label scene_state"):
+                    labeller.label(env._env.unwrapped.get_state_dict())
+                grippers, done = [], False
+                for start in range(0, 112, 8):  # to success (the expert takes 110 and 88 steps on these seeds)
+                    state = scene_state(env._env.unwrapped)
+                    without_target = labeller.label({**state, "crl_controller_targets": {}})[keys.ACTION_CHUNK_KEY]
+                    label = labeller.label(state)
+                    executed = []
+                    for _ in range(8 - int(label[keys.ACTION_IS_PAD_KEY].sum())):
+                        executed.append(expert(env._env))
+                        td = env.step(td.set(keys.ACTION_KEY, executed[-1]))["next"]
+                    done = td[keys.SUCCESS_KEY].item()
+                    executed += executed[-1:] * (8 - len(executed))  # the label's padding repeats its last action
+                    chunk, executed = label[keys.ACTION_CHUNK_KEY], torch.stack(executed)
+                    # the first action from the same state exactly, wherever the episode is
+                    assert torch.allclose(chunk[0], executed[0], atol=1e-5), f"seed {seed}, step {start}"
+                    if start < 24:  # the rest of the chunk too, until the fingers close on the peg; after that the copy
+                        # drifts: any state write (even set_qpos of the same joints) drops the fingers' contacts with
+                        # the peg, which slips in the hand, and the expert follows the slip (measured by a chunk's last
+                        # step: 0.002-0.05 of an action during the carry, up to 0.14 (1.4 cm, 14 mrad) in the push)
+                        assert torch.allclose(chunk, executed, atol=1e-3), f"seed {seed}, steps {start}-{start + 7}"
+                    target_mattered |= not torch.allclose(without_target[0], executed[0], atol=1e-3)
+                    grippers += [float(a[6]) for a in executed]
+                    if done:
+                        break
+                assert done, f"seed {seed}: the expert succeeds in the live env"
+                assert torch.equal(labeller._sim.unwrapped.peg_half_sizes, env._env.unwrapped.peg_half_sizes)
+                sizes.append(env._env.unwrapped.peg_half_sizes.clone())
+                assert grippers[0] == 1 and grippers[-1] == -1, "the labelled steps span the grasp and the carry"
+        finally:
+            env.close()
+            labeller.close()
+        assert not torch.equal(*sizes), "two episodes, two pegs"
+        assert target_mattered, "the arm's target changed no label: the test would pass without it"  # 0.06-0.09 in the push
 
     def test_bad_chunk_size(self):
         with pytest.raises(ValueError, match="chunk_size=0 must be >= 1"):
