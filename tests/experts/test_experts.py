@@ -161,8 +161,8 @@ class TestExpertLabeller:
                     # the first action from the same state exactly, wherever the episode is
                     assert torch.allclose(chunk[0], executed[0], atol=1e-5), f"seed {seed}, step {start}"
                     if start < 24:  # the rest of the chunk too, until the fingers close on the peg; after that the copy
-                        # drifts: any state write (even set_qpos of the same joints) drops the fingers' contacts with
-                        # the peg, which slips in the hand, and the expert follows the slip (measured by a chunk's last
+                        # drifts: any state write (even set_qpos of the same joints) perturbs the held peg (most likely
+                        # the solver's finger-peg contact cache is dropped) and the expert follows its slip (measured by a chunk's last
                         # step: 0.002-0.05 of an action during the carry, up to 0.14 (1.4 cm, 14 mrad) in the push)
                         assert torch.allclose(chunk, executed, atol=1e-3), f"seed {seed}, steps {start}-{start + 7}"
                     target_mattered |= not torch.allclose(without_target[0], executed[0], atol=1e-3)
