@@ -7,6 +7,7 @@ import torch
 from crl import keys
 from crl.envs import ManiSkillEnv
 from crl.experts import EXPERTS, ExpertLabeller, PickCubeExpert, check_expert, make_expert, scene_state
+from crl.experts.labeller import CONTROLLER_TARGETS
 
 TASKS = ["PickCube", "StackCube", "PushCube", "PegInsertionSide"]
 
@@ -149,7 +150,7 @@ class TestExpertLabeller:
                 grippers, done = [], False
                 for start in range(0, 112, 8):  # to success (the expert takes 110 and 88 steps on these seeds)
                     state = scene_state(env._env.unwrapped)
-                    without_target = labeller.label({**state, "crl_controller_targets": {}})[keys.ACTION_CHUNK_KEY]
+                    without_target = labeller.label({**state, CONTROLLER_TARGETS: {}})[keys.ACTION_CHUNK_KEY]
                     label = labeller.label(state)
                     executed = []
                     for _ in range(8 - int(label[keys.ACTION_IS_PAD_KEY].sum())):
