@@ -1,7 +1,7 @@
 """Can the policy learn to follow the instruction at all? Behaviour cloning on the colour suite's first frames only.
 
     python benchmarks/grounding_probe.py [--steps 1500] [--first-steps 1] [--set compressor=none ...]
-        [--scenes 40] [--output outputs/benchmarks/grounding_probe.json]
+        [--scenes 40] [--measure-every N] [--output outputs/benchmarks/grounding_probe.json]
     python benchmarks/grounding_probe.py --checkpoint runs/bc/<run> [--set data.num_demos=2400]   # measure a trained policy
 
 In a whole demo the instruction matters only until the arm's heading shows which cube it is going to
@@ -14,6 +14,9 @@ caches of ``python scripts/bc.py env=ColorSuite 'env.tasks=[PickRedCube,PickGree
 apart. Then ``benchmarks/instruction_following.py``'s measure on the demos' own scenes (fitting) and on
 held-out ones (generalising), and the training loss with the true instruction against another pick
 instruction on the same rows (equal: the instruction is ignored).
+
+``--measure-every N`` keeps the policy of every N-th step (``train.keep_every``) and measures each, so one
+run gives the curve (does following on new scenes rise with steps, or do the demo scenes get memorised?).
 
 Any policy setting goes through ``--set`` (Hydra overrides of ``configs/bc.yaml``), so architectures can
 be compared on the same rows and steps: e.g. ``--set compressor=none``, ``--set
@@ -84,6 +87,14 @@ def instruction_loss(policy, dataset: DemoDataset, batch_size: int = 256) -> dic
     return {k: v / dataset.data.shape[0] for k, v in totals.items()}
 
 
+def measure_kept(policy_dir: Path, step: int, scenes: int) -> dict:
+    """Instruction following of a kept step's policy on the demos' scenes and on held-out ones."""
+    policy = CompressorVLAPolicy.from_pretrained(policy_dir).eval()
+    with torch.no_grad():
+        return {"step": step, "demo_scenes": measure_policy(policy, scenes, "train", seed_base=0),
+                "held_out_scenes": measure_policy(policy, scenes, "train")}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=1500)
@@ -92,10 +103,16 @@ def main() -> None:
     parser.add_argument("--checkpoint", type=Path, default=None,
                         help="measure this trained policy (a run or policy directory) on the first frames instead of training one")
     parser.add_argument("--scenes", type=int, default=40)
+    parser.add_argument("--measure-every", type=int, default=None,
+                        help="also measure the policy of every N-th step (a curve; the last step is the main row)")
     parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/grounding_probe.json"))
     args = parser.parse_args()
     if args.steps < 1 or args.first_steps < 1 or args.scenes < 1:
         parser.error("--steps, --first-steps and --scenes must be >= 1")
+    if args.measure_every is not None and not 1 <= args.measure_every < args.steps:
+        parser.error(f"--measure-every={args.measure_every} must be in [1, --steps={args.steps})")
+    if args.measure_every is not None and args.checkpoint is not None:
+        parser.error("--measure-every measures a training run's kept steps; --checkpoint trains none")
     overrides = ["env=ColorSuite", f"env.tasks=[{','.join(PICK_TASKS)}]", "train.eval_episodes=0", "logger.backend=csv",
                  f"train.steps={args.steps}", *args.set]
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
@@ -108,16 +125,20 @@ def main() -> None:
     data_s = time.perf_counter() - started
     if args.checkpoint is not None:  # a trained policy: measured, not trained
         policy, losses, train_s = CompressorVLAPolicy.from_pretrained(resolve_policy_dir(args.checkpoint)), [], 0.0
+        curve = []
     else:
         policy = policy_from_config(cfg.model, cfg.compressor, action_dim=rows.data[keys.ACTION_CHUNK_KEY].shape[-1],
                                     proprio_dim=rows.data[keys.STATE_KEY].shape[-1], cameras=list(spec.cameras),
                                     camera_views=spec.camera_views, proprio=rows.meta.get("proprio"))
         with tempfile.TemporaryDirectory(prefix="grounding-probe-") as run_dir:
-            trainer = BCTrainer(policy, rows, dataclasses.replace(train_config(cfg), checkpoint_every=args.steps + 1),
-                                run_dir=run_dir, task=cfg.env.id, tasks=PICK_TASKS, seed=cfg.seed)
+            train_cfg = dataclasses.replace(train_config(cfg), checkpoint_every=args.steps + 1, keep_every=args.measure_every)
+            trainer = BCTrainer(policy, rows, train_cfg, run_dir=run_dir, task=cfg.env.id, tasks=PICK_TASKS, seed=cfg.seed)
             tick = time.perf_counter()
             trainer.run(save_at_end=False)
             train_s = time.perf_counter() - tick
+            policy = trainer.evaluation_policy()  # the moving average where --set train.ema_decay gives one, as the kept steps
+            curve = [measure_kept(trainer.kept_policy_dir(step), step, args.scenes)
+                     for step in range(args.measure_every or args.steps, args.steps, args.measure_every or args.steps)]
         losses = [r["loss_bc"] for r in trainer.history if "loss_bc" in r]
     torch.set_grad_enabled(False)
     policy = policy.eval()
@@ -127,13 +148,16 @@ def main() -> None:
            "variant": policy.config.compressor.variant, "steps": None if args.checkpoint else args.steps, "first_steps": args.first_steps,
            "rows": rows.data.shape[0], "loss_first_last": [losses[0], losses[-1]] if losses else None,
            "loss_own_instruction": gap["own"], "loss_other_instruction": gap["other"],
-           "demo_scenes": seen, "held_out_scenes": held_out, "wall_s": {"data": data_s, "train": train_s}}
-    trained = f"loss {losses[0]:.3f} -> {losses[-1]:.3f}" if losses else f"the policy {args.checkpoint}"
+           "demo_scenes": seen, "held_out_scenes": held_out, "curve": curve, "wall_s": {"data": data_s, "train": train_s}}
+    trained = (f"the policy {args.checkpoint}" if args.checkpoint else f"loss {losses[0]:.3f} -> {losses[-1]:.3f}" if losses
+               else f"no loss logged (fewer steps than train.log_every={cfg.train.log_every})")
     print(f"\n{row['rows']} rows (the first {args.first_steps} step(s) of each demo; {len(dataset.seeds)} scenes), "
           f"{'measured' if args.checkpoint else f'{args.steps} steps'}, {' '.join(args.set) or 'defaults'}: {trained}")
     print(f"loss with its own instruction {gap['own']:.3f}, with another pick instruction {gap['other']:.3f}")
     print(f"top-1 (chance 25%): demo scenes {seen['top1']:.0%} (change {seen['change']:.3f}), "
           f"held-out scenes {held_out['top1']:.0%} (change {held_out['change']:.3f}); train {train_s / 60:.1f} min")
+    for point in curve:
+        print(f"  step {point['step']}: top-1 demo scenes {point['demo_scenes']['top1']:.0%}, held-out {point['held_out_scenes']['top1']:.0%}")
     previous = json.loads(args.output.read_text())["rows"] if args.output.is_file() else []
     write_text_atomic(args.output, json.dumps({"rows": [*previous, row]}, indent=2))
     print(f"wrote {args.output}")
