@@ -87,12 +87,11 @@ def instruction_loss(policy, dataset: DemoDataset, batch_size: int = 256) -> dic
     return {k: v / dataset.data.shape[0] for k, v in totals.items()}
 
 
-def measure_kept(policy_dir: Path, step: int, scenes: int) -> dict:
-    """Instruction following of a kept step's policy on the demos' scenes and on held-out ones."""
-    policy = CompressorVLAPolicy.from_pretrained(policy_dir).eval()
-    with torch.no_grad():
-        return {"step": step, "demo_scenes": measure_policy(policy, scenes, "train", seed_base=0),
-                "held_out_scenes": measure_policy(policy, scenes, "train")}
+@torch.no_grad()
+def measure_scenes(policy, scenes: int) -> dict:
+    """Instruction following on the demos' own scenes (fitting) and on held-out ones (generalising)."""
+    return {"demo_scenes": measure_policy(policy, scenes, "train", seed_base=0),
+            "held_out_scenes": measure_policy(policy, scenes, "train")}
 
 
 def main() -> None:
@@ -137,13 +136,15 @@ def main() -> None:
             trainer.run(save_at_end=False)
             train_s = time.perf_counter() - tick
             policy = trainer.evaluation_policy()  # the moving average where --set train.ema_decay gives one, as the kept steps
-            curve = [measure_kept(trainer.kept_policy_dir(step), step, args.scenes)
-                     for step in range(args.measure_every or args.steps, args.steps, args.measure_every or args.steps)]
+            kept = range(args.measure_every, args.steps, args.measure_every) if args.measure_every else []
+            curve = [{"step": step, **measure_scenes(CompressorVLAPolicy.from_pretrained(trainer.kept_policy_dir(step)).eval(), args.scenes)}
+                     for step in kept]
         losses = [r["loss_bc"] for r in trainer.history if "loss_bc" in r]
     torch.set_grad_enabled(False)
     policy = policy.eval()
     gap = instruction_loss(policy, rows)
-    seen, held_out = measure_policy(policy, args.scenes, "train", seed_base=0), measure_policy(policy, args.scenes, "train")
+    scenes = measure_scenes(policy, args.scenes)
+    seen, held_out = scenes["demo_scenes"], scenes["held_out_scenes"]
     row = {"checkpoint": str(args.checkpoint) if args.checkpoint else None, "overrides": args.set,
            "variant": policy.config.compressor.variant, "steps": None if args.checkpoint else args.steps, "first_steps": args.first_steps,
            "rows": rows.data.shape[0], "loss_first_last": [losses[0], losses[-1]] if losses else None,
