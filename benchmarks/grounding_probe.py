@@ -44,7 +44,7 @@ from crl.data.dataset import DemoDataset  # noqa: E402
 from crl.io import write_text_atomic  # noqa: E402
 from crl.modules import CompressorVLAPolicy  # noqa: E402
 from crl.modules.factory import policy_from_config  # noqa: E402
-from crl.pipeline import check_config, load_demos, resolve_policy_dir, train_config  # noqa: E402
+from crl.pipeline import batch_augment, check_config, load_demos, resolve_policy_dir, train_config  # noqa: E402
 from crl.trainer import BCTrainer  # noqa: E402
 from instruction_following import PICK_TASKS, measure_policy  # noqa: E402
 
@@ -131,7 +131,8 @@ def main() -> None:
                                     camera_views=spec.camera_views, proprio=rows.meta.get("proprio"))
         with tempfile.TemporaryDirectory(prefix="grounding-probe-") as run_dir:
             train_cfg = dataclasses.replace(train_config(cfg), checkpoint_every=args.steps + 1, keep_every=args.measure_every)
-            trainer = BCTrainer(policy, rows, train_cfg, run_dir=run_dir, task=cfg.env.id, tasks=PICK_TASKS, seed=cfg.seed)
+            trainer = BCTrainer(policy, rows, train_cfg, run_dir=run_dir, task=cfg.env.id, tasks=PICK_TASKS, seed=cfg.seed,
+                                augment=batch_augment(cfg))
             tick = time.perf_counter()
             trainer.run(save_at_end=False)
             train_s = time.perf_counter() - tick

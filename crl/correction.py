@@ -404,6 +404,8 @@ class DAgger:
             of the run, or of the round it resumed at, shared by the tasks; later ones, in that round and
             the next, follow each env's own sequence: the collectors live for the whole run).
         replay: ``"images"`` or ``"tokens"`` (see the module docstring).
+        augment: applied to every sampled batch, demo and correction rows alike (see
+            :class:`~crl.trainer.BCTrainer`); rows of tokens pass through it unchanged.
         dist: this process's place in a ``torchrun`` job (see the module docstring).
 
     Example:
@@ -414,7 +416,7 @@ class DAgger:
 
     def __init__(self, policy, dataset: DemoDataset, cfg: CorrectionConfig, train_cfg: TrainConfig, *, run_dir, task: str,
                  evaluate, tasks: Sequence[str] | None = None, logger=None, env_kwargs: dict | None = None, replay: str = "images",
-                 device: torch.device | str = "cpu", dist: Distributed | None = None):
+                 augment=None, device: torch.device | str = "cpu", dist: Distributed | None = None):
         if replay not in REPLAY_MODES:
             raise ValueError(f"replay={replay!r}; expected one of {list(REPLAY_MODES)}")
         self.dist = dist or Distributed()
@@ -448,7 +450,7 @@ class DAgger:
         tokens = replay == "tokens"
         self.trainer = BCTrainer(policy, dataset, train_cfg, run_dir=self.run_dir, task=task, tasks=tasks, seed=cfg.seed, logger=logger,
                                  buffer=self.replay, normalise=False, loss=ChunkBCLoss(policy.decoder) if tokens else None,
-                                 frozen=policy.encoder if tokens else None, device=device, dist=self.dist)
+                                 frozen=policy.encoder if tokens else None, augment=augment, device=device, dist=self.dist)
         self.trainer.checkpoint_extras = self._save_round
         self.round = 0
         self.rounds: list[dict] = []

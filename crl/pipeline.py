@@ -95,6 +95,7 @@ def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
         raise ValueError(f"env.num_envs={cfg.env.num_envs}: scripts/{script} trains in one process and does not read it; "
                          f"set eval.num_envs=N for N evaluation processes")
     train_config(cfg)  # steps, batch, rates
+    batch_augment(cfg)  # recolouring only where the tasks are the colour suite's
     specs = demo_specs(cfg)  # source, counts, demo_path, cameras and views (every task of a suite alike)
     spec = specs[0]
     sets = eval_instruction_sets(cfg)
@@ -166,6 +167,23 @@ def train_config(cfg: DictConfig) -> TrainConfig:
     train["replan_interval"] = task_replan_interval(suite_tasks(cfg), train.get("replan_interval"), chunk)
     return TrainConfig(**train, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay,
                        batch_size=cfg.optim.batch_size, grad_clip=cfg.optim.grad_clip, backbone_lr=cfg.optim.get("backbone_lr"))
+
+
+def batch_augment(cfg: DictConfig):
+    """What the trainer applies to each sampled batch: ``train.recolour_share > 0``: the colour
+    suite's cube colours permuted in that share of rows (:class:`~crl.data.recolour.CubeRecolour`);
+    ``None`` otherwise. Refused for a task that is not one of the colour suite's."""
+    share = cfg.train.get("recolour_share", 0.0)
+    if not share:
+        return None
+    from crl.data.recolour import CubeRecolour
+    from crl.envs.tasks import COLOR_RGBA, color_tasks
+
+    others = [name for name in suite_tasks(cfg) if name not in color_tasks()]
+    if others:
+        raise ValueError(f"train.recolour_share={share} permutes the colour suite's cube colours, but env={cfg.env.id} trains "
+                         f"{others}, which are not colour-suite tasks ({list(color_tasks())}); set train.recolour_share=0")
+    return CubeRecolour(COLOR_RGBA, share)
 
 
 def suite_tasks(cfg: DictConfig) -> tuple[str, ...]:
@@ -317,7 +335,7 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path, dist: Distributed | None =
     logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project) if dist.is_main else None
     env_kwargs = eval_env_kwargs(spec)
     trainer = BCTrainer(policy, dataset, train_cfg, run_dir=run_dir, task=cfg.env.id, tasks=suite_tasks(cfg), seed=cfg.seed, logger=logger,
-                        env_kwargs=env_kwargs, eval_processes=cfg.eval.num_envs, device=device, dist=dist)
+                        env_kwargs=env_kwargs, eval_processes=cfg.eval.num_envs, augment=batch_augment(cfg), device=device, dist=dist)
     if dist.enabled:
         print(f"[crl.train] rank {dist.rank} of {dist.world_size} on {device}: global batch {train_cfg.batch_size} "
               f"({train_cfg.batch_size // dist.world_size} per process), lr {train_cfg.lr} (not scaled: the global batch "

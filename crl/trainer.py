@@ -15,10 +15,10 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
-from tensordict import NonTensorStack
+from tensordict import NonTensorStack, TensorDictBase
 from torchrl.data import RandomSampler, ReplayBuffer, TensorStorage
 from tqdm import tqdm
 
@@ -67,6 +67,7 @@ class TrainConfig:
     keep_every: int | None = None  # N: also keep the policy of every N-th step in steps/step-<N>/ (None: last/ only)
     first_steps_share: float = 0.0  # > 0: this share of the draws from the rows of each demo's first ``first_steps`` steps
     first_steps: int = 4  # (with frames every 4 steps: each demo's first frame only)
+    recolour_share: float = 0.0  # the colour suite: this share of rows with the cubes' colours permuted (crl.data.recolour)
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "log_every", "eval_every", "checkpoint_every"):
@@ -86,6 +87,8 @@ class TrainConfig:
             raise ValueError(f"train.ema_decay={self.ema_decay} must be in [0, 1) (e.g. 0.999; 0 turns the average off)")
         if not 0.0 <= self.first_steps_share < 1.0:
             raise ValueError(f"train.first_steps_share={self.first_steps_share} must be in [0, 1) (0: every row equally likely)")
+        if not 0.0 <= self.recolour_share <= 1.0:
+            raise ValueError(f"train.recolour_share={self.recolour_share} must be in [0, 1] (0: no row recoloured)")
         if self.first_steps < 1:
             raise ValueError(f"train.first_steps={self.first_steps} must be >= 1")
         if self.keep_every is not None and self.keep_every <= 0:
@@ -174,6 +177,11 @@ class BCTrainer:
             convention). Default: :class:`~crl.objectives.ChunkBCLoss` on the whole policy.
         frozen: a part of the policy that does not train (no gradient, eval mode, out of the
             optimizer): the encoder, when rows hold its tokens instead of frames.
+        augment: ``augment(batch, generator) -> batch`` on each sampled global batch, whose rows
+            hold their instructions as text by then (before the random shift and the split over
+            processes): e.g. :class:`~crl.data.recolour.CubeRecolour`, which changes a row's frames
+            and words together. Its draws come from the trainer's generator, so a resumed run
+            repeats them.
 
         device: where the policy, the batches and the loss live (the simulators of evaluation
             stay on the CPU; the policy moves their observations).
@@ -199,8 +207,10 @@ class BCTrainer:
     def __init__(self, policy: CompressorVLAPolicy, dataset: DemoDataset, cfg: TrainConfig, *, run_dir, task: str,
                  tasks: Sequence[str] | None = None, seed: int = 0, logger=None, env_kwargs: dict | None = None, eval_processes: int = 1,
                  buffer=None, normalise: bool = True, loss=None, frozen: torch.nn.Module | None = None,
+                 augment: Callable[[TensorDictBase, torch.Generator], TensorDictBase] | None = None,
                  device: torch.device | str = "cpu", dist: Distributed | None = None):
         self.policy, self.dataset, self.cfg, self.task, self.seed = policy, dataset, cfg, task, seed
+        self.augment = augment
         self.tasks = tuple(tasks) if tasks is not None else None  # a suite's tasks evaluated (None: all of them)
         self.env_kwargs, self.eval_processes = env_kwargs or {}, eval_processes
         self.device, self.dist = torch.device(device), dist or Distributed()
@@ -402,16 +412,18 @@ class BCTrainer:
     def train_step(self) -> float:
         """One optimizer step on one global batch; returns its loss (averaged over ranks)."""
         batch = self.buffer.sample()
-        for camera in self.policy.config.cameras:
-            key = (*keys.IMAGE_KEY, camera)
-            if key in batch.keys(True):  # rows of visual tokens have no frames to shift
-                batch.set(key, random_shift(batch.get(key), self.cfg.random_shift, self.generator))
-        batch = self.dist.shard(batch).to(self.device, non_blocking=True)
         if keys.INSTRUCTION_ID_KEY in batch.keys():  # each row its own instruction
             texts = self.dataset.instruction_texts(batch.get(keys.INSTRUCTION_ID_KEY))
             batch.set(keys.INSTRUCTION_KEY, NonTensorStack.from_list(texts))
         else:  # a buffer of rows without ids (e.g. a user's own): the dataset's instruction
             batch.set_non_tensor(keys.INSTRUCTION_KEY, self.dataset.instruction)
+        if self.augment is not None:  # frames and instructions, before the shift (which knows neither's meaning)
+            batch = self.augment(batch, self.generator)
+        for camera in self.policy.config.cameras:
+            key = (*keys.IMAGE_KEY, camera)
+            if key in batch.keys(True):  # rows of visual tokens have no frames to shift
+                batch.set(key, random_shift(batch.get(key), self.cfg.random_shift, self.generator))
+        batch = self.dist.shard(batch).to(self.device, non_blocking=True)
         with autocast(self.device, self.cfg.precision):
             losses = self.step_loss(batch)
             loss = sum(value for name, value in losses.items() if name.startswith("loss_"))

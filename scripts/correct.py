@@ -37,7 +37,7 @@ from crl.evaluation import SUCCESS_REPORTED, evaluate, evaluate_suite, with_task
 from crl.io import write_text_atomic
 from crl.loggers import make_logger
 from crl.modules import CompressorVLAPolicy
-from crl.pipeline import (behaviour_cloning, check_config, eval_env_kwargs, final_evaluation, instruction_set_results, load_demos,
+from crl.pipeline import (batch_augment, behaviour_cloning, check_config, eval_env_kwargs, final_evaluation, instruction_set_results, load_demos,
                           print_results, resolve_policy_dir, suite_tasks, task_replan_interval, train_config)
 
 
@@ -104,7 +104,7 @@ def correct(cfg: DictConfig, run_dir: Path, correct_cfg: CorrectionConfig, train
     logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project) if dist.is_main else None
     dagger = DAgger(policy, dataset, correct_cfg, train_cfg, run_dir=run_dir, task=cfg.env.id, tasks=tasks if suite else None,
                     evaluate=held_out,
-                    logger=logger, env_kwargs=env_kwargs, replay=cfg.replay,
+                    logger=logger, env_kwargs=env_kwargs, replay=cfg.replay, augment=batch_augment(cfg),
                     device=resolve_device(cfg.device, local_rank=dist.local_rank), dist=dist)
     dagger.maybe_resume()
     rounds = dagger.run()

@@ -51,6 +51,24 @@ class TestBCTrainer:
             dataset.instruction_ids(["push it"])
         assert dataset.instruction_ids([dataset.instructions[1], dataset.instruction]).tolist() == [1, 0]
 
+    def test_the_augmented_batch_is_what_the_loss_sees(self, smoke_cache, tmp_path):
+        """``augment`` gets each row's text and its output is trained on: what recolouring relies on."""
+        trainer = make_trainer(smoke_cache, tmp_path, batch_size=8)
+        given, seen, step_loss = [], [], trainer.step_loss
+
+        def augment(batch, generator):
+            given.append(list(batch.get_non_tensor(keys.INSTRUCTION_KEY)))
+            batch.get((*keys.IMAGE_KEY, "base_camera")).zero_()
+            batch.set_non_tensor(keys.INSTRUCTION_KEY, "push the cube away")
+            return batch
+
+        trainer.augment = augment
+        trainer.step_loss = lambda batch: (seen.append(batch.clone()), step_loss(batch))[1]
+        assert torch.isfinite(torch.tensor(trainer.train_step()))
+        assert given == [[trainer.dataset.instruction] * 8]
+        assert seen[0].get_non_tensor(keys.INSTRUCTION_KEY) == "push the cube away"
+        assert not seen[0].get((*keys.IMAGE_KEY, "base_camera")).any()  # zeros, shifted: still zeros
+
     def test_resume_continues_at_the_saved_step(self, smoke_cache, tmp_path):
         first = make_trainer(smoke_cache, tmp_path)
         for _ in range(6):

@@ -35,19 +35,12 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.pose import Pose
 
-from crl.envs.tasks import COLOR_TASK_VERSION, COLORS, STACK_PAIRS, color_tasks
+from crl.envs.tasks import COLOR_RGBA, COLOR_TASK_VERSION, STACK_PAIRS, color_tasks
 
 __all__ = ["PALETTE", "PickColorCubeEnv", "StackColorCubeEnv", "register_color_tasks", "COLOR_TASK_IDS"]
 
-#: colour name -> RGBA (the names are crl.envs.tasks.COLORS). Distinct in hue at 64 px under the CPU
-#: renderer's lighting.
-PALETTE = {
-    "red": [1.0, 0.0, 0.0, 1.0],
-    "green": [0.0, 1.0, 0.0, 1.0],
-    "blue": [0.0, 0.2, 1.0, 1.0],
-    "yellow": [1.0, 0.85, 0.0, 1.0],
-}
-assert tuple(PALETTE) == COLORS
+#: colour name -> RGBA (crl.envs.tasks.COLOR_RGBA, kept there so that code without ManiSkill reads it too)
+PALETTE = COLOR_RGBA
 HALF_SIZE = 0.02
 #: cube centres are drawn in [-SPAWN, SPAWN]^2 (PickCube's spawn area is +-5 cm; four cubes need room)
 SPAWN = 0.1

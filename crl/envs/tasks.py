@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Mapping, Sequence
 
-__all__ = ["TaskSpec", "TASKS", "SUITES", "INSTRUCTION_SETS", "COLORS", "COLOR_TASK_VERSION", "STACK_PAIRS", "get_task", "get_suite",
+__all__ = ["TaskSpec", "TASKS", "SUITES", "INSTRUCTION_SETS", "COLORS", "COLOR_RGBA", "COLOR_TASK_VERSION", "STACK_PAIRS", "get_task", "get_suite",
            "is_suite", "color_tasks", "normalise_camera_views"]
 
 #: the phrasing sets a task keeps: the ones trained on, and paraphrases kept for evaluation only
@@ -294,6 +294,14 @@ TASKS: dict[str, TaskSpec] = {
 #: -- The colour suite (crl/envs/color_cubes.py): four coloured cubes, only the instruction names the one
 #: to pick (or the two to stack). Colour names here, RGBA there.
 COLORS = ("red", "green", "blue", "yellow")
+#: colour name -> the cube's RGBA (linear). Distinct in hue at 64 px under the CPU renderer's lighting.
+COLOR_RGBA = {
+    "red": (1.0, 0.0, 0.0, 1.0),
+    "green": (0.0, 1.0, 0.0, 1.0),
+    "blue": (0.0, 0.2, 1.0, 1.0),
+    "yellow": (1.0, 0.85, 0.0, 1.0),
+}
+assert tuple(COLOR_RGBA) == COLORS
 #: the colour tasks' ManiSkill version: v2 since session 19 (every cube shown, placed by the seed alone, so
 #: one seed is one scene under every instruction); v1 drew three colours per task. Demo caches of a task
 #: whose id is not ``-v1`` are keyed by it, so v1's caches are never read for v2.

@@ -210,6 +210,9 @@ class TestCheckConfig:
             (["eval.instructions=[train,test]"], "eval.instructions=['train', 'test']; expected some of ['train', 'heldout']"),
             (["eval.instructions=heldout"], "PickCube-v1 has no held-out instructions"),
             (["env=ColorSuite", "env.tasks=[]"], "env.tasks=[]: expected some of ColorSuite's tasks"),
+            (["train.recolour_share=0.5"], "train.recolour_share=0.5 permutes the colour suite's cube colours, but env=PickCube "
+                                          "trains ['PickCube'], which are not colour-suite tasks"),
+            (["env=ColorSuite", "train.recolour_share=1.5"], "train.recolour_share=1.5 must be in [0, 1]"),
         ],
     )
     def test_bad_suite_settings(self, overrides, message, tmp_path):
@@ -219,6 +222,15 @@ class TestCheckConfig:
         with pytest.raises(ValueError, match=re.escape(message)):
             check_config(cfg, script="bc.py")
         assert not (tmp_path / "data").exists()
+
+    def test_recolouring_is_built_for_the_colour_suite_only_when_asked(self):
+        from crl.data.recolour import CubeRecolour
+        from crl.pipeline import batch_augment
+
+        assert batch_augment(compose_bc("env=ColorSuite")) is None and batch_augment(compose_bc("env=PickCube")) is None
+        recolour = batch_augment(compose_bc("env=ColorSuite", "env.tasks=[PickRedCube,PickBlueCube]", "train.recolour_share=0.5"))
+        assert isinstance(recolour, CubeRecolour) and recolour.share == 0.5
+        assert batch_augment(compose_bc("env=PickBlueCube", "train.recolour_share=1", name="correct")) is not None
 
     def test_train_steps_default_to_the_tasks_recipe(self):
         from crl.envs import get_task
