@@ -13,7 +13,8 @@ memorised without reading the cube's colour.
 It can be exact because the suite's cubes are flat primitives: the CPU renderer draws a cube
 pixel as its colour's gamma-encoded chroma times one brightness (lit faces ~0.9, shaded ~0.58 of
 full scale: yellow ``(231, 214, 5)`` and ``(148, 137, 3)``), with no texture, and nothing else in
-the scene (the wooden table, the white and grey arm) has a chroma near one of them. A pixel is a
+the scene (the wooden table, the white and grey arm, the green lights of its hand at a distance
+of 0.14) has a chroma as near one of them. A pixel is a
 cube's if its chroma (the pixel over its largest channel) lies within :attr:`tolerance` of that
 colour's; it is redrawn as the new colour's chroma times its brightness (what the model misses:
 ~5 units of 255 of ambient light on a lit face's dark channels). Checked against the simulator: a frame recoloured red <-> blue against the same scene rendered with the two cubes'
@@ -62,12 +63,14 @@ class CubeRecolour:
         share: each row's chance of being recoloured, in (0, 1]; a chosen row takes one of the
             ``len(palette)!`` permutations uniformly (the identity among them).
         tolerance: the largest per-channel gap between a pixel's chroma and a colour's for the
-            pixel to be that colour's cube.
+            pixel to be that colour's cube. The cubes' pixels lie within 0.03 of their colour's; the
+            arm's hand shows a few green pixels at ~0.14 from the cubes' green (``(30, 220, 30)``),
+            which 0.15 recoloured (``benchmarks/recolour_fidelity.py``: a gap of 190 on one pixel).
         min_level: darker pixels (largest channel below this, of 255) are left alone: their chroma
             is too coarse to say whose they are.
     """
 
-    def __init__(self, palette: Mapping[str, Sequence[float]], share: float, *, tolerance: float = 0.15, min_level: int = 48):
+    def __init__(self, palette: Mapping[str, Sequence[float]], share: float, *, tolerance: float = 0.1, min_level: int = 48):
         if not 0.0 < share <= 1.0:
             raise ValueError(f"recolour share={share} must be in (0, 1] (0 turns recolouring off: build none)")
         if len(palette) < 2:

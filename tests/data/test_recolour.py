@@ -9,7 +9,7 @@ from crl.data.recolour import CubeRecolour, rendered_chroma
 from crl.envs.tasks import COLOR_RGBA, COLORS
 
 CAMERA = (*keys.IMAGE_KEY, "base_camera")
-TABLE, GREY = (203, 114, 65), (150, 150, 152)  # the wooden table's and the arm's pixels, as rendered
+TABLE, GREY, LIGHT = (203, 114, 65), (150, 150, 152), (30, 220, 30)  # the table's, the arm's and its hand's green light, as rendered
 
 
 def scene(levels=(231, 148)) -> torch.Tensor:
@@ -19,6 +19,7 @@ def scene(levels=(231, 148)) -> torch.Tensor:
         for row, level in enumerate(levels):
             image[:, row, c] = (rendered_chroma(COLOR_RGBA[colour]) * level).round().to(torch.uint8)
     image[:, 7, 7] = torch.tensor(GREY)
+    image[:, 7, 6] = torch.tensor(LIGHT)
     return image
 
 
@@ -32,7 +33,7 @@ class TestCubeRecolour:
         label = recolour.label(scene()[None])[0]
         for c in range(len(COLORS)):
             assert label[:2, c].tolist() == [c, c]  # lit and shaded
-        assert (label[2:] == -1).all() and (label[:, 4:] == -1).all()  # table and arm
+        assert (label[2:] == -1).all() and (label[:, 4:] == -1).all()  # table, arm and the hand's light
 
     def test_a_permutation_redraws_each_cube_in_its_image_colour_and_the_identity_changes_nothing(self, recolour):
         image = scene()[None]
