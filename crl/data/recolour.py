@@ -14,11 +14,16 @@ It can be exact because the suite's cubes are flat primitives: the CPU renderer 
 pixel as its colour's gamma-encoded chroma times one brightness (lit faces ~0.9, shaded ~0.58 of
 full scale: yellow ``(231, 214, 5)`` and ``(148, 137, 3)``), with no texture, and nothing else in
 the scene (the wooden table, the white and grey arm, the green lights of its hand at a distance
-of 0.14) has a chroma as near one of them. A pixel is a
-cube's if its chroma (the pixel over its largest channel) lies within :attr:`tolerance` of that
-colour's; it is redrawn as the new colour's chroma times its brightness (what the model misses:
-~5 units of 255 of ambient light on a lit face's dark channels). Checked against the simulator: a frame recoloured red <-> blue against the same scene rendered with the two cubes'
-poses swapped (``tests/data/test_recolour.py``).
+of 0.14) has a chroma as near one of them. A pixel is a cube's if its chroma (the pixel over its
+largest channel) lies within :attr:`tolerance` of that colour's; it is redrawn as the new colour's
+chroma times its brightness (what the model misses: ~5 units of 255 of ambient light on a lit
+face's dark channels). Checked against the simulator's render of the same state with the cubes
+moved to each other's poses (``tests/data/test_recolour.py``, ``benchmarks/recolour_fidelity.py``:
+at most 6 of 255 on a recoloured pixel).
+
+Measured in session 29 (README, "One policy, many instructions"): it does not teach the rule. With
+every row recoloured the policy stops using the instruction at all within 2,000-3,000 steps: at this
+size the words are learnt only through memorised scenes.
 """
 
 from __future__ import annotations
