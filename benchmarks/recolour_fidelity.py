@@ -68,11 +68,10 @@ def measure(task: str, scenes: int, seed: int, steps: list[int]) -> list[dict]:
                 if step in steps:
                     perm = torch.randperm(len(recolour.names), generator=generator)
                     state = env._env.unwrapped.get_state_dict()
-                    actors = {name: state["actors"][f"{name}_cube"].clone() for name in recolour.names}
-                    for c, name in enumerate(recolour.names):  # colour pi(c) where c was
-                        state["actors"][f"{recolour.names[perm[c]]}_cube"] = actors[name]
-                    simulated = env.observe_state(state)[camera]
-                    env._env.unwrapped.set_state_dict({**state, "actors": {**state["actors"], **{f"{n}_cube": a for n, a in actors.items()}}})
+                    moved = {f"{recolour.names[perm[c]]}_cube": state["actors"][f"{name}_cube"]  # colour pi(c) where c was
+                             for c, name in enumerate(recolour.names)}
+                    simulated = env.observe_state({**state, "actors": {**state["actors"], **moved}})[camera]
+                    env._env.unwrapped.set_state_dict(state)  # back to the episode's own state before the expert steps on
                     rows.append({"seed": scene, "step": step, "perm": [recolour.names[i] for i in perm.tolist()],
                                  **compare(recolour, td[camera], simulated, perm)})
                 td = env.step(td.set(keys.ACTION_KEY, expert(env._env).float()))["next"]

@@ -173,7 +173,7 @@ def batch_augment(cfg: DictConfig):
     """What the trainer applies to each sampled batch: ``train.recolour_share > 0``: the colour
     suite's cube colours permuted in that share of rows (:class:`~crl.data.recolour.CubeRecolour`);
     ``None`` otherwise. Refused for a task that is not one of the colour suite's."""
-    share = cfg.train.get("recolour_share", 0.0)
+    share = train_config(cfg).recolour_share  # validated there, with the other train.* values
     if not share:
         return None
     from crl.data.recolour import CubeRecolour
