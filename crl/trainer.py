@@ -68,6 +68,7 @@ class TrainConfig:
     first_steps_share: float = 0.0  # > 0: this share of the draws from the rows of each demo's first ``first_steps`` steps
     first_steps: int = 4  # (with frames every 4 steps: each demo's first frame only)
     recolour_share: float = 0.0  # the colour suite: this share of rows with the cubes' colours permuted (crl.data.recolour)
+    recolour_from: int = 0  # the first step whose batches go through ``augment`` (a curriculum: plain rows before it)
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "log_every", "eval_every", "checkpoint_every"):
@@ -91,6 +92,9 @@ class TrainConfig:
             raise ValueError(f"train.recolour_share={self.recolour_share} must be in [0, 1] (0: no row recoloured)")
         if self.first_steps < 1:
             raise ValueError(f"train.first_steps={self.first_steps} must be >= 1")
+        if not 0 <= self.recolour_from < self.steps:
+            raise ValueError(f"train.recolour_from={self.recolour_from} must be in [0, train.steps={self.steps}) "
+                             "(the first step whose rows are recoloured; 0: from the start)")
         if self.keep_every is not None and self.keep_every <= 0:
             raise ValueError(f"train.keep_every={self.keep_every} must be positive (or null: keep only the last checkpoint)")
 
@@ -181,7 +185,8 @@ class BCTrainer:
             hold their instructions as text by then (before the random shift and the split over
             processes): e.g. :class:`~crl.data.recolour.CubeRecolour`, which changes a row's frames
             and words together. Its draws come from the trainer's generator, so a resumed run
-            repeats them.
+            repeats them. It runs from step ``cfg.recolour_from`` on (the steps before it train
+            on the rows as they are).
 
         device: where the policy, the batches and the loss live (the simulators of evaluation
             stay on the CPU; the policy moves their observations).
@@ -417,7 +422,7 @@ class BCTrainer:
             batch.set(keys.INSTRUCTION_KEY, NonTensorStack.from_list(texts))
         else:  # a buffer of rows without ids (e.g. a user's own): the dataset's instruction
             batch.set_non_tensor(keys.INSTRUCTION_KEY, self.dataset.instruction)
-        if self.augment is not None:  # frames and instructions, before the shift (which knows neither's meaning)
+        if self.augment is not None and self.step >= self.cfg.recolour_from:  # frames and words, before the shift
             batch = self.augment(batch, self.generator)
         for camera in self.policy.config.cameras:
             key = (*keys.IMAGE_KEY, camera)

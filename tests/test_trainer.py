@@ -69,6 +69,17 @@ class TestBCTrainer:
         assert seen[0].get_non_tensor(keys.INSTRUCTION_KEY) == "push the cube away"
         assert not seen[0].get((*keys.IMAGE_KEY, "base_camera")).any()  # zeros, shifted: still zeros
 
+    def test_augment_runs_from_recolour_from(self, smoke_cache, tmp_path):
+        """``train.recolour_from``: the steps before it train on the rows as they are (a curriculum)."""
+        trainer = make_trainer(smoke_cache, tmp_path, batch_size=8, recolour_from=2)
+        calls = []
+        trainer.augment = lambda batch, generator: (calls.append(trainer.step), batch)[1]
+        for _ in range(4):
+            trainer.train_step()
+        assert calls == [2, 3]
+        with pytest.raises(ValueError, match=r"train.recolour_from=10 must be in \[0, train.steps=10\)"):
+            TrainConfig(steps=10, recolour_from=10)
+
     def test_resume_continues_at_the_saved_step(self, smoke_cache, tmp_path):
         first = make_trainer(smoke_cache, tmp_path)
         for _ in range(6):
