@@ -124,7 +124,7 @@ def main() -> None:
     data_s = time.perf_counter() - started
     if args.checkpoint is not None:  # a trained policy: measured, not trained
         policy, losses, train_s = CompressorVLAPolicy.from_pretrained(resolve_policy_dir(args.checkpoint)), [], 0.0
-        curve = []
+        curve, loss_curve = [], []
     else:
         policy = policy_from_config(cfg.model, cfg.compressor, action_dim=rows.data[keys.ACTION_CHUNK_KEY].shape[-1],
                                     proprio_dim=rows.data[keys.STATE_KEY].shape[-1], cameras=list(spec.cameras),
@@ -140,7 +140,8 @@ def main() -> None:
             kept = range(args.measure_every, args.steps, args.measure_every) if args.measure_every else []
             curve = [{"step": step, **measure_scenes(CompressorVLAPolicy.from_pretrained(trainer.kept_policy_dir(step)).eval(), args.scenes)}
                      for step in kept]
-        losses = [r["loss_bc"] for r in trainer.history if "loss_bc" in r]
+        loss_curve = [[r["step"], r["loss_bc"]] for r in trainer.history if "loss_bc" in r]  # every train.log_every steps
+        losses = [loss for _, loss in loss_curve]
     torch.set_grad_enabled(False)
     policy = policy.eval()
     gap = instruction_loss(policy, rows)
@@ -150,7 +151,7 @@ def main() -> None:
            "variant": policy.config.compressor.variant, "steps": None if args.checkpoint else args.steps, "first_steps": args.first_steps,
            "rows": rows.data.shape[0], "loss_first_last": [losses[0], losses[-1]] if losses else None,
            "loss_own_instruction": gap["own"], "loss_other_instruction": gap["other"],
-           "demo_scenes": seen, "held_out_scenes": held_out, "curve": curve, "wall_s": {"data": data_s, "train": train_s}}
+           "demo_scenes": seen, "held_out_scenes": held_out, "curve": curve, "loss_curve": loss_curve, "wall_s": {"data": data_s, "train": train_s}}
     trained = (f"the policy {args.checkpoint}" if args.checkpoint else f"loss {losses[0]:.3f} -> {losses[-1]:.3f}" if losses
                else f"no loss logged (fewer steps than train.log_every={cfg.train.log_every})")
     print(f"\n{row['rows']} rows (the first {args.first_steps} step(s) of each demo; {len(dataset.seeds)} scenes), "

@@ -51,7 +51,8 @@ train:
   first_steps: 4         # with frames every 4 steps (data.frame_stride): each demo's first frame
   recolour_share: 0.0    # the colour suite: this share of rows drawn with the four cubes' colours permuted, frames and
                          # instruction words together (crl/data/recolour.py: 24 colourings of each demo's layout); 0: none
-  recolour_from: 0       # the first step whose rows are recoloured: a curriculum, the scenes as rendered before it; 0: from the start
+  recolour_from: 0       # the first step whose rows are recoloured: the scenes as rendered before it; 0: from the start. Recoloured
+                         # from step 0 the words stay unused; from step 1,500 of 4,000 the grounding probe reaches 98% on new scenes
   keep_every: null       # N: also keep the policy of every N-th step in <checkpoint_dir>/steps/step-<N>/ (to measure a run along its way)
   replan_interval: null  # null: the task's (TaskSpec.replan_interval): whole chunks (8 of 8 beat 4 of 8 on PickCube), 4 on TwoRobotStackCube
   precision: fp32        # or bf16: autocast (the 7B config on a GPU); weights and optimizer state stay fp32

@@ -21,9 +21,11 @@ face's dark channels). Checked against the simulator's render of the same state 
 moved to each other's poses (``tests/data/test_recolour.py``, ``benchmarks/recolour_fidelity.py``:
 at most 6 of 255 on a recoloured pixel).
 
-Measured in session 29 (README, "One policy, many instructions"): it does not teach the rule. With
-every row recoloured the policy stops using the instruction at all within 2,000-3,000 steps: at this
-size the words are learnt only through memorised scenes.
+Measured (README, "One policy, many instructions"): from the first step it does not teach the rule.
+With every row recoloured the policy never uses the instruction (the probe's loss the same under any
+instruction through 8,000 steps). Switched on after the plain rows have given the words a path into the
+chunk (``train.recolour_from``, session 30: from step 1,500 of the grounding probe's 4,000), it does:
+98% first-chunk top-1 on held-out scenes, against 38% for the plain rows alone.
 """
 
 from __future__ import annotations
