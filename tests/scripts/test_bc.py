@@ -213,6 +213,8 @@ class TestCheckConfig:
             (["train.recolour_share=0.5"], "train.recolour_share=0.5 permutes the colour suite's cube colours, but env=PickCube "
                                           "trains ['PickCube'], which are not colour-suite tasks"),
             (["env=ColorSuite", "train.recolour_share=1.5"], "train.recolour_share=1.5 must be in [0, 1]"),
+            (["env=ColorSuite", "train.recolour_share=1", "train.steps=100", "train.recolour_from=100"],
+             "train.recolour_from=100 must be in [0, train.steps=100)"),
         ],
     )
     def test_bad_suite_settings(self, overrides, message, tmp_path):
