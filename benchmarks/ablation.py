@@ -20,7 +20,9 @@ scale (the same compressor on the openvla_oft_7b config, tera-MACs as the paper'
 measured policy latency per chunk of the final evaluation, and instruction following at the first decision
 (``benchmarks/instruction_following.py``: on ``--follow-scenes`` scenes, how often the first chunk heads to the cube
 the pick instruction names, chance 25%; cached in the row's run as ``instruction_following.json``; needs the suite's
-pick tasks). Writes ``<out>.json`` and ``<out>.md`` (atomically) after every row.
+pick tasks). Writes ``<out>.json`` and ``<out>.md`` (atomically) after every row; rows that earlier invocations of
+the same budget wrote there stay (a table split over invocations with ``--variants`` ends whole), and an ``--out``
+of another budget is refused before any training.
 """
 
 from __future__ import annotations
@@ -168,6 +170,31 @@ def markdown(rows: list[dict], budget: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def row_order(name: str) -> tuple[int, str]:
+    """The table's order: the variants as VARIANTS lists them, then Table 3's sweep, then any other registered one."""
+    names = [row_name(v, k, w) for v, k, w in [(v, 16, 2) for v in VARIANTS] + list(SWEEP)]
+    return (names.index(name) if name in names else len(names), name)
+
+
+def earlier_rows(path: Path, budget: str, key: str) -> list[dict]:
+    """The rows an earlier invocation wrote to ``path`` (``--variants`` splits a table over several), kept when
+    this one writes there; a file of another budget is refused, never overwritten."""
+    if not path.exists():
+        return []
+    earlier = json.loads(path.read_text())
+    theirs = earlier.get("budget_key")
+    if (theirs != key) if theirs is not None else (earlier.get("budget") != budget):
+        raise ValueError(f"--out {path} holds the rows of another budget ({earlier.get('budget')!r}); this invocation's is "
+                         f"{budget!r}: give another --out (or move that file away)")
+    return earlier["rows"]
+
+
+def merge_rows(earlier: list[dict], new: list[dict]) -> list[dict]:
+    """``earlier`` with ``new`` in place of the rows of the same name, in the table's order."""
+    merged = {r["row"]: r for r in earlier} | {r["row"]: r for r in new}
+    return [merged[name] for name in sorted(merged, key=row_order)]
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), help=f"some of {list(VARIANTS)} (registered variants)")
@@ -215,10 +242,17 @@ def main(argv=None) -> dict:
               f"(batch 64), {args.episodes} held-out episodes per task and phrasing set, seed {args.seed}"
               + (f", instructions embedded by {args.text_encoder}" if args.text_encoder else "")
               + (f", {' '.join(args.set)}" if args.set else ""))
-    out = {"budget": budget, "suite": args.suite, "rows": []}
+    key = budget_key(args)
+    try:  # before any training: the rows of other invocations of this budget stay in the table
+        earlier = earlier_rows(with_extension(args.out, ".json"), budget, key)
+    except ValueError as error:
+        parser.error(str(error))
+    out = {"budget": budget, "budget_key": key, "suite": args.suite, "rows": []}
+    measured = []
     for variant, k, w in rows:
-        results = train_row(variant, k, w, args, args.runs / f"budget-{budget_key(args)}" / row_name(variant, k, w))
-        out["rows"].append(summarise(variant, k, w, results, args.follow_scenes))
+        results = train_row(variant, k, w, args, args.runs / f"budget-{key}" / row_name(variant, k, w))
+        measured.append(summarise(variant, k, w, results, args.follow_scenes))
+        out["rows"] = merge_rows(earlier, measured)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         write_text_atomic(with_extension(args.out, ".json"), json.dumps(out, indent=2))
         write_text_atomic(with_extension(args.out, ".md"), markdown(out["rows"], budget))

@@ -447,7 +447,8 @@ class DAgger:
                                    "checkpoint_every": steps + 1,  # evaluation and checkpoints: per round, here
                                    # > 0: the average is what the rounds evaluate and publish; the iterate collects and trains
                                    "ema_decay": cfg.ema_decay,
-                                   "recolour_from": 0})  # a curriculum is the BC stage's: the rounds recolour from their start
+                                   # a curriculum is the BC stage's: the rounds recolour from their start, on their own replay's draws
+                                   "recolour_from": 0, "first_steps_until": None})
         tokens = replay == "tokens"
         self.trainer = BCTrainer(policy, dataset, train_cfg, run_dir=self.run_dir, task=task, tasks=tasks, seed=cfg.seed, logger=logger,
                                  buffer=self.replay, normalise=False, loss=ChunkBCLoss(policy.decoder) if tokens else None,

@@ -67,6 +67,7 @@ class TrainConfig:
     keep_every: int | None = None  # N: also keep the policy of every N-th step in steps/step-<N>/ (None: last/ only)
     first_steps_share: float = 0.0  # > 0: this share of the draws from the rows of each demo's first ``first_steps`` steps
     first_steps: int = 4  # (with frames every 4 steps: each demo's first frame only)
+    first_steps_until: int | None = None  # N: ``first_steps_share`` holds for steps < N, uniform draws from N (None: throughout)
     recolour_share: float = 0.0  # the colour suite: this share of rows with the cubes' colours permuted (crl.data.recolour)
     recolour_from: int = 0  # the first step whose batches go through ``augment`` (a curriculum: plain rows before it)
 
@@ -95,6 +96,13 @@ class TrainConfig:
         if not 0 <= self.recolour_from < self.steps:
             raise ValueError(f"train.recolour_from={self.recolour_from} must be in [0, train.steps={self.steps}) "
                              "(the first step whose rows are recoloured; 0: from the start)")
+        if self.first_steps_until is not None:
+            if not self.first_steps_share:
+                raise ValueError(f"train.first_steps_until={self.first_steps_until} ends an oversampling that "
+                                 "train.first_steps_share=0 never starts: set a share, or first_steps_until=null")
+            if not 0 < self.first_steps_until < self.steps:
+                raise ValueError(f"train.first_steps_until={self.first_steps_until} must be in (0, train.steps={self.steps}) "
+                                 "(the first step drawn uniformly; null: the share holds throughout)")
         if self.keep_every is not None and self.keep_every <= 0:
             raise ValueError(f"train.keep_every={self.keep_every} must be positive (or null: keep only the last checkpoint)")
 
@@ -257,6 +265,8 @@ class BCTrainer:
         self.buffer = buffer if buffer is not None else ReplayBuffer(
             storage=TensorStorage(dataset.data), sampler=self._demo_sampler(dataset), batch_size=cfg.batch_size
         )
+        # the first-steps oversampling ends at cfg.first_steps_until (the demo buffer's only: a given buffer keeps its sampler)
+        self._weighted_until = cfg.first_steps_until if buffer is None and cfg.first_steps_share else None
         self.ema = None
         if cfg.ema_decay:
             if self.fsdp:
@@ -416,6 +426,9 @@ class BCTrainer:
 
     def train_step(self) -> float:
         """One optimizer step on one global batch; returns its loss (averaged over ranks)."""
+        if self._weighted_until is not None and self.step >= self._weighted_until:  # also right after a resume past it
+            self.buffer.set_sampler(RandomSampler())
+            self._weighted_until = None
         batch = self.buffer.sample()
         if keys.INSTRUCTION_ID_KEY in batch.keys():  # each row its own instruction
             texts = self.dataset.instruction_texts(batch.get(keys.INSTRUCTION_ID_KEY))

@@ -48,6 +48,9 @@ def test_two_rows_then_resume_reads_them(benchmark, tmp_path, capsys):
     assert "| stc_src |" in (tmp_path / "ablation.md").read_text()
     again = benchmark.main(argv)  # finished rows are read, not retrained
     assert "finished earlier" in capsys.readouterr().out and again["rows"] == out["rows"]
+    one = benchmark.main([*argv[:1], "none", *argv[3:]])  # --variants none alone: stc_src's row stays in the table
+    assert [r["row"] for r in one["rows"]] == ["stc_src", "none"] and one["rows"] == out["rows"]
+    assert json.loads((tmp_path / "ablation.json").read_text())["rows"] == json.loads(json.dumps(out["rows"]))
     budgets = list((tmp_path / "runs").iterdir())
     assert len(budgets) == 1 and sorted(p.name for p in budgets[0].iterdir()) == ["none", "stc_src"]
 
@@ -80,3 +83,17 @@ def test_another_budget_never_reuses_rows(benchmark):
         assert benchmark.budget_key(Namespace(**{**budget, **change})) != benchmark.budget_key(Namespace(**budget)), change
     two = ["train.first_steps_share=0.5", "optim.lr=1e-4"]  # the same overrides in another order: the same budget
     assert benchmark.budget_key(Namespace(**{**budget, "set": two})) == benchmark.budget_key(Namespace(**{**budget, "set": two[::-1]}))
+
+
+def test_rows_of_other_invocations_stay_and_another_budget_is_refused(benchmark, tmp_path, capsys):
+    """``--variants`` splits a table over invocations: each keeps the rows the others wrote; another budget's file is
+    refused before any work, never overwritten."""
+    earlier = [{"row": "none", "success": 0.1}, {"row": "stc_src-k8-w2", "success": 0.2}, {"row": "stc_src", "success": 0.3}]
+    merged = benchmark.merge_rows(earlier, [{"row": "no_guidance", "success": 0.4}, {"row": "stc_src", "success": 0.5}])
+    assert [(r["row"], r["success"]) for r in merged] == [("stc_src", 0.5), ("no_guidance", 0.4), ("none", 0.1), ("stc_src-k8-w2", 0.2)]
+    out = tmp_path / "ablation.json"
+    out.write_text(json.dumps({"budget": "12 demos over the suite", "budget_key": "0000abcd", "rows": earlier}))
+    with pytest.raises(SystemExit):
+        benchmark.main(["--variants", "none", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "ablation")])
+    assert f"--out {out} holds the rows of another budget ('12 demos over the suite')" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists() and json.loads(out.read_text())["rows"] == earlier

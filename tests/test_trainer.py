@@ -80,6 +80,20 @@ class TestBCTrainer:
         with pytest.raises(ValueError, match=r"train.recolour_from=10 must be in \[0, train.steps=10\)"):
             TrainConfig(steps=10, recolour_from=10)
 
+    def test_first_steps_share_ends_at_first_steps_until(self, smoke_cache, tmp_path):
+        """``train.first_steps_until``: the demos' first rows oversampled before it, every row equally likely from it."""
+        trainer = make_trainer(smoke_cache, tmp_path, batch_size=64, first_steps_share=0.95, first_steps=1, first_steps_until=2)
+        early = []
+        for _ in range(4):
+            trainer.train_step()
+            early.append(float((trainer.buffer.sample()["step"] < 1).float().mean()))
+        uniform = float((trainer.dataset.data["step"] < 1).float().mean())
+        assert early[0] > 0.8 and max(early[2:]) < uniform + 0.2 < 0.8, (early, uniform)
+        with pytest.raises(ValueError, match="train.first_steps_until=5 ends an oversampling that train.first_steps_share=0 never starts"):
+            TrainConfig(steps=10, first_steps_until=5)
+        with pytest.raises(ValueError, match=r"train.first_steps_until=10 must be in \(0, train.steps=10\)"):
+            TrainConfig(steps=10, first_steps_share=0.5, first_steps_until=10)
+
     def test_resume_continues_at_the_saved_step(self, smoke_cache, tmp_path):
         first = make_trainer(smoke_cache, tmp_path)
         for _ in range(6):
