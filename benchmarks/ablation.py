@@ -4,6 +4,7 @@
     python benchmarks/ablation.py --variants stc_src no_guidance    # some of them (split a sweep over invocations)
     python benchmarks/ablation.py --sweep                           # and the k and w sweeps of Table 3 (stc_src)
     python benchmarks/ablation.py --text-encoder all-minilm-l6-v2 --variants stc_src  # instructions from a pretrained encoder
+    python benchmarks/ablation.py --table-only --variants stc_src ...           # re-read finished rows (a new column), never train
     python benchmarks/ablation.py --steps 200 --demos 12 --episodes 4 --tasks PickBlueCube StackRedOnYellow  # a quick look
     python benchmarks/ablation.py --tasks PickRedCube PickGreenCube PickBlueCube PickYellowCube --demos 2400 \
         --steps 3000 --episodes 10 --set train.first_steps_share=0.5 --variants stc_src no_guidance   # the pick tasks
@@ -17,7 +18,9 @@ it stopped. Every row shares the suite's demo caches (built once).
 Columns, as the paper's: success per task and on average (training phrasings), the average on held-out
 paraphrases and its drop, visual tokens per step, MACs per chunk at CPU scale (this policy) and at paper
 scale (the same compressor on the openvla_oft_7b config, tera-MACs as the paper's thop counts), and the
-measured policy latency per chunk of the final evaluation, and instruction following at the first decision
+measured policy latency per chunk of the final evaluation, how often the named cube and another one were grasped
+(the pick tasks' ``is_grasped`` and ``is_other_grasped``, training phrasings: the pick skill apart from the choice of
+cube), and instruction following at the first decision
 (``benchmarks/instruction_following.py``: on ``--follow-scenes`` scenes, how often the first chunk heads to the cube
 the pick instruction names, chance 25%; cached in the row's run as ``instruction_following.json``; needs the suite's
 pick tasks). Writes ``<out>.json`` and ``<out>.md`` (atomically) after every row; rows that earlier invocations of
@@ -127,6 +130,26 @@ def following(policy, run: Path, tasks, scenes: int) -> float | None:
     return result["top1"]
 
 
+#: the subgoal of the cube an instruction has the gripper take: the pick tasks' (PickCube's) and the stack tasks'
+#: top cube (StackCube's cubeA); the push tasks grasp nothing
+NAMED_GRASP = ("is_grasped", "is_cubeA_grasped")
+
+
+def grasp_rates(tasks: dict) -> dict:
+    """Of one phrasing set's tasks, the mean rate of the named cube grasped (:data:`NAMED_GRASP`) and of another cube
+    grasped (``is_other_grasped``), over the tasks that report both (None where none does): the pick skill apart from
+    the choice of cube, which success alone mixes."""
+    named, other = [], []
+    for entry in tasks.values():
+        rates = entry.get("subgoal_rates", {})
+        key = next((k for k in NAMED_GRASP if k in rates), None)
+        if key is not None and "is_other_grasped" in rates:
+            named.append(rates[key])
+            other.append(rates["is_other_grasped"])
+    mean = lambda rates: sum(rates) / len(rates) if rates else None  # noqa: E731
+    return {"named": mean(named), "other": mean(other)}
+
+
 def summarise(variant: str, k: int, w: int, results: dict, follow_scenes: int = 0) -> dict:
     import torch
 
@@ -150,6 +173,7 @@ def summarise(variant: str, k: int, w: int, results: dict, follow_scenes: int = 
         "paper_tmacs_per_chunk": paper_scale_tmacs(variant, k, w),
         "latency_ms_per_chunk": results["policy_latency_ms"],
         "instruction_top1": top1,
+        "grasped": grasp_rates(train["tasks"]),
         "episodes_per_task": next(iter(train["tasks"].values()))["episodes"],
         "steps": results["steps"], "num_demos": results["num_demos"], "seed": results["config"]["seed"],
         "wall_s": results["wall_s"], "run": str(run),
@@ -158,12 +182,15 @@ def summarise(variant: str, k: int, w: int, results: dict, follow_scenes: int = 
 
 def markdown(rows: list[dict], budget: str) -> str:
     tasks = list(rows[0]["success"]) if rows else []
-    head = ["row", *tasks, "mean", "held-out", "drop", "follows (top-1)", "tokens", "CPU GMACs", "paper TMACs", "latency ms"]
+    head = ["row", *tasks, "mean", "held-out", "drop", "follows (top-1)", "grasped: named / another", "tokens", "CPU GMACs", "paper TMACs", "latency ms"]
     lines = [f"Budget: {budget}.", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     pct = lambda v: "-" if v is None else f"{100 * v:.0f}%"  # noqa: E731
     for r in rows:
+        grasped = r.get("grasped") or {}  # rows summarised before the column: "-"
+        grasp_cell = "-" if grasped.get("named") is None else f"{pct(grasped['named'])} / {pct(grasped.get('other'))}"
         cells = [r["row"], *(pct(r["success"].get(t)) for t in tasks), pct(r["mean_success"]), pct(r["heldout_success"]),
                  "-" if r["heldout_drop"] is None else f"{100 * r['heldout_drop']:+.0f}", pct(r.get("instruction_top1")),
+                 grasp_cell,
                  str(r["visual_tokens"]),
                  f"{r['cpu_gmacs_per_chunk']:.3f}", f"{r['paper_tmacs_per_chunk']:.2f}", f"{r['latency_ms_per_chunk']:.1f}"]
         lines.append("| " + " | ".join(cells) + " |")
@@ -213,6 +240,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="Hydra overrides of configs/bc.yaml shared by every row (e.g. train.first_steps_share=0.5); "
                              "part of the budget, so they name its runs; not the compressor's keys, which the rows set")
+    parser.add_argument("--table-only", action="store_true",
+                        help="rebuild the table from rows that finished (e.g. after a new column): a row not finished is refused, never trained")
     parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "ablation")
     parser.add_argument("--data", type=Path, default=ROOT / "data")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "ablation")
@@ -247,6 +276,10 @@ def main(argv=None) -> dict:
         earlier = earlier_rows(with_extension(args.out, ".json"), budget, key)
     except ValueError as error:
         parser.error(str(error))
+    unfinished = [row_name(*row) for row in rows if not (args.runs / f"budget-{key}" / row_name(*row) / "results.json").is_file()]
+    if args.table_only and unfinished:
+        parser.error(f"--table-only: rows {unfinished} of budget {key} have no results.json under {args.runs / f'budget-{key}'} "
+                     "(not trained here, or interrupted); drop --table-only to train them, or leave them out of --variants")
     out = {"budget": budget, "budget_key": key, "suite": args.suite, "rows": []}
     measured = []
     for variant, k, w in rows:

@@ -31,6 +31,9 @@ def test_bad_arguments_before_any_work(benchmark, tmp_path, capsys):
     with pytest.raises(SystemExit):
         benchmark.main(["--set", "train.first_steps_share", "--runs", str(tmp_path / "runs")])
     assert "expected KEY=VALUE overrides of the shared budget" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # re-reading a table never trains a row that did not finish
+        benchmark.main(["--table-only", "--variants", "stc_src", "none", "--runs", str(tmp_path / "runs")])
+    assert "--table-only: rows ['stc_src', 'none'] of budget" in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
 
 
@@ -48,6 +51,7 @@ def test_two_rows_then_resume_reads_them(benchmark, tmp_path, capsys):
     assert "| stc_src |" in (tmp_path / "ablation.md").read_text()
     again = benchmark.main(argv)  # finished rows are read, not retrained
     assert "finished earlier" in capsys.readouterr().out and again["rows"] == out["rows"]
+    assert benchmark.main([*argv, "--table-only"])["rows"] == out["rows"]  # finished rows re-read under --table-only
     one = benchmark.main([*argv[:1], "none", *argv[3:]])  # --variants none alone: stc_src's row stays in the table
     assert [r["row"] for r in one["rows"]] == ["stc_src", "none"] and one["rows"] == out["rows"]
     assert json.loads((tmp_path / "ablation.json").read_text())["rows"] == json.loads(json.dumps(out["rows"]))
@@ -97,3 +101,19 @@ def test_rows_of_other_invocations_stay_and_another_budget_is_refused(benchmark,
         benchmark.main(["--variants", "none", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "ablation")])
     assert f"--out {out} holds the rows of another budget ('12 demos over the suite')" in capsys.readouterr().err
     assert not (tmp_path / "runs").exists() and json.loads(out.read_text())["rows"] == earlier
+
+
+def test_grasp_columns_separate_the_pick_from_the_choice_of_cube(benchmark):
+    """The table's grasped column: the named cube's grasp rate (the pick tasks' is_grasped, the stack tasks' top cube)
+    and another cube's, over the tasks that report both; push tasks grasp nothing and stay out."""
+    tasks = {"PickRedCube": {"subgoal_rates": {"is_grasped": 0.2, "is_other_grasped": 0.4, "success": 0.1}},
+             "StackRedOnYellow": {"subgoal_rates": {"is_cubeA_grasped": 0.6, "is_other_grasped": 0.0, "success": 0.0}},
+             "PushBlueCube": {"subgoal_rates": {"success": 0.5}}}
+    assert benchmark.grasp_rates(tasks) == pytest.approx({"named": 0.4, "other": 0.2})
+    assert benchmark.grasp_rates({"PushBlueCube": tasks["PushBlueCube"]}) == {"named": None, "other": None}
+    row = {"row": "stc_src", "success": {"PickRedCube": 0.1}, "mean_success": 0.1, "heldout_success": 0.05, "heldout_drop": 0.05,
+           "instruction_top1": 0.5, "grasped": benchmark.grasp_rates(tasks), "visual_tokens": 32, "cpu_gmacs_per_chunk": 0.038,
+           "paper_tmacs_per_chunk": 1.57, "latency_ms_per_chunk": 13.0}
+    table = benchmark.markdown([row, {**row, "row": "none", "grasped": None}], "a budget")
+    assert "| grasped: named / another |" in table
+    assert "| 50% | 40% / 20% | 32 |" in table and "| 50% | - | 32 |" in table  # a row summarised before the column: "-"
