@@ -80,8 +80,13 @@ def correct(cfg: DictConfig, run_dir: Path, correct_cfg: CorrectionConfig, train
         dist.barrier()  # the other ranks wait for rank 0's final evaluation of the BC stage
         init = resolve_policy_dir(bc_dir)
     bc_done = time.perf_counter()
-    spec, dataset = load_demos(cfg, dist)
     policy = CompressorVLAPolicy.from_pretrained(init)
+    vision = policy.config.vision
+    if vision.image_size != cfg.env.image_size:  # before the demos of the wrong size are loaded (or rendered)
+        raise ValueError(f"init={init} is a policy for {vision.image_size} px frames; env.image_size={cfg.env.image_size} "
+                         f"(it follows model.vision.image_size): add model.vision.image_size={vision.image_size} "
+                         f"model.vision.patch_size={vision.patch_size}")
+    spec, dataset = load_demos(cfg, dist)
     torch.manual_seed(cfg.seed)  # every rank's sampler (the buffers draw from torch's generator): the same global batches
     action_dim, proprio_dim = dataset.data[keys.ACTION_CHUNK_KEY].shape[-1], dataset.data[keys.STATE_KEY].shape[-1]
     if (policy.config.action_dim, policy.config.proprio_dim) != (action_dim, proprio_dim) or list(policy.config.cameras) != list(spec.cameras):

@@ -7,7 +7,7 @@ id: ColorSuite
 tasks: null         # some of the suite's tasks, e.g. [PickBlueCube, StackRedOnYellow]; null: all six
 num_envs: 1
 obs_mode: rgb
-image_size: 128
+image_size: 128  # env_rollout.py's; bc.py and correct.py render model.vision.image_size (configs/bc.yaml)
 cameras: null
 control_mode: null
 max_episode_steps: null

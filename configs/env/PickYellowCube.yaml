@@ -4,7 +4,7 @@
 id: PickYellowCube
 num_envs: 1
 obs_mode: rgb
-image_size: 128
+image_size: 128  # env_rollout.py's; bc.py and correct.py render model.vision.image_size (configs/bc.yaml)
 cameras: null
 control_mode: null
 max_episode_steps: null
