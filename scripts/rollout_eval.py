@@ -104,10 +104,11 @@ def main(cfg: DictConfig) -> None:
     output = Path(hydra.utils.to_absolute_path(cfg.output))
     output.parent.mkdir(parents=True, exist_ok=True)
     media = output.parent / f"{output.stem}_media"
-    media.mkdir(exist_ok=True)
+    if (cfg.videos and result["recordings"]) or (policy.config.compressor.spec.attention and cfg.attention_steps):
+        media.mkdir(exist_ok=True)  # only where a video or a map goes: videos=0 attention_steps=[] writes the JSON alone
     report["videos"] = [str(write_video(rec, rec.instruction, media / f"episode_{i}_seed{rec.seed}.{cfg.video_format}"))
                         for i, rec in enumerate(result["recordings"][: cfg.videos])]
-    if policy.config.compressor.spec.attention:  # the variant returns attention maps
+    if policy.config.compressor.spec.attention and cfg.attention_steps:  # the variant returns attention maps
         first = result["recordings"][0]
         contrast = cfg.contrast_instruction or next(t.instruction for t in TASKS.values() if t.instruction != first.instruction)
         report["attention_maps"] = []
@@ -127,7 +128,7 @@ def main(cfg: DictConfig) -> None:
     print(f"{'subgoals':>{width}}  {format_rates(report['subgoal_rates'])}")
     for name, entry in report.get("tasks", {}).items():
         print(f"{name:>{width}}  {entry['success_rate']:.0%}  " + ", ".join(f"{text!r} {rate:.0%}" for text, rate in entry["phrasings"].items()))
-    print(f"wrote {output} and {media}/")
+    print(f"wrote {output}" + (f" and {media}/" if media.is_dir() else ""))
 
 
 if __name__ == "__main__":

@@ -59,6 +59,14 @@ class TestRolloutEval:
         assert f"{run_dir} is a run directory: using its last policy" in result.stdout
         assert report["checkpoint"] == str(checkpoint)
 
+    def test_no_videos_and_no_maps_write_the_json_alone(self, checkpoint, tmp_path):
+        result = rollout_eval(f"checkpoint={checkpoint}", "env=PickCube", "episodes=1", f"output={tmp_path / 'r.json'}", "videos=0",
+                              "attention_steps=[]", "env.max_episode_steps=5")
+        assert result.returncode == 0, result.stderr[-3000:]
+        report = json.loads((tmp_path / "r.json").read_text())
+        assert report["videos"] == [] and "attention_maps" not in report and sorted(p.name for p in tmp_path.iterdir()) == ["r.json"]
+        assert f"wrote {tmp_path / 'r.json'}\n" in result.stdout
+
     def test_an_unknown_video_format_before_any_simulation(self, checkpoint, tmp_path):
         from hydra import compose, initialize_config_dir
 
