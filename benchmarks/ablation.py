@@ -276,14 +276,15 @@ def main(argv=None) -> dict:
         earlier = earlier_rows(with_extension(args.out, ".json"), budget, key)
     except ValueError as error:
         parser.error(str(error))
-    unfinished = [row_name(*row) for row in rows if not (args.runs / f"budget-{key}" / row_name(*row) / "results.json").is_file()]
-    if args.table_only and unfinished:
-        parser.error(f"--table-only: rows {unfinished} of budget {key} have no results.json under {args.runs / f'budget-{key}'} "
+    budget_dir = args.runs / f"budget-{key}"
+    unfinished = [row_name(*row) for row in rows if not (budget_dir / row_name(*row) / "results.json").is_file()] if args.table_only else []
+    if unfinished:
+        parser.error(f"--table-only: rows {unfinished} of budget {key} have no results.json under {budget_dir} "
                      "(not trained here, or interrupted); drop --table-only to train them, or leave them out of --variants")
     out = {"budget": budget, "budget_key": key, "suite": args.suite, "rows": []}
     measured = []
     for variant, k, w in rows:
-        results = train_row(variant, k, w, args, args.runs / f"budget-{key}" / row_name(variant, k, w))
+        results = train_row(variant, k, w, args, budget_dir / row_name(variant, k, w))
         measured.append(summarise(variant, k, w, results, args.follow_scenes))
         out["rows"] = merge_rows(earlier, measured)
         args.out.parent.mkdir(parents=True, exist_ok=True)

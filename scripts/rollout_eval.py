@@ -104,11 +104,12 @@ def main(cfg: DictConfig) -> None:
     output = Path(hydra.utils.to_absolute_path(cfg.output))
     output.parent.mkdir(parents=True, exist_ok=True)
     media = output.parent / f"{output.stem}_media"
-    if (cfg.videos and result["recordings"]) or (policy.config.compressor.spec.attention and cfg.attention_steps):
+    maps = bool(policy.config.compressor.spec.attention and cfg.attention_steps)  # the variant returns attention maps
+    if (cfg.videos and result["recordings"]) or maps:
         media.mkdir(exist_ok=True)  # only where a video or a map goes: videos=0 attention_steps=[] writes the JSON alone
     report["videos"] = [str(write_video(rec, rec.instruction, media / f"episode_{i}_seed{rec.seed}.{cfg.video_format}"))
                         for i, rec in enumerate(result["recordings"][: cfg.videos])]
-    if policy.config.compressor.spec.attention and cfg.attention_steps:  # the variant returns attention maps
+    if maps:
         first = result["recordings"][0]
         contrast = cfg.contrast_instruction or next(t.instruction for t in TASKS.values() if t.instruction != first.instruction)
         report["attention_maps"] = []

@@ -450,9 +450,9 @@ class TestCorrectScript:
         result = correct(*common, "env=PegInsertionSide", "env.control_mode=pd_ee_delta_pos")  # no init=: refused before its BC stage
         assert result.returncode != 0 and ("correct.py env=PegInsertionSide: the PegInsertionSide-v1 expert acts in pd_ee_delta_pose, "
                                            "not control_mode=pd_ee_delta_pos") in result.stderr
-        sharper = policy_from_config({**load_config_group("model", "cpu"), "vision": {**load_config_group("model", "cpu")["vision"],
-                                      "image_size": 128, "patch_size": 16}}, load_config_group("compressor", "stc_src"), action_dim=4,
-                                     proprio_dim=dataset.data[keys.STATE_KEY].shape[-1])
+        model = load_config_group("model", "cpu")
+        sharper = policy_from_config({**model, "vision": {**model["vision"], "image_size": 128, "patch_size": 16}},
+                                     load_config_group("compressor", "stc_src"), action_dim=4, proprio_dim=dataset.data[keys.STATE_KEY].shape[-1])
         sharper.save_pretrained(tmp_path / "128px")  # a policy of another frame size: the overrides it needs, named
         result = correct(*common, f"init={tmp_path / '128px'}")
         assert result.returncode != 0 and ("is a policy for 128 px frames; env.image_size=64 (it follows model.vision.image_size): "
