@@ -238,7 +238,18 @@ def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int) -> Pa
     task = get_task(spec.task, control_mode=spec.control_mode, cameras=spec.cameras, robot_uids=spec.robot_uids,
                     camera_views=spec.camera_views)
 
-    if spec.demo_path:
+    recorded = find_recorded_trajectories(spec, final.parent)
+    if recorded is not None:  # the same demos rendered another way: the expert's (or planner's) work is done
+        start = time.perf_counter()
+        print(f"[crl.data] rendering the recorded trajectories of {recorded} at {spec.image_size} px, frame stride "
+              f"{spec.frame_stride} (no demo is planned again)", flush=True)
+        converted = work / "source" / TRAJECTORIES
+        converted.parent.mkdir()
+        shutil.copy(recorded / TRAJECTORIES, converted)
+        shutil.copy((recorded / TRAJECTORIES).with_suffix(".json"), converted.with_suffix(".json"))
+        timings["copy_s"] = time.perf_counter() - start
+        seeds = _unique_by_seed(demo_seeds(converted))
+    elif spec.demo_path:
         start = time.perf_counter()
         source = work / "source" / Path(spec.demo_path).name
         source.parent.mkdir()
@@ -274,6 +285,7 @@ def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int) -> Pa
         "num_steps": int(episodes["length"].sum()),
         "state_layout": state_layout,  # the cached state's entries in order: [{"path": "agent/qpos", "size": 9}, ...]
         "timings": timings,
+        **({"trajectories_from": str(recorded)} if recorded is not None else {}),
     }
     (work / META_FILE).write_text(json.dumps(meta, indent=2))
     # the converted trajectories stay, as the full-rate record (every step's action and state)
@@ -291,27 +303,47 @@ def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int) -> Pa
     return final
 
 
+#: the spec fields that only change how recorded trajectories are rendered, not which trajectories they are
+RENDER_FIELDS = ("image_size", "frame_stride", "cameras", "camera_views")
+
+
+def _smallest_cache(spec: DemoDatasetSpec, data_dir: str | os.PathLike, ignored: tuple[str, ...],
+                    at_least: int, holding: str = META_FILE) -> Path | None:
+    """The complete cache under ``data_dir`` with the fewest demos (at least ``at_least``) whose spec equals
+    ``spec`` in every field but ``num_demos`` and ``ignored``, and which holds the file ``holding``; caches
+    of ``demo_path`` files never count."""
+    if spec.demo_path:
+        return None
+
+    def comparable(fields: dict) -> dict:  # as JSON has it (tuples become lists), num_demos and ignored aside
+        return json.loads(json.dumps({k: v for k, v in fields.items() if k not in ("num_demos", *ignored)}))
+
+    wanted, found = comparable(asdict(spec)), []
+    for meta_file in Path(data_dir).glob(f"{spec.task}-*demos-*/{META_FILE}"):
+        cached = json.loads(meta_file.read_text())["spec"]
+        if cached.get("demo_path") or cached.get("task") != spec.task or not (meta_file.parent / holding).is_file():
+            continue
+        # the spec as it would be today: a cache from before a field existed gets that field's default,
+        # and one from before demo sources was planned
+        cached = asdict(DemoDatasetSpec(**{"source": "planner", **{k: v for k, v in cached.items() if k in asdict(spec)}}))
+        if cached["num_demos"] >= at_least and comparable(cached) == wanted:
+            found.append((cached["num_demos"], str(meta_file.parent)))
+    return Path(min(found)[1]) if found else None
+
+
 def find_larger_cache(spec: DemoDatasetSpec, data_dir: str | os.PathLike) -> Path | None:
     """The smallest complete cache under ``data_dir`` that differs from ``spec`` only by holding
     more planned demos (its first ``spec.num_demos`` are a ``spec.num_demos``-demo dataset), or ``None``.
     Caches of your own ``demo_path`` files are never substituted."""
-    if spec.demo_path:
-        return None
+    return _smallest_cache(spec, data_dir, ignored=(), at_least=spec.num_demos + 1)
 
-    def comparable(fields: dict) -> dict:  # as JSON has it (tuples become lists), num_demos aside
-        return json.loads(json.dumps({**fields, "num_demos": None}))
 
-    wanted, found = comparable(asdict(spec)), []
-    for meta_file in Path(data_dir).glob(f"{spec.task}-*demos-{spec.image_size}px-s{spec.frame_stride}-*/{META_FILE}"):
-        cached = json.loads(meta_file.read_text())["spec"]
-        if cached.get("demo_path"):
-            continue
-        # the spec as it would be today: a cache from before a field existed gets that field's default,
-        # and one from before demo sources was planned
-        cached = asdict(DemoDatasetSpec(**{"source": "planner", **{k: v for k, v in cached.items() if k in wanted}}))
-        if cached["num_demos"] > spec.num_demos and comparable(cached) == wanted:
-            found.append((cached["num_demos"], str(meta_file.parent)))
-    return Path(min(found)[1]) if found else None
+def find_recorded_trajectories(spec: DemoDatasetSpec, data_dir: str | os.PathLike) -> Path | None:
+    """A complete cache under ``data_dir`` that recorded ``spec``'s demos (at least as many, the same task,
+    source and control) but rendered them another way (:data:`RENDER_FIELDS`: image size, frame stride,
+    cameras, views), or ``None``. Its ``trajectories.h5`` holds every step's action and simulator state, so
+    a build for ``spec`` renders those instead of running the expert or the planner again."""
+    return _smallest_cache(spec, data_dir, ignored=RENDER_FIELDS, at_least=spec.num_demos, holding=TRAJECTORIES)
 
 
 def clear_partial_builds(data_dir: Path, key: str) -> list[Path]:

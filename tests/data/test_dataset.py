@@ -141,6 +141,36 @@ class TestBuildDemoDataset:
         with pytest.raises(ValueError, match="num_demos=0"):
             load_demo_dataset(cache, chunk_size=8, num_demos=0)
 
+    def test_another_rendering_reuses_the_recorded_trajectories(self, cache, tmp_path, capsys):
+        """Another image size or frame stride of the same demos renders the recorded states: the expert
+        (or planner) does not run again, and the rows are those demos at the new settings."""
+        import shutil
+
+        from crl.data.dataset import TRAJECTORIES, find_recorded_trajectories
+
+        root = tmp_path / "data"
+        recorded = root / cache.name
+        shutil.copytree(cache, recorded)
+        spec = DemoDatasetSpec(**{**SMOKE_DEMOS, "num_demos": 2, "image_size": 32, "frame_stride": 4})
+        for other in (dict(num_demos=5), dict(control_mode="pd_ee_delta_pose"), dict(source="planner"), dict(task="PushCube")):
+            assert find_recorded_trajectories(DemoDatasetSpec(**{**SMOKE_DEMOS, "image_size": 32, **other}), root) is None, other
+        assert find_larger_cache(spec, root) is None  # not the same rendering: the larger-cache shortcut does not apply
+
+        built = build_demo_dataset(spec, root)
+        assert built == root / spec.key and "rendering the recorded trajectories" in capsys.readouterr().out
+        meta = json.loads((built / META_FILE).read_text())
+        assert meta["trajectories_from"] == str(recorded) and set(meta["timings"]) == {"copy_s", "render_s"}
+        old = json.loads((cache / META_FILE).read_text())
+        assert meta["seeds"] == old["seeds"][:2]
+        ds, full = load_demo_dataset(built, chunk_size=8), load_demo_dataset(cache, chunk_size=8, num_demos=2)
+        assert ds.data[(*keys.IMAGE_KEY, "base_camera")].shape[1:] == (3, 32, 32)
+        assert ds.data["step"].remainder(4).eq(0).all() and ds.data.shape[0] > full.data.shape[0]  # stride 4, not 8
+        every_8th = ds.data["step"].remainder(8).eq(0)
+        assert torch.equal(ds.data[keys.ACTION_CHUNK_KEY][every_8th], full.data[keys.ACTION_CHUNK_KEY])  # the same demos
+        assert torch.allclose(ds.data[keys.STATE_KEY][every_8th], full.data[keys.STATE_KEY])
+        with h5py.File(built / TRAJECTORIES) as new, h5py.File(cache / TRAJECTORIES) as source:
+            assert all(torch.equal(torch.as_tensor(new[k]["actions"][:]), torch.as_tensor(source[k]["actions"][:])) for k in new)
+
     def test_cache_key_names_what_changes_the_data(self):
         base = DemoDatasetSpec(**SMOKE_DEMOS)
         for change in (dict(num_demos=5), dict(image_size=128), dict(frame_stride=4), dict(control_mode="pd_ee_delta_pose"),
