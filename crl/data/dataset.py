@@ -243,18 +243,12 @@ def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int) -> Pa
         start = time.perf_counter()
         print(f"[crl.data] rendering the recorded trajectories of {recorded} at {spec.image_size} px, frame stride "
               f"{spec.frame_stride} (no demo is planned again)", flush=True)
-        converted = work / "source" / TRAJECTORIES
-        converted.parent.mkdir()
-        shutil.copy(recorded / TRAJECTORIES, converted)
-        shutil.copy((recorded / TRAJECTORIES).with_suffix(".json"), converted.with_suffix(".json"))
+        converted = _copy_trajectories(recorded / TRAJECTORIES, work / "source")
         timings["copy_s"] = time.perf_counter() - start
         seeds = _unique_by_seed(demo_seeds(converted))
     elif spec.demo_path:
         start = time.perf_counter()
-        source = work / "source" / Path(spec.demo_path).name
-        source.parent.mkdir()
-        shutil.copy(spec.demo_path, source)
-        shutil.copy(Path(spec.demo_path).with_suffix(".json"), source.with_suffix(".json"))
+        source = _copy_trajectories(Path(spec.demo_path), work / "source")
         timings["plan_s"] = time.perf_counter() - start
         start = time.perf_counter()
         converted = convert_demos(source, spec.control_mode, num_procs=num_procs)
@@ -318,17 +312,27 @@ def _smallest_cache(spec: DemoDatasetSpec, data_dir: str | os.PathLike, ignored:
     def comparable(fields: dict) -> dict:  # as JSON has it (tuples become lists), num_demos and ignored aside
         return json.loads(json.dumps({k: v for k, v in fields.items() if k not in ("num_demos", *ignored)}))
 
-    wanted, found = comparable(asdict(spec)), []
+    fields = asdict(spec)
+    wanted, found = comparable(fields), []
     for meta_file in Path(data_dir).glob(f"{spec.task}-*demos-*/{META_FILE}"):
         cached = json.loads(meta_file.read_text())["spec"]
         if cached.get("demo_path") or cached.get("task") != spec.task or not (meta_file.parent / holding).is_file():
             continue
         # the spec as it would be today: a cache from before a field existed gets that field's default,
         # and one from before demo sources was planned
-        cached = asdict(DemoDatasetSpec(**{"source": "planner", **{k: v for k, v in cached.items() if k in asdict(spec)}}))
+        cached = asdict(DemoDatasetSpec(**{"source": "planner", **{k: v for k, v in cached.items() if k in fields}}))
         if cached["num_demos"] >= at_least and comparable(cached) == wanted:
             found.append((cached["num_demos"], str(meta_file.parent)))
     return Path(min(found)[1]) if found else None
+
+
+def _copy_trajectories(path: Path, into: Path) -> Path:
+    """A ManiSkill trajectory file and its ``.json`` sidecar copied into the new folder ``into``: the copy's path."""
+    into.mkdir()
+    copy = into / path.name
+    shutil.copy(path, copy)
+    shutil.copy(path.with_suffix(".json"), copy.with_suffix(".json"))
+    return copy
 
 
 def find_larger_cache(spec: DemoDatasetSpec, data_dir: str | os.PathLike) -> Path | None:
