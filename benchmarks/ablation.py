@@ -8,6 +8,7 @@
     python benchmarks/ablation.py --steps 200 --demos 12 --episodes 4 --tasks PickBlueCube StackRedOnYellow  # a quick look
     python benchmarks/ablation.py --tasks PickRedCube PickGreenCube PickBlueCube PickYellowCube --demos 2400 \
         --steps 3000 --episodes 10 --set train.first_steps_share=0.5 --variants stc_src no_guidance   # the pick tasks
+    python benchmarks/ablation.py --tasks PickRedCube --demos 600 --episodes 100 --variants stc_src none --sweep  # one task
 
 Each row is ``scripts/bc.py env=ColorSuite compressor=<variant> [compressor.k=K compressor.w=W]`` with the same
 ``data.num_demos``, ``train.steps``, ``eval.episodes`` (per task) and ``--set`` overrides, in ``<runs>/budget-<hash>/<row>`` (the hash
