@@ -579,12 +579,21 @@ def round_success_label(rounds: list[dict]) -> str:
     ``scripts/correct.py``, not the final test block), where they all name the same one."""
     seeds = {tuple(r.get("eval_seeds", ())) for r in rounds}
     if len(seeds) == 1 and len(first_last := seeds.pop()) == 2:
-        return f"success, seeds {first_last[0]}..{first_last[1]}"
-    return "round evaluation success"
+        return f"episodes reaching it, seeds {first_last[0]}..{first_last[1]}"
+    return "episodes reaching it, round evaluation"
+
+
+def round_curves(evaluated: list[dict]) -> dict[str, list[float]]:
+    """The curves of evaluated rounds: ``success`` and every subgoal rate that all of them report (e.g.
+    PegInsertionSide's ``is_peg_grasped``: where success stays ~0 the subgoals are what moves)."""
+    curves = {"success": [r["success_rate"] for r in evaluated]}
+    rates = [r.get("subgoal_rates") or {} for r in evaluated]
+    shared = [key for key in rates[0] if key != "success" and all(key in r for r in rates)] if rates else []
+    return curves | {key: [r[key] for r in rates] for key in shared}
 
 
 def plot_rounds(rounds: list[dict], path: Path) -> None:
-    """Success against round and against wall time, as a PNG."""
+    """Success (solid) and the subgoal rates (dashed) against round and against wall time, as a PNG."""
     import os
 
     import matplotlib
@@ -595,12 +604,15 @@ def plot_rounds(rounds: list[dict], path: Path) -> None:
 
     evals = [r for r in rounds if "success_rate" in r]
     fig, (by_round, by_time) = plt.subplots(1, 2, figsize=(9, 3.5), sharey=True)
-    by_round.plot([r["round"] for r in evals], [r["success_rate"] for r in evals], "o-", color="tab:green")
+    for name, curve in round_curves(evals).items():
+        style = dict(color="tab:green") if name == "success" else dict(linestyle="--", alpha=0.8)
+        by_round.plot([r["round"] for r in evals], curve, marker="o", label=name, **style)
+        by_time.plot([r["wall_s"] / 60 for r in evals], curve, marker="o", label=name, **style)
     by_round.xaxis.set_major_locator(MaxNLocator(integer=True))  # rounds, not fractions of one
     by_round.set_xlabel("correction round (0: the starting policy)")
     by_round.set_ylabel(round_success_label(evals))
     by_round.set_ylim(-0.02, 1.02)
-    by_time.plot([r["wall_s"] / 60 for r in evals], [r["success_rate"] for r in evals], "o-", color="tab:green")
+    by_round.legend(fontsize="small")
     by_time.set_xlabel("wall time of the correction phase (min)")
     fig.suptitle("DAgger")
     fig.tight_layout()

@@ -15,7 +15,7 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
 
 from crl import keys
-from crl.correction import (CorrectionConfig, DAgger, DemoAndCorrectionReplay, correction_rows, make_correction_env, plot_rounds,
+from crl.correction import (CorrectionConfig, DAgger, DemoAndCorrectionReplay, correction_rows, make_correction_env, plot_rounds, round_curves,
                             round_success_label)
 from crl.data.dataset import load_demo_dataset
 from crl.distributed import Distributed
@@ -427,10 +427,15 @@ def test_the_composed_config_builds_the_rounds_settings():
 def test_the_round_curve_names_the_seed_block_its_rounds_evaluated(tmp_path):
     """The rounds evaluate the validation block, not the final test block: the axis says which seeds."""
     rounds = [{"round": i, "wall_s": 60.0 * i, "success_rate": 0.5 + 0.1 * i, "eval_seeds": [2_000_000, 2_000_019]} for i in range(3)]
-    assert round_success_label(rounds) == "success, seeds 2000000..2000019"
-    assert round_success_label([*rounds[:2], {**rounds[2], "eval_seeds": [5, 9]}]) == "round evaluation success"
-    assert round_success_label([{k: v for k, v in r.items() if k != "eval_seeds"} for r in rounds]) == "round evaluation success"
+    assert round_success_label(rounds) == "episodes reaching it, seeds 2000000..2000019"
+    assert round_success_label([*rounds[:2], {**rounds[2], "eval_seeds": [5, 9]}]) == "episodes reaching it, round evaluation"
+    assert round_success_label([{k: v for k, v in r.items() if k != "eval_seeds"} for r in rounds]) == "episodes reaching it, round evaluation"
     plot_rounds([*rounds, {"round": 3, "wall_s": 200.0}], tmp_path / "curve.png")  # a round without an evaluation is skipped
+    # the subgoals every evaluated round reports are curves beside success (PegInsertionSide's grasp moves while success stays 0)
+    rates = [{"is_peg_grasped": 0.5, "is_peg_pre_inserted": 0.0, "success": 0.0}, {"is_peg_grasped": 0.75, "success": 0.0}]
+    graded = [{**r, "subgoal_rates": s} for r, s in zip(rounds, rates)]
+    assert round_curves(graded) == {"success": [0.5, 0.6], "is_peg_grasped": [0.5, 0.75]}
+    assert round_curves(rounds) == {"success": [0.5, 0.6, 0.7]}
     assert (tmp_path / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not list(tmp_path.glob("*.tmp.png"))
 
 
