@@ -604,10 +604,11 @@ def plot_rounds(rounds: list[dict], path: Path) -> None:
 
     evals = [r for r in rounds if "success_rate" in r]
     fig, (by_round, by_time) = plt.subplots(1, 2, figsize=(9, 3.5), sharey=True)
+    numbers, minutes = [r["round"] for r in evals], [r["wall_s"] / 60 for r in evals]
     for name, curve in round_curves(evals).items():
         style = dict(color="tab:green") if name == "success" else dict(linestyle="--", alpha=0.8)
-        by_round.plot([r["round"] for r in evals], curve, marker="o", label=name, **style)
-        by_time.plot([r["wall_s"] / 60 for r in evals], curve, marker="o", label=name, **style)
+        by_round.plot(numbers, curve, marker="o", label=name, **style)
+        by_time.plot(minutes, curve, marker="o", label=name, **style)
     by_round.xaxis.set_major_locator(MaxNLocator(integer=True))  # rounds, not fractions of one
     by_round.set_xlabel("correction round (0: the starting policy)")
     by_round.set_ylabel(round_success_label(evals))
