@@ -9,6 +9,7 @@
     python benchmarks/ablation.py --tasks PickRedCube PickGreenCube PickBlueCube PickYellowCube --demos 2400 \
         --steps 3000 --episodes 10 --set train.first_steps_share=0.5 --variants stc_src no_guidance   # the pick tasks
     python benchmarks/ablation.py --tasks PickRedCube --demos 600 --episodes 100 --variants stc_src none --sweep  # one task
+    python benchmarks/ablation.py --variants stc_src-k16-w4 none --set model.vision.image_size=128   # one sweep row by its name
 
 Each row is ``scripts/bc.py env=ColorSuite compressor=<variant> [compressor.k=K compressor.w=W]`` with the same
 ``data.num_demos``, ``train.steps``, ``eval.episodes`` (per task) and ``--set`` overrides, in ``<runs>/budget-<hash>/<row>`` (the hash
@@ -34,6 +35,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import re
 import subprocess
 import sys
 import time
@@ -62,6 +64,13 @@ OWNED_KEYS = {"env": "--suite", "env.tasks": "--tasks", "compressor": "the rows 
 
 def row_name(variant: str, k: int, w: int) -> str:
     return variant if (k, w) == (16, 2) else f"{variant}-k{k}-w{w}"
+
+
+def parse_row(name: str) -> tuple[str, int, int]:
+    """:func:`row_name`'s inverse: ``stc_src`` -> ``("stc_src", 16, 2)``, ``stc_src-k16-w4`` -> ``("stc_src", 16, 4)``
+    (a sweep row, or any k and w, by the name its run directory and table row carry). The variant is not checked here."""
+    match = re.fullmatch(r"(.+)-k(\d+)-w(\d+)", name)
+    return (match[1], int(match[2]), int(match[3])) if match else (name, 16, 2)
 
 
 def budget_key(args) -> str:
@@ -225,7 +234,8 @@ def merge_rows(earlier: list[dict], new: list[dict]) -> list[dict]:
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), help=f"some of {list(VARIANTS)} (registered variants)")
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS),
+                        help=f"some of {list(VARIANTS)} (registered variants) at k=16, w=2, or rows by name: <variant>-k<K>-w<W>")
     parser.add_argument("--sweep", action="store_true", help="add Table 3's k and w sweeps of stc_src")
     parser.add_argument("--suite", default="ColorSuite")
     parser.add_argument("--tasks", nargs="+", default=None, help="some of the suite's tasks (default: all)")
@@ -250,9 +260,12 @@ def main(argv=None) -> dict:
 
     from crl.modules.variants import VARIANTS as REGISTERED
 
-    unknown = [v for v in args.variants if v not in REGISTERED]
+    unknown = [v for v in args.variants if parse_row(v)[0] not in REGISTERED]
     if unknown:
-        parser.error(f"--variants {unknown}: expected some of {sorted(REGISTERED)}")
+        parser.error(f"--variants {unknown}: expected some of {sorted(REGISTERED)}, each alone or as <variant>-k<K>-w<W>")
+    sizes = [v for v in args.variants if min(parse_row(v)[1:]) < 1]
+    if sizes:
+        parser.error(f"--variants {sizes}: k and w must be >= 1")
     if args.suite not in SUITES:
         parser.error(f"--suite {args.suite!r}: expected one of {sorted(SUITES)}")
     for name in ("demos", "steps", "episodes"):
@@ -261,13 +274,13 @@ def main(argv=None) -> dict:
     malformed = [o for o in args.set if "=" not in o]
     if malformed:
         parser.error(f"--set {malformed}: expected KEY=VALUE overrides of the shared budget")
-    quick_keys = {o.split("=")[0] for o in row_overrides(args.variants[0], 16, 2, args, args.runs)[1]}
+    quick_keys = {o.split("=")[0] for o in row_overrides(*parse_row(args.variants[0]), args, args.runs)[1]}
     for override in args.set:  # Hydra's last value of a key wins: a shared key would silently replace the row's
         key = override.split("=")[0].lstrip("+~")
         owner = OWNED_KEYS.get(key) or ("the rows (their variant)" if key.split(".")[0] == "compressor" else None)
         if owner or key in quick_keys:
             parser.error(f"--set {override}: {key} is set by {owner or '--steps < 500 (a quick look)'}, not by a shared override")
-    rows = [(v, 16, 2) for v in args.variants] + (list(SWEEP) if args.sweep else [])
+    rows = list(dict.fromkeys([parse_row(v) for v in args.variants] + (list(SWEEP) if args.sweep else [])))  # each row once
     budget = (f"{args.demos} demos over {'the suite' if not args.tasks else ', '.join(args.tasks)}, {args.steps} steps "
               f"(batch 64), {args.episodes} held-out episodes per task and phrasing set, seed {args.seed}"
               + (f", instructions embedded by {args.text_encoder}" if args.text_encoder else "")

@@ -117,3 +117,14 @@ def test_grasp_columns_separate_the_pick_from_the_choice_of_cube(benchmark):
     table = benchmark.markdown([row, {**row, "row": "none", "grasped": None}], "a budget")
     assert "| grasped: named / another |" in table
     assert "| 50% | 40% / 20% | 32 |" in table and "| 50% | - | 32 |" in table  # a row summarised before the column: "-"
+
+
+def test_a_row_is_named_as_its_run_directory_and_table_row(benchmark, tmp_path, capsys):
+    """--variants takes a sweep row by name (``stc_src-k16-w4``): one row of Table 3 without the whole sweep."""
+    for variant, k, w in [("stc_src", 16, 2), ("stc_src", 16, 4), ("no_guidance", 8, 2), ("stc_src_film", 32, 8)]:
+        assert benchmark.parse_row(benchmark.row_name(variant, k, w)) == (variant, k, w)
+    for bad, message in (("stc_src-k16-w0", "k and w must be >= 1"), ("nope-k16-w4", "each alone or as <variant>-k<K>-w<W>")):
+        with pytest.raises(SystemExit):
+            benchmark.main(["--variants", bad, "--runs", str(tmp_path / "runs")])
+        assert f"--variants ['{bad}']: " in (err := capsys.readouterr().err) and message in err
+    assert not (tmp_path / "runs").exists()
