@@ -233,12 +233,17 @@ def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_p
         raise
 
 
-def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int) -> Path:
+class StartMismatch(ValueError):
+    """Recorded demos start where this env's robot never does: a robot of the same kinematics that the task resets
+    elsewhere (ManiSkill's table scenes start ``panda_wristcam`` with its hand turned by 90 degrees from ``panda``)."""
+
+
+def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int, reuse_recorded: bool = True) -> Path:
     timings = {}
     task = get_task(spec.task, control_mode=spec.control_mode, cameras=spec.cameras, robot_uids=spec.robot_uids,
                     camera_views=spec.camera_views)
 
-    recorded = find_recorded_trajectories(spec, final.parent)
+    recorded = find_recorded_trajectories(spec, final.parent) if reuse_recorded else None
     if recorded is not None:  # the same demos rendered another way: the expert's (or planner's) work is done
         start = time.perf_counter()
         print(f"[crl.data] rendering the recorded trajectories of {recorded} at {spec.image_size} px, frame stride "
@@ -267,7 +272,14 @@ def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int) -> Pa
         raise RuntimeError(f"no demo of {spec.demo_path or spec.task} converted to {spec.control_mode}")
 
     start = time.perf_counter()
-    frames, episodes, state_layout = _render(converted, chosen, seeds, spec, num_procs)
+    try:
+        frames, episodes, state_layout = _render(converted, chosen, seeds, spec, num_procs)
+    except StartMismatch as error:
+        if recorded is None:
+            raise
+        print(f"[crl.data] not reusing {recorded}: {error}; making the demos again", flush=True)
+        shutil.rmtree(work / "source", ignore_errors=True)
+        return _build(spec, work, final, num_procs, reuse_recorded=False)
     timings["render_s"] = time.perf_counter() - start
     frames.memmap(work / FRAMES_DIR)
     episodes.memmap(work / EPISODES_DIR)
@@ -299,18 +311,32 @@ def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int) -> Pa
 
 #: the spec fields that only change how recorded trajectories are rendered, not which trajectories they are
 RENDER_FIELDS = ("image_size", "frame_stride", "cameras", "camera_views")
+#: robots that are one kinematic chain with other cameras mounted, by the robot they move as: a trajectory recorded
+#: with one renders with the other (the state dict's articulation is renamed: ``_match_robot_names``)
+SAME_KINEMATICS = {"panda_wristcam": "panda"}
+
+
+def kinematic_robots(robot_uids: str | tuple[str, ...] | list | None):
+    """``robot_uids`` with each robot replaced by the one it moves as (:data:`SAME_KINEMATICS`)."""
+    if robot_uids is None or isinstance(robot_uids, str):
+        return SAME_KINEMATICS.get(robot_uids, robot_uids)
+    return [SAME_KINEMATICS.get(uid, uid) for uid in robot_uids]
 
 
 def _smallest_cache(spec: DemoDatasetSpec, data_dir: str | os.PathLike, ignored: tuple[str, ...],
-                    at_least: int, holding: str = META_FILE) -> Path | None:
+                    at_least: int, holding: str = META_FILE, same_kinematics: bool = False) -> Path | None:
     """The complete cache under ``data_dir`` with the fewest demos (at least ``at_least``) whose spec equals
-    ``spec`` in every field but ``num_demos`` and ``ignored``, and which holds the file ``holding``; caches
-    of ``demo_path`` files never count."""
+    ``spec`` in every field but ``num_demos`` and ``ignored`` (and, with ``same_kinematics``, whose robots move
+    as ``spec``'s: :data:`SAME_KINEMATICS`), and which holds the file ``holding``; caches of ``demo_path`` files
+    never count."""
     if spec.demo_path:
         return None
 
     def comparable(fields: dict) -> dict:  # as JSON has it (tuples become lists), num_demos and ignored aside
-        return json.loads(json.dumps({k: v for k, v in fields.items() if k not in ("num_demos", *ignored)}))
+        kept = {k: v for k, v in fields.items() if k not in ("num_demos", *ignored)}
+        if same_kinematics:
+            kept["robot_uids"] = kinematic_robots(kept["robot_uids"])
+        return json.loads(json.dumps(kept))
 
     fields = asdict(spec)
     wanted, found = comparable(fields), []
@@ -345,9 +371,11 @@ def find_larger_cache(spec: DemoDatasetSpec, data_dir: str | os.PathLike) -> Pat
 def find_recorded_trajectories(spec: DemoDatasetSpec, data_dir: str | os.PathLike) -> Path | None:
     """A complete cache under ``data_dir`` that recorded ``spec``'s demos (at least as many, the same task,
     source and control) but rendered them another way (:data:`RENDER_FIELDS`: image size, frame stride,
-    cameras, views), or ``None``. Its ``trajectories.h5`` holds every step's action and simulator state, so
-    a build for ``spec`` renders those instead of running the expert or the planner again."""
-    return _smallest_cache(spec, data_dir, ignored=RENDER_FIELDS, at_least=spec.num_demos, holding=TRAJECTORIES)
+    cameras, views; or with a robot of the same kinematics, e.g. ``panda`` for ``panda_wristcam``'s wrist
+    camera), or ``None``. Its ``trajectories.h5`` holds every step's action and simulator state, so a build
+    for ``spec`` renders those instead of running the expert or the planner again."""
+    return _smallest_cache(spec, data_dir, ignored=RENDER_FIELDS, at_least=spec.num_demos, holding=TRAJECTORIES,
+                           same_kinematics=True)
 
 
 def clear_partial_builds(data_dir: Path, key: str) -> list[Path]:
@@ -532,7 +560,10 @@ def _render_episode(job: tuple[str, str, int, int]) -> dict:
         state = torch.cat(entries, dim=-1)[steps]
         env_states = {kind: {name: torch.from_numpy(v[:]) for name, v in group["env_states"][kind].items()}
                       for kind in group["env_states"]}
-    env_states = _match_robot_names(env_states, _ENV)
+    renamed = _match_robot_names(env_states, _ENV)
+    if renamed is not env_states:  # another robot recorded these: its start must be this one's (StartMismatch)
+        _check_start(renamed, _ENV, seed)
+    env_states = renamed
     images: dict[str, list] = {c: [] for c in _ENV.cameras}
     for t in steps:
         frame = _ENV.observe_state({kind: {n: v[t : t + 1] for n, v in d.items()} for kind, d in env_states.items()})
@@ -540,6 +571,19 @@ def _render_episode(job: tuple[str, str, int, int]) -> dict:
             images[c].append(frame["observation", "image", c])
     return {"actions": actions, "steps": torch.tensor(steps), "state": state, "state_layout": layout,
             "images": {c: torch.stack(v) for c, v in images.items()}}
+
+
+def _check_start(env_states: dict, env, seed: int) -> None:
+    """The recorded first state of every articulation equals the env's at its reset with ``seed``, or
+    :class:`StartMismatch`."""
+    at_reset = env._env.unwrapped.get_state_dict()["articulations"]
+    for name, recorded in env_states["articulations"].items():
+        here = torch.as_tensor(at_reset[name]).reshape(-1).float()
+        there = torch.as_tensor(recorded[0]).reshape(-1).float()
+        if here.shape != there.shape or not torch.allclose(here, there, atol=1e-4):
+            gap = (here - there).abs().max().item() if here.shape == there.shape else float("nan")
+            raise StartMismatch(f"{env.task.env_id} resets {name} elsewhere than the recorded demos start (seed {seed}, "
+                                f"largest state difference {gap:.3f})")
 
 
 def _match_robot_names(env_states: dict, env) -> dict:

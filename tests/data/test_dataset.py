@@ -171,6 +171,35 @@ class TestBuildDemoDataset:
         with h5py.File(built / TRAJECTORIES) as new, h5py.File(cache / TRAJECTORIES) as source:
             assert all(torch.equal(torch.as_tensor(new[k]["actions"][:]), torch.as_tensor(source[k]["actions"][:])) for k in new)
 
+    def test_a_robot_that_starts_elsewhere_never_renders_recorded_demos(self, cache, tmp_path):
+        """``panda_wristcam`` moves as ``panda`` (one kinematic chain, a camera more), so its specs find ``panda``'s
+        recorded trajectories; but ManiSkill's table scenes reset it with the hand turned 90 degrees, so PickCube's
+        demos are not its demos: the start check refuses them (the build then makes its own: slow tier)."""
+        import shutil
+
+        from crl.data.dataset import StartMismatch, _check_start, _match_robot_names, find_recorded_trajectories
+        from crl.envs import ManiSkillEnv
+
+        root = tmp_path / "data"
+        shutil.copytree(cache, root / cache.name)
+        wrist = dict(robot_uids="panda_wristcam", cameras=("base_camera", "hand_camera"))
+        assert find_recorded_trajectories(DemoDatasetSpec(**{**SMOKE_DEMOS, **wrist}), root) == root / cache.name
+        assert find_recorded_trajectories(DemoDatasetSpec(**{**SMOKE_DEMOS, "robot_uids": "xarm6_robotiq"}), root) is None
+        seed = json.loads((cache / META_FILE).read_text())["seeds"][0]
+        with h5py.File(cache / "trajectories.h5") as f:
+            states = {kind: {n: torch.from_numpy(v[:]) for n, v in f["traj_0"]["env_states"][kind].items()}
+                      for kind in f["traj_0"]["env_states"]}
+        env = ManiSkillEnv("PickCube", image_size=64, **wrist)
+        try:
+            env.set_seed(seed)
+            env.reset()
+            renamed = _match_robot_names(states, env)
+            assert set(renamed["articulations"]) == {"panda_wristcam"}
+            with pytest.raises(StartMismatch, match=r"PickCube-v1 resets panda_wristcam elsewhere than the recorded demos start"):
+                _check_start(renamed, env, seed)
+        finally:
+            env.close()
+
     def test_cache_key_names_what_changes_the_data(self):
         base = DemoDatasetSpec(**SMOKE_DEMOS)
         for change in (dict(num_demos=5), dict(image_size=128), dict(frame_stride=4), dict(control_mode="pd_ee_delta_pose"),
@@ -544,3 +573,54 @@ class TestPegInsertionSideDemos:
             env.close()
         assert success[-1] and not any(success[:-1])
         assert ds.data[keys.STATE_KEY].shape[-1] == 9 + 9 + 7  # every cached entry: qpos, qvel, tcp_pose
+
+    def test_a_wrist_camera_renders_the_recorded_demos(self, peg_cache, demo_root, capsys):
+        """PegInsertionSide resets every robot to one pose (ManiSkill's task sets the qpos), so ``panda``'s recorded
+        demos are ``panda_wristcam``'s: the wrist camera renders them (no expert run), as the live env shows it."""
+        from crl.envs import ManiSkillEnv
+
+        wrist = dict(robot_uids="panda_wristcam", cameras=("base_camera", "hand_camera"))
+        spec = DemoDatasetSpec(task="PegInsertionSide", num_demos=2, image_size=32, frame_stride=16, **wrist)
+        built = build_demo_dataset(spec, demo_root)
+        assert json.loads((built / META_FILE).read_text())["trajectories_from"] == str(peg_cache)
+        ds, base = load_demo_dataset(built, chunk_size=8), load_demo_dataset(peg_cache, chunk_size=8)
+        hand = ds.data[(*keys.IMAGE_KEY, "hand_camera")]
+        assert hand.shape == (base.data.shape[0], 3, 32, 32) and hand.float().std() > 5
+        assert torch.equal(ds.data[keys.ACTION_CHUNK_KEY], base.data[keys.ACTION_CHUNK_KEY])  # the same demos
+        env = ManiSkillEnv("PegInsertionSide", image_size=32, **wrist)
+        try:
+            for episode in (1, 0):
+                first = ds.data[(ds.data["episode"] == episode).nonzero()[0, 0]]
+                env.set_seed(ds.seeds[episode])
+                live = env.reset()
+                for camera in wrist["cameras"]:  # the recorded state is the reset's to float precision: a pixel's
+                    # channel may round the other way (seed 0's wrist view: 3 of 3,072 values off by 1)
+                    gap = (live[(*keys.IMAGE_KEY, camera)].int() - first[(*keys.IMAGE_KEY, camera)].int()).abs()
+                    assert gap.max() <= 1 and gap.bool().float().mean() < 0.01, (episode, camera)
+        finally:
+            env.close()
+
+    def test_a_robot_that_starts_elsewhere_makes_its_own_demos(self, demo_root, tmp_path, capsys):
+        """PickCube with ``panda_wristcam`` (its hand starts turned): the recorded ``panda`` demos are refused at the
+        start check and the expert runs for this robot instead; the cache's first wrist frame is the live env's."""
+        import shutil
+
+        from crl.envs import ManiSkillEnv
+
+        root = tmp_path / "data"
+        recorded = build_demo_dataset(DemoDatasetSpec(**{**SMOKE_DEMOS, "num_demos": 1}), demo_root)
+        shutil.copytree(recorded, root / recorded.name)
+        wrist = dict(robot_uids="panda_wristcam", cameras=("base_camera", "hand_camera"))
+        built = build_demo_dataset(DemoDatasetSpec(**{**SMOKE_DEMOS, "num_demos": 1, **wrist}), root)
+        out = capsys.readouterr().out
+        assert "resets panda_wristcam elsewhere than the recorded demos start" in out and "making the demos again" in out
+        meta = json.loads((built / META_FILE).read_text())
+        assert "trajectories_from" not in meta and "expert_s" in meta["timings"]
+        ds = load_demo_dataset(built, chunk_size=8)
+        env = ManiSkillEnv("PickCube", image_size=64, **wrist)
+        try:
+            env.set_seed(ds.seeds[0])
+            live = env.reset()
+            assert torch.equal(live[(*keys.IMAGE_KEY, "hand_camera")], ds.data[(*keys.IMAGE_KEY, "hand_camera")][0])
+        finally:
+            env.close()
