@@ -238,12 +238,13 @@ class StartMismatch(ValueError):
     elsewhere (ManiSkill's table scenes start ``panda_wristcam`` with its hand turned by 90 degrees from ``panda``)."""
 
 
-def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int, reuse_recorded: bool = True) -> Path:
+def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int, same_kinematics: bool = True,
+           refused: str | None = None) -> Path:
     timings = {}
     task = get_task(spec.task, control_mode=spec.control_mode, cameras=spec.cameras, robot_uids=spec.robot_uids,
                     camera_views=spec.camera_views)
 
-    recorded = find_recorded_trajectories(spec, final.parent) if reuse_recorded else None
+    recorded = find_recorded_trajectories(spec, final.parent, same_kinematics=same_kinematics)
     if recorded is not None:  # the same demos rendered another way: the expert's (or planner's) work is done
         start = time.perf_counter()
         print(f"[crl.data] rendering the recorded trajectories of {recorded} at {spec.image_size} px, frame stride "
@@ -272,14 +273,20 @@ def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int, reuse
         raise RuntimeError(f"no demo of {spec.demo_path or spec.task} converted to {spec.control_mode}")
 
     start = time.perf_counter()
-    try:
-        frames, episodes, state_layout = _render(converted, chosen, seeds, spec, num_procs)
+    other_robot = recorded is not None and (json.loads((recorded / META_FILE).read_text())["spec"].get("robot_uids")
+                                            != json.loads(json.dumps(spec.robot_uids)))
+    try:  # another robot's recorded demos: each episode's start checked against this robot's reset
+        frames, episodes, state_layout = _render(converted, chosen, seeds, spec, num_procs, check_start=other_robot)
     except StartMismatch as error:
         if recorded is None:
             raise
-        print(f"[crl.data] not reusing {recorded}: {error}; making the demos again", flush=True)
+        mismatch = str(error)
+    else:
+        mismatch = None
+    if mismatch is not None:  # outside the handler: the retry's own errors are not "during" this one
+        print(f"[crl.data] not reusing {recorded}: {mismatch}; looking for demos of {spec.robot_uids} itself", flush=True)
         shutil.rmtree(work / "source", ignore_errors=True)
-        return _build(spec, work, final, num_procs, reuse_recorded=False)
+        return _build(spec, work, final, num_procs, same_kinematics=False, refused=str(recorded))
     timings["render_s"] = time.perf_counter() - start
     frames.memmap(work / FRAMES_DIR)
     episodes.memmap(work / EPISODES_DIR)
@@ -292,6 +299,7 @@ def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int, reuse
         "state_layout": state_layout,  # the cached state's entries in order: [{"path": "agent/qpos", "size": 9}, ...]
         "timings": timings,
         **({"trajectories_from": str(recorded)} if recorded is not None else {}),
+        **({"refused_trajectories": refused} if refused is not None else {}),  # another robot's, which start elsewhere
     }
     (work / META_FILE).write_text(json.dumps(meta, indent=2))
     # the converted trajectories stay, as the full-rate record (every step's action and state)
@@ -317,18 +325,17 @@ SAME_KINEMATICS = {"panda_wristcam": "panda"}
 
 
 def kinematic_robots(robot_uids: str | tuple[str, ...] | list | None):
-    """``robot_uids`` with each robot replaced by the one it moves as (:data:`SAME_KINEMATICS`)."""
-    if robot_uids is None or isinstance(robot_uids, str):
-        return SAME_KINEMATICS.get(robot_uids, robot_uids)
-    return [SAME_KINEMATICS.get(uid, uid) for uid in robot_uids]
+    """A single robot replaced by the one it moves as (:data:`SAME_KINEMATICS`); several robots unchanged (their state
+    entries are named by robot, ``agent/panda_wristcam-0/qpos``, so another robot's recording does not render)."""
+    return SAME_KINEMATICS.get(robot_uids, robot_uids) if isinstance(robot_uids, str) else robot_uids
 
 
 def _smallest_cache(spec: DemoDatasetSpec, data_dir: str | os.PathLike, ignored: tuple[str, ...],
                     at_least: int, holding: str = META_FILE, same_kinematics: bool = False) -> Path | None:
     """The complete cache under ``data_dir`` with the fewest demos (at least ``at_least``) whose spec equals
-    ``spec`` in every field but ``num_demos`` and ``ignored`` (and, with ``same_kinematics``, whose robots move
-    as ``spec``'s: :data:`SAME_KINEMATICS`), and which holds the file ``holding``; caches of ``demo_path`` files
-    never count."""
+    ``spec`` in every field but ``num_demos`` and ``ignored`` (and, with ``same_kinematics``, whose robot moves
+    as ``spec``'s: :data:`SAME_KINEMATICS`; ``spec``'s own robot first), and which holds the file ``holding``;
+    caches of ``demo_path`` files never count."""
     if spec.demo_path:
         return None
 
@@ -348,8 +355,8 @@ def _smallest_cache(spec: DemoDatasetSpec, data_dir: str | os.PathLike, ignored:
         # and one from before demo sources was planned
         cached = asdict(DemoDatasetSpec(**{"source": "planner", **{k: v for k, v in cached.items() if k in fields}}))
         if cached["num_demos"] >= at_least and comparable(cached) == wanted:
-            found.append((cached["num_demos"], str(meta_file.parent)))
-    return Path(min(found)[1]) if found else None
+            found.append((cached["robot_uids"] != fields["robot_uids"], cached["num_demos"], str(meta_file.parent)))
+    return Path(min(found)[-1]) if found else None
 
 
 def _copy_trajectories(path: Path, into: Path) -> Path:
@@ -368,14 +375,15 @@ def find_larger_cache(spec: DemoDatasetSpec, data_dir: str | os.PathLike) -> Pat
     return _smallest_cache(spec, data_dir, ignored=(), at_least=spec.num_demos + 1)
 
 
-def find_recorded_trajectories(spec: DemoDatasetSpec, data_dir: str | os.PathLike) -> Path | None:
+def find_recorded_trajectories(spec: DemoDatasetSpec, data_dir: str | os.PathLike, same_kinematics: bool = True) -> Path | None:
     """A complete cache under ``data_dir`` that recorded ``spec``'s demos (at least as many, the same task,
     source and control) but rendered them another way (:data:`RENDER_FIELDS`: image size, frame stride,
-    cameras, views; or with a robot of the same kinematics, e.g. ``panda`` for ``panda_wristcam``'s wrist
-    camera), or ``None``. Its ``trajectories.h5`` holds every step's action and simulator state, so a build
-    for ``spec`` renders those instead of running the expert or the planner again."""
+    cameras, views; or, with ``same_kinematics``, with a robot that moves as this one, e.g. ``panda`` for
+    ``panda_wristcam``'s wrist camera, where no cache of this robot serves), or ``None``. Its ``trajectories.h5``
+    holds every step's action and simulator state, so a build for ``spec`` renders those instead of running the
+    expert or the planner again."""
     return _smallest_cache(spec, data_dir, ignored=RENDER_FIELDS, at_least=spec.num_demos, holding=TRAJECTORIES,
-                           same_kinematics=True)
+                           same_kinematics=same_kinematics)
 
 
 def clear_partial_builds(data_dir: Path, key: str) -> list[Path]:
@@ -537,7 +545,7 @@ def _init_worker(spec_fields: dict) -> None:
                         robot_uids=spec.robot_uids, camera_views=spec.camera_views)
 
 
-def _render_episode(job: tuple[str, str, int, int]) -> dict:
+def _render_episode(job: tuple[str, str, int, int, bool]) -> dict:
     """Frames, proprio and actions of one converted trajectory, rendered at its recorded states.
 
     The renderer is first reset with the episode's seed: a task may draw at reset what no state
@@ -546,7 +554,7 @@ def _render_episode(job: tuple[str, str, int, int]) -> dict:
     """
     import h5py
 
-    path, traj, stride, seed = job
+    path, traj, stride, seed, check_start = job
     _ENV.set_seed(seed)
     _ENV.reset()
     with h5py.File(path, "r") as f:
@@ -560,10 +568,9 @@ def _render_episode(job: tuple[str, str, int, int]) -> dict:
         state = torch.cat(entries, dim=-1)[steps]
         env_states = {kind: {name: torch.from_numpy(v[:]) for name, v in group["env_states"][kind].items()}
                       for kind in group["env_states"]}
-    renamed = _match_robot_names(env_states, _ENV)
-    if renamed is not env_states:  # another robot recorded these: its start must be this one's (StartMismatch)
-        _check_start(renamed, _ENV, seed)
-    env_states = renamed
+    env_states = _match_robot_names(env_states, _ENV)
+    if check_start:  # another robot's cache: its start must be this one's (StartMismatch)
+        _check_start(env_states, _ENV, seed)
     images: dict[str, list] = {c: [] for c in _ENV.cameras}
     for t in steps:
         frame = _ENV.observe_state({kind: {n: v[t : t + 1] for n, v in d.items()} for kind, d in env_states.items()})
@@ -603,8 +610,8 @@ def _match_robot_names(env_states: dict, env) -> dict:
 
 
 def _render(converted: Path, trajs: list[str], seeds: dict[str, int], spec: DemoDatasetSpec,
-            num_procs: int) -> tuple[TensorDict, TensorDict, list]:
-    jobs = [(str(converted), t, spec.frame_stride, seeds[t]) for t in trajs]
+            num_procs: int, check_start: bool = False) -> tuple[TensorDict, TensorDict, list]:
+    jobs = [(str(converted), t, spec.frame_stride, seeds[t], check_start) for t in trajs]
     ctx = mp.get_context("spawn")
     results = []
     with ctx.Pool(max(1, num_procs), initializer=_init_worker, initargs=(asdict(spec),)) as pool:

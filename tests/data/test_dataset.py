@@ -189,16 +189,22 @@ class TestBuildDemoDataset:
         with h5py.File(cache / "trajectories.h5") as f:
             states = {kind: {n: torch.from_numpy(v[:]) for n, v in f["traj_0"]["env_states"][kind].items()}
                       for kind in f["traj_0"]["env_states"]}
-        env = ManiSkillEnv("PickCube", image_size=64, **wrist)
-        try:
-            env.set_seed(seed)
-            env.reset()
-            renamed = _match_robot_names(states, env)
-            assert set(renamed["articulations"]) == {"panda_wristcam"}
-            with pytest.raises(StartMismatch, match=r"PickCube-v1 resets panda_wristcam elsewhere than the recorded demos start"):
-                _check_start(renamed, env, seed)
-        finally:
-            env.close()
+        for robot in ("panda", "panda_wristcam"):
+            env = ManiSkillEnv("PickCube", image_size=64, **({**wrist, "robot_uids": robot} if robot != "panda" else {}))
+            try:
+                env.set_seed(seed)
+                env.reset()
+                renamed = _match_robot_names(states, env)
+                assert set(renamed["articulations"]) == {robot}
+                if robot == "panda":  # the robot that recorded them: its start is theirs
+                    _check_start(renamed, env, seed)
+                    continue
+                # the wrist joint, turned by pi / 2 at reset
+                with pytest.raises(StartMismatch, match=r"PickCube-v1 resets panda_wristcam elsewhere than the recorded demos "
+                                                        r"start \(seed \d+, largest state difference 1\.5\d"):
+                    _check_start(renamed, env, seed)
+            finally:
+                env.close()
 
     def test_cache_key_names_what_changes_the_data(self):
         base = DemoDatasetSpec(**SMOKE_DEMOS)
@@ -600,7 +606,7 @@ class TestPegInsertionSideDemos:
         finally:
             env.close()
 
-    def test_a_robot_that_starts_elsewhere_makes_its_own_demos(self, demo_root, tmp_path, capsys):
+    def test_a_robot_that_starts_elsewhere_makes_its_own_demos(self, smoke_cache, tmp_path, capsys):
         """PickCube with ``panda_wristcam`` (its hand starts turned): the recorded ``panda`` demos are refused at the
         start check and the expert runs for this robot instead; the cache's first wrist frame is the live env's."""
         import shutil
@@ -608,19 +614,20 @@ class TestPegInsertionSideDemos:
         from crl.envs import ManiSkillEnv
 
         root = tmp_path / "data"
-        recorded = build_demo_dataset(DemoDatasetSpec(**{**SMOKE_DEMOS, "num_demos": 1}), demo_root)
-        shutil.copytree(recorded, root / recorded.name)
+        shutil.copytree(smoke_cache, root / smoke_cache.name)
         wrist = dict(robot_uids="panda_wristcam", cameras=("base_camera", "hand_camera"))
         built = build_demo_dataset(DemoDatasetSpec(**{**SMOKE_DEMOS, "num_demos": 1, **wrist}), root)
         out = capsys.readouterr().out
-        assert "resets panda_wristcam elsewhere than the recorded demos start" in out and "making the demos again" in out
+        assert "resets panda_wristcam elsewhere than the recorded demos start" in out and "looking for demos of panda_wristcam itself" in out
         meta = json.loads((built / META_FILE).read_text())
         assert "trajectories_from" not in meta and "expert_s" in meta["timings"]
+        assert meta["refused_trajectories"] == str(root / smoke_cache.name)
         ds = load_demo_dataset(built, chunk_size=8)
         env = ManiSkillEnv("PickCube", image_size=64, **wrist)
         try:
             env.set_seed(ds.seeds[0])
-            live = env.reset()
-            assert torch.equal(live[(*keys.IMAGE_KEY, "hand_camera")], ds.data[(*keys.IMAGE_KEY, "hand_camera")][0])
+            live = env.reset()  # to a channel's rounding (see the PegInsertionSide test above)
+            gap = (live[(*keys.IMAGE_KEY, "hand_camera")].int() - ds.data[(*keys.IMAGE_KEY, "hand_camera")][0].int()).abs()
+            assert gap.max() <= 1 and gap.bool().float().mean() < 0.01
         finally:
             env.close()
