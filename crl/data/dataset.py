@@ -273,13 +273,14 @@ def _build(spec: DemoDatasetSpec, work: Path, final: Path, num_procs: int, same_
         raise RuntimeError(f"no demo of {spec.demo_path or spec.task} converted to {spec.control_mode}")
 
     start = time.perf_counter()
-    other_robot = recorded is not None and (json.loads((recorded / META_FILE).read_text())["spec"].get("robot_uids")
-                                            != json.loads(json.dumps(spec.robot_uids)))
-    try:  # another robot's recorded demos: each episode's start checked against this robot's reset
-        frames, episodes, state_layout = _render(converted, chosen, seeds, spec, num_procs, check_start=other_robot)
+    try:  # another robot's recording (renamed to this one): each episode's start checked against this robot's reset
+        frames, episodes, state_layout = _render(converted, chosen, seeds, spec, num_procs)
     except StartMismatch as error:
-        if recorded is None:
-            raise
+        if recorded is None:  # the user's file or the planner's: nothing else to fall back on
+            fix = (f"record data.demo_path={spec.demo_path} with {spec.robot_uids}" if spec.demo_path else
+                   f"ManiSkill's motion planner plans with the task's own robot; data.source=expert acts with {spec.robot_uids}")
+            raise StartMismatch(f"{error}: its demos would not start where evaluation does ({fix}, or leave "
+                                f"env.robot_uids at the recording's)") from None
         mismatch = str(error)
     else:
         mismatch = None
@@ -545,7 +546,7 @@ def _init_worker(spec_fields: dict) -> None:
                         robot_uids=spec.robot_uids, camera_views=spec.camera_views)
 
 
-def _render_episode(job: tuple[str, str, int, int, bool]) -> dict:
+def _render_episode(job: tuple[str, str, int, int]) -> dict:
     """Frames, proprio and actions of one converted trajectory, rendered at its recorded states.
 
     The renderer is first reset with the episode's seed: a task may draw at reset what no state
@@ -554,7 +555,7 @@ def _render_episode(job: tuple[str, str, int, int, bool]) -> dict:
     """
     import h5py
 
-    path, traj, stride, seed, check_start = job
+    path, traj, stride, seed = job
     _ENV.set_seed(seed)
     _ENV.reset()
     with h5py.File(path, "r") as f:
@@ -568,9 +569,9 @@ def _render_episode(job: tuple[str, str, int, int, bool]) -> dict:
         state = torch.cat(entries, dim=-1)[steps]
         env_states = {kind: {name: torch.from_numpy(v[:]) for name, v in group["env_states"][kind].items()}
                       for kind in group["env_states"]}
-    env_states = _match_robot_names(env_states, _ENV)
-    if check_start:  # another robot's cache: its start must be this one's (StartMismatch)
-        _check_start(env_states, _ENV, seed)
+    env_states, recorded_by = _match_robot_names(env_states, _ENV)
+    if recorded_by is not None:  # another robot's recording: its start must be this one's (StartMismatch)
+        _check_start(env_states, _ENV, seed, recorded_by)
     images: dict[str, list] = {c: [] for c in _ENV.cameras}
     for t in steps:
         frame = _ENV.observe_state({kind: {n: v[t : t + 1] for n, v in d.items()} for kind, d in env_states.items()})
@@ -580,9 +581,9 @@ def _render_episode(job: tuple[str, str, int, int, bool]) -> dict:
             "images": {c: torch.stack(v) for c, v in images.items()}}
 
 
-def _check_start(env_states: dict, env, seed: int) -> None:
+def _check_start(env_states: dict, env, seed: int, recorded_by: str) -> None:
     """The recorded first state of every articulation equals the env's at its reset with ``seed``, or
-    :class:`StartMismatch`."""
+    :class:`StartMismatch` (naming ``recorded_by``, the robot whose recording was renamed to the env's)."""
     at_reset = env._env.unwrapped.get_state_dict()["articulations"]
     for name, recorded in env_states["articulations"].items():
         here = torch.as_tensor(at_reset[name]).reshape(-1).float()
@@ -590,28 +591,28 @@ def _check_start(env_states: dict, env, seed: int) -> None:
         if here.shape != there.shape or not torch.allclose(here, there, atol=1e-4):
             gap = (here - there).abs().max().item() if here.shape == there.shape else float("nan")
             raise StartMismatch(f"{env.task.env_id} resets {name} elsewhere than the recorded demos start (seed {seed}, "
-                                f"largest state difference {gap:.3f})")
+                                f"largest state difference {gap:.3f}; recorded by {recorded_by})")
 
 
-def _match_robot_names(env_states: dict, env) -> dict:
+def _match_robot_names(env_states: dict, env) -> tuple[dict, str | None]:
     """Rename a recorded robot articulation to the env's (e.g. ``panda_wristcam`` -> ``panda``:
-    same kinematics, one camera mount more), so demos planned with ManiSkill's default robot
-    render in a crl env configured without wrist cameras."""
+    same kinematics, one camera mount more), so demos recorded by one render in the other's env;
+    returns the states and the recorded robot's name where one was renamed (else ``None``)."""
     expected = set(env._env.unwrapped.get_state_dict()["articulations"])
     recorded = env_states.get("articulations", {})
     missing, extra = sorted(expected - set(recorded)), sorted(set(recorded) - expected)
     if len(missing) == len(extra) == 1:
         recorded = dict(recorded)
         recorded[missing[0]] = recorded.pop(extra[0])
-        env_states = {**env_states, "articulations": recorded}
-    elif missing:
+        return {**env_states, "articulations": recorded}, extra[0]
+    if missing:
         raise ValueError(f"demo states have articulations {sorted(recorded)}; the env has {sorted(expected)}")
-    return env_states
+    return env_states, None
 
 
 def _render(converted: Path, trajs: list[str], seeds: dict[str, int], spec: DemoDatasetSpec,
-            num_procs: int, check_start: bool = False) -> tuple[TensorDict, TensorDict, list]:
-    jobs = [(str(converted), t, spec.frame_stride, seeds[t], check_start) for t in trajs]
+            num_procs: int) -> tuple[TensorDict, TensorDict, list]:
+    jobs = [(str(converted), t, spec.frame_stride, seeds[t]) for t in trajs]
     ctx = mp.get_context("spawn")
     results = []
     with ctx.Pool(max(1, num_procs), initializer=_init_worker, initargs=(asdict(spec),)) as pool:

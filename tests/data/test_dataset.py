@@ -194,15 +194,17 @@ class TestBuildDemoDataset:
             try:
                 env.set_seed(seed)
                 env.reset()
-                renamed = _match_robot_names(states, env)
+                renamed, recorded_by = _match_robot_names(states, env)
                 assert set(renamed["articulations"]) == {robot}
-                if robot == "panda":  # the robot that recorded them: its start is theirs
-                    _check_start(renamed, env, seed)
+                if robot == "panda":  # the robot that recorded them: nothing renamed, and its start is theirs
+                    assert recorded_by is None
+                    _check_start(renamed, env, seed, "panda")
                     continue
+                assert recorded_by == "panda"
                 # the wrist joint, turned by pi / 2 at reset
                 with pytest.raises(StartMismatch, match=r"PickCube-v1 resets panda_wristcam elsewhere than the recorded demos "
-                                                        r"start \(seed \d+, largest state difference 1\.5\d"):
-                    _check_start(renamed, env, seed)
+                                                        r"start \(seed \d+, largest state difference 1\.5\d+; recorded by panda\)"):
+                    _check_start(renamed, env, seed, recorded_by)
             finally:
                 env.close()
 
@@ -445,6 +447,19 @@ class TestBadInput:
             build_demo_dataset(spec, tmp_path)
         assert list(tmp_path.iterdir()) == []
 
+    def test_another_robots_recording_that_starts_elsewhere_is_refused_and_leaves_nothing(self, cache, tmp_path):
+        """A user's file recorded by ``panda`` asked for ``panda_wristcam`` on a table scene: the start check that guards
+        cache reuse guards it too (the demos would start with the hand turned 90 degrees from where evaluation does)."""
+        from crl.data.dataset import StartMismatch
+
+        spec = DemoDatasetSpec(task="PickCube", num_demos=1, image_size=32, frame_stride=16, robot_uids="panda_wristcam",
+                               cameras=("base_camera", "hand_camera"), demo_path=str(cache / "trajectories.h5"))
+        with pytest.raises(StartMismatch, match=r"PickCube-v1 resets panda_wristcam elsewhere than the recorded demos start "
+                                                r"\(seed \d+, .*; recorded by panda\): .* \(record data.demo_path=.*trajectories.h5 "
+                                                r"with panda_wristcam, or leave env.robot_uids at the recording's\)"):
+            build_demo_dataset(spec, tmp_path)
+        assert list(tmp_path.iterdir()) == []
+
     def test_bad_counts(self):
         with pytest.raises(ValueError, match="num_demos=0"):
             DemoDatasetSpec(task="PickCube", num_demos=0, image_size=64)
@@ -605,6 +620,16 @@ class TestPegInsertionSideDemos:
                     assert gap.max() <= 1 and gap.bool().float().mean() < 0.01, (episode, camera)
         finally:
             env.close()
+
+    def test_the_planners_wrist_camera_demos_render_for_panda(self, tmp_path):
+        """ManiSkill's planner plans PegInsertionSide with its registered ``panda_wristcam``; crl renders it for ``panda``
+        (the recording renamed, so its start is checked): the task sets both robots' start, so the check passes."""
+        spec = DemoDatasetSpec(task="PegInsertionSide", num_demos=1, image_size=32, frame_stride=16, source="planner")
+        built = build_demo_dataset(spec, tmp_path)
+        with h5py.File(built / "trajectories.h5") as f:  # as recorded; renamed only where rendered
+            assert len(f) >= 1 and all(set(f[k]["env_states"]["articulations"]) == {"panda_wristcam"} for k in f)
+        meta = json.loads((built / META_FILE).read_text())
+        assert spec.robot_uids == "panda" and len(meta["seeds"]) == 1 and "plan_s" in meta["timings"]
 
     def test_a_robot_that_starts_elsewhere_makes_its_own_demos(self, smoke_cache, tmp_path, capsys):
         """PickCube with ``panda_wristcam`` (its hand starts turned): the recorded ``panda`` demos are refused at the
