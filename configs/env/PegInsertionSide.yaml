@@ -8,7 +8,8 @@ image_size: 128  # env_rollout.py's; bc.py and correct.py render model.vision.im
 cameras: null
 control_mode: null
 max_episode_steps: null
-robot_uids: null
+robot_uids: null   # null: panda (front view only). panda_wristcam + cameras [base_camera, hand_camera] measured in session 36:
+                   # 2% / grasped 38% at 128 px, 4,000 steps (front only, 6,000: 0 / 70%); its hand camera never sees the hole
 camera_views: null  # {camera: {fov: radians, eye: [x,y,z], target: [x,y,z]}}; null: the task's (crl/envs/tasks.py)
 proprio: null       # state entries read, e.g. [qpos, tcp_pose, goal_pos]; null: the task's (crl/envs/tasks.py)
 instruction: null
