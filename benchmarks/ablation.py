@@ -50,6 +50,8 @@ from crl.modules.factory import load_config_group, policy_config  # noqa: E402
 from crl.modules.flops import count_macs  # noqa: E402
 
 VARIANTS = ("stc_src", "stc_src_film", "no_guidance", "stc_only", "src_only", "none")
+#: every variant's compressor.k and compressor.w (configs/compressor/*.yaml): a row at these is named by its variant alone
+DEFAULT_KW = (16, 2)
 #: Table 3's sweeps on stc_src: k at w=2, w at k=16
 SWEEP = (("stc_src", 8, 2), ("stc_src", 32, 2), ("stc_src", 16, 4), ("stc_src", 16, 8))
 
@@ -63,14 +65,14 @@ OWNED_KEYS = {"env": "--suite", "env.tasks": "--tasks", "compressor": "the rows 
 
 
 def row_name(variant: str, k: int, w: int) -> str:
-    return variant if (k, w) == (16, 2) else f"{variant}-k{k}-w{w}"
+    return variant if (k, w) == DEFAULT_KW else f"{variant}-k{k}-w{w}"
 
 
 def parse_row(name: str) -> tuple[str, int, int]:
     """:func:`row_name`'s inverse: ``stc_src`` -> ``("stc_src", 16, 2)``, ``stc_src-k16-w4`` -> ``("stc_src", 16, 4)``
     (a sweep row, or any k and w, by the name its run directory and table row carry). The variant is not checked here."""
     match = re.fullmatch(r"(.+)-k(\d+)-w(\d+)", name)
-    return (match[1], int(match[2]), int(match[3])) if match else (name, 16, 2)
+    return (match[1], int(match[2]), int(match[3])) if match else (name, *DEFAULT_KW)
 
 
 def budget_key(args) -> str:
@@ -209,7 +211,7 @@ def markdown(rows: list[dict], budget: str) -> str:
 
 def row_order(name: str) -> tuple[int, str]:
     """The table's order: the variants as VARIANTS lists them, then Table 3's sweep, then any other registered one."""
-    names = [row_name(v, k, w) for v, k, w in [(v, 16, 2) for v in VARIANTS] + list(SWEEP)]
+    names = [row_name(v, k, w) for v, k, w in [(v, *DEFAULT_KW) for v in VARIANTS] + list(SWEEP)]
     return (names.index(name) if name in names else len(names), name)
 
 
