@@ -10,7 +10,9 @@ hits them alike; the median is reported):
 - ``base``: the task's default (``panda`` arms, the base camera);
 - ``wrist arms, base read``: ``panda_wristcam`` arms, only the base camera read (ManiSkill renders every
   sensor of the scene, read or not);
-- ``+ <wrist>``: the same with each wrist camera added to the policy's input, then all of them.
+- ``+ <wrist>``: the same with each wrist camera added to the policy's input, then all of them;
+- ``+ <added>``: ``panda`` arms, the base camera and each static camera crl adds to the scene
+  (``TaskSpec.added_cameras``, e.g. PegInsertionSide's ``hole_camera``).
 
 Random actions, reset when an episode ends (a collector's loop), after 10 warm-up steps. Each row's
 ``min_per_100_episodes`` is 100 episodes at the task's episode limit (what a failing policy's
@@ -49,6 +51,7 @@ def camera_sets(task: str) -> list[dict]:
     rows += [{"name": f"+ {w}", "obs_mode": "rgb", "robot_uids": wrist_uids, "cameras": [*spec.cameras, w]} for w in wrists]
     if len(wrists) > 1:
         rows.append({"name": "+ every wrist", "obs_mode": "rgb", "robot_uids": wrist_uids, "cameras": [*spec.cameras, *wrists]})
+    rows += [{"name": f"+ {c}", "obs_mode": "rgb", "robot_uids": None, "cameras": [*spec.cameras, c]} for c in spec.added_cameras]
     return rows
 
 

@@ -24,6 +24,12 @@ def test_the_two_arm_rows_add_each_wrist_camera_then_both(benchmark):
     assert rows[-1]["cameras"] == ["base_camera", "panda_wristcam-0-hand_camera", "panda_wristcam-1-hand_camera"]
 
 
+def test_a_camera_crl_adds_to_the_scene_is_a_row_beside_the_wrists(benchmark):
+    rows = benchmark.camera_sets("PegInsertionSide")
+    assert [r["name"] for r in rows][-2:] == ["+ hand_camera", "+ hole_camera"]
+    assert rows[-1] == {"name": "+ hole_camera", "obs_mode": "rgb", "robot_uids": None, "cameras": ["base_camera", "hole_camera"]}
+
+
 @pytest.mark.slow  # ~1 min: four simulator processes
 def test_each_row_reads_the_cameras_it_names(benchmark, tmp_path):
     out = tmp_path / "cost.json"

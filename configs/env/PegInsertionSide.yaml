@@ -5,7 +5,8 @@ id: PegInsertionSide
 num_envs: 1
 obs_mode: rgb
 image_size: 128  # env_rollout.py's; bc.py and correct.py render model.vision.image_size (configs/bc.yaml)
-cameras: null
+cameras: null      # null: [base_camera]. [base_camera, hole_camera] adds a static camera aimed at the box's hole
+                   # (crl/envs/tasks.py PEG_HOLE_VIEW, TaskSpec.added_cameras)
 control_mode: null
 max_episode_steps: null
 robot_uids: null   # null: panda (front view only). panda_wristcam + cameras [base_camera, hand_camera] measured in session 36:

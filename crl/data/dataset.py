@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from crl import keys
 from crl.data.demos import DEMO_SOURCES, convert_demos, demo_seeds, expert_demos, plan_demos
-from crl.envs.tasks import get_task, normalise_camera_views
+from crl.envs.tasks import get_task
 
 __all__ = ["combine_datasets", "DemoDatasetSpec", "DemoDataset", "instruction_ids", "build_demo_dataset", "find_larger_cache", "load_demo_dataset"]
 
@@ -61,8 +61,9 @@ class DemoDatasetSpec:
         object.__setattr__(self, "cameras", tuple(self.cameras or task.cameras))
         robot = self.robot_uids or task.robot_uids
         object.__setattr__(self, "robot_uids", tuple(robot) if isinstance(robot, list) else robot)
-        views = task.with_overrides(cameras=self.cameras).camera_views if self.camera_views is None else self.camera_views
-        object.__setattr__(self, "camera_views", normalise_camera_views(views, self.cameras))
+        # the task's views (an added camera's merged with what is given of it), so equal renderings share a cache key
+        given = {} if self.camera_views is None else {"camera_views": self.camera_views}
+        object.__setattr__(self, "camera_views", task.with_overrides(cameras=self.cameras, **given).camera_views)
         if self.num_demos < 1:
             raise ValueError(f"data.num_demos={self.num_demos} must be >= 1")
         if self.frame_stride < 1:

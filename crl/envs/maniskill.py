@@ -28,10 +28,11 @@ from torchrl.envs.common import _EnvWrapper
 
 from crl import keys
 from crl.envs.subgoals import SUBGOALS
-from crl.envs.tasks import TaskSpec, get_task
+from crl.envs.tasks import VIEW_FIELDS, TaskSpec, get_task
 from crl.envs.vulkan import configure_vulkan
 
-__all__ = ["ManiSkillWrapper", "ManiSkillEnv", "make_env", "env_from_config", "select_state_entries", "OBS_MODES"]
+__all__ = ["ManiSkillWrapper", "ManiSkillEnv", "make_env", "env_from_config", "select_state_entries", "with_static_cameras",
+           "OBS_MODES"]
 
 _has_maniskill = importlib.util.find_spec("mani_skill") is not None
 OBS_MODES = ("rgb", "state")
@@ -140,7 +141,9 @@ class ManiSkillWrapper(_EnvWrapper):
         if unknown:
             raise ValueError(
                 f"unknown camera(s) {unknown} for {base.spec.id if base.spec else type(base).__name__} "
-                f"(obs_mode={self.obs_mode!r}, robot_uids={base.robot_uids!r}); it renders {list(rendered)}"
+                f"(obs_mode={self.obs_mode!r}, robot_uids={base.robot_uids!r}); it renders {list(rendered)} "
+                "(a wrist camera needs its robot, e.g. robot_uids='panda_wristcam'; a static camera is added where "
+                "camera_views gives its fov, eye and target)"
             )
         #: every ``(group, ..., name)`` entry ManiSkill observes; ``state_layout``: those in the state
         self.full_state_layout = _leaf_paths(obs) if self.obs_mode == "rgb" else []
@@ -424,6 +427,9 @@ class ManiSkillEnv(ManiSkillWrapper):
         from crl.envs.registered import register_tasks
 
         register_tasks()  # ManiSkill's tasks and crl's
+        viewed = {c: v for c, v in self.task.camera_views.items() if v}
+        if viewed:  # any the scene does not mount is added to it (or refused, naming what its view lacks)
+            return gym.make(with_static_cameras(self.task.env_id, viewed), **self._make_kwargs)
         return gym.make(self.task.env_id, **self._make_kwargs)
 
 
@@ -444,6 +450,57 @@ def make_env(task: str | TaskSpec = "PickCube", *, num_envs: int = 1, **kwargs) 
         return ManiSkillEnv(task, **kwargs)
     # The CPU simulator allows one env per process; forked workers hang, spawned ones work.
     return ParallelEnv(num_envs, partial(ManiSkillEnv, task, **kwargs), mp_start_method="spawn")
+
+
+def with_static_cameras(env_id: str, views: dict[str, dict]):
+    """The gym spec of ManiSkill's ``env_id`` whose env class adds a static camera (world frame, looking from
+    ``eye`` at ``target`` with ``fov``) for each of ``views`` that its scene and robot do not mount; the views of
+    the cameras they do mount are left to ``sensor_configs``. An unmounted camera whose view lacks one of the
+    three is a ``ValueError`` at construction. The scene, its state and the spec's id are the task's, so recorded
+    trajectories render in it and the task's subgoals and experts apply."""
+    import dataclasses
+
+    import gymnasium as gym
+    from mani_skill.utils.registration import REGISTERED_ENVS, EnvSpec
+
+    registered = REGISTERED_ENVS[env_id]
+    cameras = tuple((c, *(tuple(v[k]) if isinstance(v.get(k), list) else v.get(k) for k in VIEW_FIELDS)) for c, v in views.items())
+    cls = _class_with_cameras(registered.cls, cameras)
+    spec = EnvSpec(env_id, cls, registered.max_episode_steps, registered.asset_download_ids, registered.default_kwargs)
+    return dataclasses.replace(gym.spec(env_id), entry_point=spec.make)
+
+
+_CLASSES_WITH_CAMERAS: dict = {}
+
+
+def _class_with_cameras(cls: type, cameras: tuple):
+    """``cls`` with ``cameras`` (``(name, fov, eye, target)``, ``None`` where not given) among its default sensors
+    where it has no camera of that name; one class per ``(cls, cameras)`` in a process."""
+    if (cls, cameras) in _CLASSES_WITH_CAMERAS:
+        return _CLASSES_WITH_CAMERAS[cls, cameras]
+    from mani_skill.sensors.camera import CameraConfig, parse_camera_configs
+    from mani_skill.utils import sapien_utils
+
+    class WithCameras(cls):
+        @property
+        def _default_sensor_configs(self):
+            configs = parse_camera_configs(super()._default_sensor_configs)
+            mounted = set(configs) | set(parse_camera_configs(getattr(self.agent, "_sensor_configs", [])))
+            for name, *view in cameras:
+                if name in mounted:
+                    continue
+                missing = [k for k, v in zip(VIEW_FIELDS, view) if v is None]
+                if missing:
+                    raise ValueError(f"camera {name!r} is none of the cameras {cls.__name__} "
+                                     f"mounts ({sorted(mounted)}); to add it as a static camera its view needs "
+                                     f"{list(VIEW_FIELDS)}, it lacks {missing}")
+                fov, eye, target = view  # width, height and shader come from sensor_configs, as for the task's own
+                configs[name] = CameraConfig(name, sapien_utils.look_at(eye, target), 128, 128, fov)
+            return configs
+
+    WithCameras.__name__ = WithCameras.__qualname__ = f"{cls.__name__}WithCameras"
+    _CLASSES_WITH_CAMERAS[cls, cameras] = WithCameras
+    return WithCameras
 
 
 def _sensor_views(views: dict) -> dict:

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field, replace
 from typing import Mapping, Sequence
 
 __all__ = ["TaskSpec", "TASKS", "SUITES", "INSTRUCTION_SETS", "COLORS", "COLOR_RGBA", "COLOR_TASK_VERSION", "STACK_PAIRS", "get_task", "get_suite",
-           "is_suite", "color_tasks", "normalise_camera_views"]
+           "is_suite", "color_tasks", "normalise_camera_views", "is_full_view"]
 
 #: the phrasing sets a task keeps: the ones trained on, and paraphrases kept for evaluation only
 INSTRUCTION_SETS = ("train", "heldout")
@@ -67,6 +67,23 @@ TWO_ROBOT_STACK_CUBE_VIEW = {"base_camera": {"fov": 0.7, "eye": [0.3, -0.02, 0.6
 #: The hole's axis runs across the image: the insertion's height error shows, its depth error does not.
 PEG_INSERTION_VIEW = {"base_camera": {"fov": 1.15, "eye": [0.6, -0.03, 0.55], "target": [0.0, -0.03, 0.1]}}
 
+#: A second, static camera crl adds to PegInsertionSide's scene (``env.cameras=[base_camera, hole_camera]``): low
+#: (at the hole's height, so the hand above the peg projects above the hole, not onto it), beside the peg's path,
+#: aimed at the box's spawn area (x -0.05..0.05, y 0.2..0.4, yaw 90 +- 22.5 degrees) with a narrow field of view.
+#: The hole's opening at 128 px over 100 held-out scenes (``benchmarks/peg_hole_view.py``, geometry at reset):
+#: median 14.4 px across (10% of scenes under 10.3), in frame in all; the front view PEG_INSERTION_VIEW 2.0
+#: (under 0.1 in 10%: edge-on or hidden); session 36's candidate from higher up (0.45, -0.05, 0.2) 9.8 (4.9).
+PEG_HOLE_VIEW = {"hole_camera": {"fov": 0.6, "eye": [0.3, -0.1, 0.1], "target": [0.0, 0.3, 0.08]}}
+
+
+#: the fields of a camera view; a camera crl adds to a scene needs all of them
+VIEW_FIELDS = ("fov", "eye", "target")
+
+
+def is_full_view(view: Mapping) -> bool:
+    """Whether ``view`` places a camera on its own (fov, eye and target), as a camera crl adds to a scene needs."""
+    return all(view.get(name) is not None for name in VIEW_FIELDS)
+
 
 def normalise_camera_views(views: Mapping[str, Mapping] | None, cameras) -> dict:
     """``views`` checked and in one canonical form (floats, lists), so equal views compare and
@@ -115,7 +132,11 @@ class TaskSpec:
             adds ``hand_camera`` at ~50 ms per frame on the CPU renderer.
         num_agents: arms in the scene; the bimanual tasks flatten their per-agent action dict.
         camera_views: per-camera view changes, ``{camera: {"fov": radians, "eye": [x, y, z],
-            "target": [x, y, z]}}`` (eye and target together); empty keeps ManiSkill's cameras.
+            "target": [x, y, z]}}`` (eye and target together); empty keeps ManiSkill's cameras. A camera
+            of ``cameras`` the scene does not mount is added to it, static, where its view has all three.
+        added_cameras: views (fov, eye and target each) of cameras crl can add to the scene, rendered where
+            ``cameras`` names them (``env.cameras=[base_camera, hole_camera]``); the fields ``camera_views`` gives
+            for one replace its own (``{hole_camera: {fov: 0.9}}`` widens it).
         proprio: names of the ManiSkill observation entries (``agent`` and ``extra`` groups, e.g.
             ``qpos``, ``qvel``, ``tcp_pose``, ``goal_pos``, ``is_grasped``) concatenated into
             ``("observation", "state")``, kept in ManiSkill's order; ``None``: all of them.
@@ -146,6 +167,7 @@ class TaskSpec:
     robot_uids: str | tuple[str, ...] = "panda"
     num_agents: int = 1
     camera_views: Mapping[str, Mapping] = field(default_factory=dict)
+    added_cameras: Mapping[str, Mapping] = field(default_factory=dict)
     proprio: tuple[str, ...] | None = None
     demo_source: str = "planner"
     paraphrases: tuple[str, ...] = ()
@@ -155,7 +177,16 @@ class TaskSpec:
     replan_interval: int | None = None
 
     def __post_init__(self):
-        object.__setattr__(self, "camera_views", normalise_camera_views(self.camera_views, self.cameras))
+        object.__setattr__(self, "added_cameras", normalise_camera_views(self.added_cameras, tuple(self.added_cameras)))
+        for camera, view in self.added_cameras.items():
+            if not is_full_view(view):
+                raise ValueError(f"added_cameras[{camera!r}]={view} must give {list(VIEW_FIELDS)}: a camera crl adds has no "
+                                 "view of its own to change")
+        views = dict(self.camera_views)
+        for camera in self.cameras:  # an added camera rendered: its view, with what camera_views changes of it
+            if camera in self.added_cameras:
+                views[camera] = {**self.added_cameras[camera], **(views.get(camera) or {})}
+        object.__setattr__(self, "camera_views", normalise_camera_views(views, self.cameras))
         for name in ("paraphrases", "heldout_instructions"):
             value = getattr(self, name)
             if isinstance(value, str) or not all(isinstance(t, str) and t.strip() for t in value):
@@ -246,6 +277,7 @@ TASKS: dict[str, TaskSpec] = {
         # which would make a 100-episode evaluation of a failing policy ~30 min
         robot_uids="panda",
         camera_views=PEG_INSERTION_VIEW,
+        added_cameras=PEG_HOLE_VIEW,
         proprio=("qpos", "tcp_pose"),  # no qvel, as PickCube; rgb mode has no peg or hole pose
         # the peg must be turned to the hole: position-only control cannot, and ManiSkill's
         # conversion of the motion-planned demos to pd_ee_delta_pos failed for 6 of 6 (4 of 6

@@ -216,6 +216,22 @@ class TestBuildDemoDataset:
                        dict(expert_noise=0.1)):
             assert DemoDatasetSpec(**{**SMOKE_DEMOS, **change}).key != base.key, change
 
+    def test_an_added_cameras_view_is_named_whole_in_the_key(self):
+        """A camera crl adds (PegInsertionSide's ``hole_camera``) keys its cache by its whole view: given or taken from
+        the registry, the same view is the same key, and a field of it changed is another; no PegInsertionSide cache
+        that renders only the task's cameras changed its name (session 36's front-view and wrist-camera keys)."""
+        from crl.envs.tasks import PEG_HOLE_VIEW, PEG_INSERTION_VIEW
+
+        peg = dict(task="PegInsertionSide", num_demos=400, image_size=128, frame_stride=4)
+        assert DemoDatasetSpec(**peg).key == "PegInsertionSide-400demos-128px-s4-f6d6e2f807"
+        assert DemoDatasetSpec(**peg, robot_uids="panda_wristcam", cameras=("base_camera", "hand_camera")).key.endswith("b1af7bfe50")
+        two = dict(peg, cameras=("base_camera", "hole_camera"))
+        spec = DemoDatasetSpec(**two)
+        assert spec.camera_views == {**PEG_INSERTION_VIEW, **PEG_HOLE_VIEW}
+        assert DemoDatasetSpec(**two, camera_views={**PEG_INSERTION_VIEW, **PEG_HOLE_VIEW}).key == spec.key
+        wider = DemoDatasetSpec(**two, camera_views={**PEG_INSERTION_VIEW, "hole_camera": {"fov": 0.9}})
+        assert wider.camera_views["hole_camera"] == {**PEG_HOLE_VIEW["hole_camera"], "fov": 0.9} and wider.key != spec.key
+
     def test_cache_keys_predate_sources(self):
         """Adding data.source (and data.expert_noise, data.expert_detour) kept the name of every motion-planner cache built before it (here: session 5's)."""
         spec = DemoDatasetSpec(task="PickCube", num_demos=400, image_size=64, frame_stride=4, source="planner")
@@ -618,6 +634,28 @@ class TestPegInsertionSideDemos:
                     # channel may round the other way (seed 0's wrist view: 3 of 3,072 values off by 1)
                     gap = (live[(*keys.IMAGE_KEY, camera)].int() - first[(*keys.IMAGE_KEY, camera)].int()).abs()
                     assert gap.max() <= 1 and gap.bool().float().mean() < 0.01, (episode, camera)
+        finally:
+            env.close()
+
+    def test_a_camera_crl_adds_renders_the_recorded_demos(self, peg_cache, demo_root):
+        """The static ``hole_camera`` crl adds to the scene changes no state: the recorded demos render with it (no
+        expert run), each first frame the live env's reset frame, the base camera's frames and the actions unchanged."""
+        from crl.envs import ManiSkillEnv
+
+        cameras = ("base_camera", "hole_camera")
+        built = build_demo_dataset(DemoDatasetSpec(task="PegInsertionSide", num_demos=2, image_size=32, frame_stride=16,
+                                                   cameras=cameras), demo_root)
+        assert json.loads((built / META_FILE).read_text())["trajectories_from"] == str(peg_cache)
+        ds, base = load_demo_dataset(built, chunk_size=8), load_demo_dataset(peg_cache, chunk_size=8)
+        assert torch.equal(ds.data[(*keys.IMAGE_KEY, "base_camera")], base.data[(*keys.IMAGE_KEY, "base_camera")])
+        assert torch.equal(ds.data[keys.ACTION_CHUNK_KEY], base.data[keys.ACTION_CHUNK_KEY])
+        env = ManiSkillEnv("PegInsertionSide", image_size=32, cameras=cameras)
+        try:
+            for episode in (1, 0):
+                first = ds.data[(ds.data["episode"] == episode).nonzero()[0, 0]]
+                env.set_seed(ds.seeds[episode])
+                live = env.reset()
+                assert torch.equal(live[(*keys.IMAGE_KEY, "hole_camera")], first[(*keys.IMAGE_KEY, "hole_camera")]), episode
         finally:
             env.close()
 

@@ -7,6 +7,7 @@ from torchrl.envs.utils import check_env_specs
 
 from crl import keys
 from crl.envs import TASKS, ManiSkillEnv, get_task, make_env
+from crl.envs.tasks import PEG_HOLE_VIEW, PEG_INSERTION_VIEW
 from crl.envs.vulkan import configure_vulkan
 
 IMAGE = 32  # small frames keep the suite fast; the renderer's cost barely depends on size
@@ -235,6 +236,47 @@ class TestCameraViews:
             assert env.state_layout[-1] == ("extra", "goal_pos")
             assert torch.allclose(td[keys.STATE_KEY][-3:], goal)
         assert sizes["crl"] > 3 * max(sizes["maniskill"], 1), sizes
+
+    def test_a_camera_the_scene_lacks_is_added_static_in_the_tasks_own_scene(self):
+        """PegInsertionSide's ``hole_camera`` (``TaskSpec.added_cameras``): rendered where ``cameras`` names it, aimed at
+        the box (the box's colour covers several times more of its frame than of the base camera's), while the scene,
+        its state, the base camera's frame and the spec's id are those of ManiSkill's own registered class."""
+        from mani_skill.utils.registration import REGISTERED_ENVS
+
+        def box_pixels(image):
+            r, g, b = image.int().unbind(0)
+            return int(((g > 0.75 * r) & (r > 100) & (b < 0.8 * g)).sum())  # the box's tan, not the table's orange
+
+        added = ManiSkillEnv("PegInsertionSide", image_size=64, cameras=["base_camera", "hole_camera"])
+        plain = ManiSkillEnv("PegInsertionSide", image_size=64)  # for its make kwargs: the base camera's view alone
+        registered = gym.make("PegInsertionSide-v1", **plain._make_kwargs)  # ManiSkill's class, no camera added
+        try:
+            assert type(registered.unwrapped) is REGISTERED_ENVS["PegInsertionSide-v1"].cls
+            assert added.task.camera_views == {**PEG_INSERTION_VIEW, **PEG_HOLE_VIEW}
+            assert added._env.spec.id == "PegInsertionSide-v1" and set(added._env.unwrapped._sensors) == {"base_camera", "hole_camera"}
+            added.set_seed(1000001)
+            td = added.reset()
+            registered.reset(seed=0)  # as ManiSkillEnv's construction does
+            obs, _ = registered.reset(seed=1000001)
+            assert torch.equal(td[(*keys.IMAGE_KEY, "base_camera")], obs["sensor_data"]["base_camera"]["rgb"][0].permute(2, 0, 1))
+            states = [env.unwrapped.get_state_dict() for env in (added._env, registered)]
+            assert all(torch.equal(states[0][k][n], states[1][k][n]) for k in states[1] for n in states[1][k])
+            hole, front = box_pixels(td[(*keys.IMAGE_KEY, "hole_camera")]), box_pixels(td[(*keys.IMAGE_KEY, "base_camera")])
+            assert hole > 4 * front > 0, (hole, front)
+        finally:
+            added.close()
+            plain.close()
+            registered.close()
+
+    def test_an_added_camera_needs_its_whole_view(self):
+        with pytest.raises(ValueError, match=r"added_cameras\['side'\]=\{'fov': 1.0\} must give \['fov', 'eye', 'target'\]"):
+            get_task("PickCube", added_cameras={"side": {"fov": 1.0}})
+        with pytest.raises(ValueError, match=r"camera 'side' is none of the cameras PickCubeEnv mounts \(\['base_camera'\]\); "
+                                             r"to add it as a static camera its view needs \['fov', 'eye', 'target'\], it lacks \['fov'\]"):
+            ManiSkillEnv("PickCube", image_size=IMAGE, cameras=["base_camera", "side"],
+                         camera_views={"side": {"eye": [0.5, 0.0, 0.3], "target": [0.0, 0.0, 0.0]}})
+        re_aimed = get_task("PegInsertionSide", cameras=["hole_camera"], camera_views={"hole_camera": {"fov": 0.9}})
+        assert re_aimed.camera_views == {"hole_camera": {**PEG_HOLE_VIEW["hole_camera"], "fov": 0.9}}  # the fields given change
 
     def test_views_are_canonical(self):
         views = get_task("PickCube", camera_views={"base_camera": {"fov": 1, "eye": [0, 0, 1], "target": (0, 0, 0)}}).camera_views
