@@ -6,11 +6,12 @@ no rendering), the opening's width across its short axis in pixels at ``--image-
 ``2 r f / d |cos theta|`` (``f`` the focal length in pixels, ``d`` the distance to the hole's centre,
 ``theta`` the angle between the line of sight and the hole's axis: a hole seen edge-on has none), and whether the
 hole's centre is in frame (within 0.9 of the half field of view). Occlusion by the arm is not in it: ``--frames``
-renders the expert's episodes from the task's base camera and one view (rows: seeds; columns: every 15th step).
+renders the expert's episodes from the task's base camera and ``hole_camera`` or the last ``--view`` (rows: seeds;
+columns: every 15th step and the last).
 
-    python benchmarks/peg_hole_view.py                                    # the task's views and PEG_HOLE_VIEW
-    python benchmarks/peg_hole_view.py --view '{"fov": 0.6, "eye": [0.3, -0.1, 0.1], "target": [0.0, 0.3, 0.08]}' \\
-        --frames benchmarks/results/peg-hole-camera-frames.png
+    python benchmarks/peg_hole_view.py --frames benchmarks/results/peg-hole-camera-frames-s37.png
+    python benchmarks/peg_hole_view.py --view '{"fov": 0.6, "eye": [0.3, 0.0, 0.1], "target": [0.0, 0.3, 0.08]}' \\
+        --frames /tmp/candidate.png --out /tmp/candidate
 
 Writes JSON and a markdown table (atomically).
 """
@@ -31,8 +32,10 @@ import torch  # noqa: E402
 
 from crl.io import with_extension, write_text_atomic  # noqa: E402
 
-#: the session-36 candidate (beside the peg's path, 12 degrees down), kept as the reference the default was chosen against
-SESSION_36_VIEW = {"fov": 0.6, "eye": [0.45, -0.05, 0.2], "target": [0.0, 0.3, 0.08]}
+#: the views hole_camera was chosen against: session 36's candidate (beside the peg's path, 12 degrees down) and one
+#: from higher up, nearer the hole's axis (its opening as wide, but the hand passes in front of the hole on some seeds)
+REFERENCE_VIEWS = {"session 36 candidate": {"fov": 0.6, "eye": [0.45, -0.05, 0.2], "target": [0.0, 0.3, 0.08]},
+                   "higher, nearer the axis": {"fov": 0.6, "eye": [0.25, -0.15, 0.25], "target": [0.0, 0.3, 0.08]}}
 
 
 def hole_poses(seeds: list[int]) -> list[tuple[torch.Tensor, torch.Tensor, float]]:
@@ -122,7 +125,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--scenes", type=int, default=100)
     parser.add_argument("--first-seed", type=int, default=1_000_000, help="held-out seeds (demos use 0+)")
     parser.add_argument("--image-size", type=int, default=128)
-    parser.add_argument("--frames", type=Path, default=None, help="also render the expert's episodes from the last view (PNG)")
+    parser.add_argument("--frames", type=Path, default=None, help="also render the expert's episodes from hole_camera, or "
+                        "from the last --view where given (PNG)")
     parser.add_argument("--frame-seeds", type=int, default=3)
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "peg_hole_view")
     args = parser.parse_args(argv)
@@ -130,7 +134,7 @@ def main(argv: list[str] | None = None) -> dict:
         raise ValueError(f"--scenes={args.scenes} and --frame-seeds={args.frame_seeds} must be >= 1, --image-size={args.image_size} >= 16")
     from crl.envs.tasks import PEG_HOLE_VIEW, PEG_INSERTION_VIEW, is_full_view
 
-    views = {"front (PEG_INSERTION_VIEW)": PEG_INSERTION_VIEW["base_camera"], "session 36 candidate": SESSION_36_VIEW,
+    views = {"front (PEG_INSERTION_VIEW)": PEG_INSERTION_VIEW["base_camera"], **REFERENCE_VIEWS,
              "hole_camera (PEG_HOLE_VIEW)": PEG_HOLE_VIEW["hole_camera"]}
     for i, text in enumerate(args.view):
         view = json.loads(text)
