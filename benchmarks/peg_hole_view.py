@@ -50,8 +50,7 @@ def hole_poses(seeds: list[int]) -> list[tuple[torch.Tensor, torch.Tensor, float
             env.reset()
             base = env._env.unwrapped
             pose = base.box_hole_pose
-            w, x, y, z = pose.q[0].tolist()  # the hole runs along its pose's x axis
-            axis = torch.tensor([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)])
+            axis = pose.to_transformation_matrix()[0, :3, 0].float()  # the hole runs along its pose's x axis
             out.append((pose.p[0].clone(), axis, float(base.box_hole_radii[0])))
     finally:
         env.close()
@@ -89,14 +88,17 @@ def demo_frames(view: dict, seeds: list[int], image_size: int, path: Path) -> No
         try:
             env.set_seed(seed)
             td, expert, frames = env.reset(), PegInsertionSideExpert(), []
+
+            def both_views(td):  # the base camera above the view
+                return torch.cat([td["observation", "image", c] for c in env.cameras], -2)
+
             for t in range(env.task.max_episode_steps):
-                stacked = torch.cat([td["observation", "image", c] for c in env.cameras], -2)
                 if t % 15 == 0:
-                    frames.append(stacked)
+                    frames.append(both_views(td))
                 td = env.step(td.set("action", expert(env._env).reshape(-1)))["next"]
                 if td["success"].item():
                     break
-            frames.append(torch.cat([td["observation", "image", c] for c in env.cameras], -2))
+            frames.append(both_views(td))
         finally:
             env.close()
         rows.append(torch.cat(frames[-8:], -1))
@@ -132,15 +134,16 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     if args.scenes < 1 or args.image_size < 16 or args.frame_seeds < 1:
         raise ValueError(f"--scenes={args.scenes} and --frame-seeds={args.frame_seeds} must be >= 1, --image-size={args.image_size} >= 16")
-    from crl.envs.tasks import PEG_HOLE_VIEW, PEG_INSERTION_VIEW, is_full_view
+    from crl.envs.tasks import PEG_HOLE_VIEW, PEG_INSERTION_VIEW, is_full_view, normalise_camera_views
 
     views = {"front (PEG_INSERTION_VIEW)": PEG_INSERTION_VIEW["base_camera"], **REFERENCE_VIEWS,
              "hole_camera (PEG_HOLE_VIEW)": PEG_HOLE_VIEW["hole_camera"]}
     for i, text in enumerate(args.view):
         view = json.loads(text)
-        if not isinstance(view, dict) or not is_full_view(view) or set(view) - {"fov", "eye", "target"}:
-            raise ValueError(f"--view {text!r} must be a JSON object with fov, eye and target (and nothing else)")
-        views[f"--view {i + 1}"] = view
+        if not isinstance(view, dict) or not is_full_view(view):
+            raise ValueError(f"--view {text!r} must be a JSON object with fov, eye and target")
+        name = f"--view {i + 1}"
+        views[name] = normalise_camera_views({name: view}, [name])[name]  # unknown fields, bad points: named there
     warnings.filterwarnings("ignore")
     seeds = list(range(args.first_seed, args.first_seed + args.scenes))
     holes = hole_poses(seeds)

@@ -27,6 +27,8 @@ def test_a_hole_seen_along_its_axis_spans_its_diameter_and_one_seen_edge_on_noth
 
 @pytest.mark.parametrize("argv, message", [
     (["--view", '{"fov": 0.6, "eye": [0, 0, 1]}'], "must be a JSON object with fov, eye and target"),
+    (["--view", '{"fov": 0.6, "eye": [0, 1], "target": [0, 0, 0]}'], r"\['--view 1'\].eye=\[0, 1\] must be 3 numbers"),
+    (["--view", '{"fov": 0.6, "eye": [0, 0, 1], "target": [0, 0, 0], "zoom": 2}'], r"unknown field\(s\) \['zoom'\]"),
     (["--scenes", "0"], "--scenes=0 and --frame-seeds=3 must be >= 1"),
 ])
 def test_bad_input_is_refused_before_any_simulator(benchmark, argv, message):
