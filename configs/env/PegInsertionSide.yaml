@@ -7,6 +7,7 @@ obs_mode: rgb
 image_size: 128  # env_rollout.py's; bc.py and correct.py render model.vision.image_size (configs/bc.yaml)
 cameras: null      # null: [base_camera]. [base_camera, hole_camera] adds a static camera aimed at the box's hole
                    # (crl/envs/tasks.py PEG_HOLE_VIEW, TaskSpec.added_cameras)
+                   # measured in session 38: 2% / grasped 32% / pre-inserted 4% at 128 px, 4,000 steps (the wrist's 2 / 38 / 5%)
 control_mode: null
 max_episode_steps: null
 robot_uids: null   # null: panda (front view only). panda_wristcam + cameras [base_camera, hand_camera] measured in session 36:

@@ -74,6 +74,8 @@ PEG_INSERTION_VIEW = {"base_camera": {"fov": 1.15, "eye": [0.6, -0.03, 0.55], "t
 #: median 14.4 px across (10% of scenes under 10.3), in frame in all; the front view PEG_INSERTION_VIEW 2.0
 #: (under 0.1 in 10%: edge-on or hidden); session 36's candidate from higher up (0.45, -0.05, 0.2) 9.8 (4.9).
 #: It costs 70 against 54 ms per env step at 128 px (``benchmarks/camera_cost.py --task PegInsertionSide``).
+#: Trained on beside the front view (session 38, 128 px, 4,000 steps): 2% held-out, grasped 32%, pre-inserted 4%,
+#: level with the wrist camera's 2 / 38 / 5%: opt-in, not the default, until a longer run shows a gain.
 PEG_HOLE_VIEW = {"hole_camera": {"fov": 0.6, "eye": [0.3, -0.1, 0.1], "target": [0.0, 0.3, 0.08]}}
 
 
