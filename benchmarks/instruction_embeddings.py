@@ -58,6 +58,27 @@ def score(vectors_train: torch.Tensor, train_tasks: list[int], vectors_held: tor
             "per_paraphrase_correct": (nearest == held_tasks_t).tolist()}
 
 
+def separation(model: CompressorVLA, train: list[tuple[int, str]], raw: bool = False) -> dict:
+    """How far apart the tasks' instruction vectors are, and at what scale the tokens enter the LLM.
+
+    ``cos_across_tasks``: mean cosine of ``L_pooled`` between training phrasings of different tasks (near
+    1: the instructions are one vector to the compressor, whatever the colour word). ``token_scale``: the
+    instruction tokens' mean norm over the mean norm of the LLM's input embedding rows (the BOS token's
+    neighbours in the sequence; 1 is the scale of the others; None for raw features, which are not in the
+    LLM's width)."""
+    texts, task = [t for _, t in train], torch.tensor([i for i, _ in train])
+    vectors = torch.nn.functional.normalize(pooled(model, texts, raw), dim=-1)
+    other = task[:, None] != task[None, :]
+    cos = float((vectors @ vectors.T)[other].mean())
+    if raw:
+        return {"cos_across_tasks": cos, "token_scale": None}
+    ids, mask = model.instructions(texts)
+    with torch.no_grad():
+        norms = model.embed_instruction(ids, mask).norm(dim=-1)[mask.bool()]
+        rows = model.language_model.get_input_embeddings().weight.norm(dim=-1)
+    return {"cos_across_tasks": cos, "token_scale": float(norms.mean() / rows.mean())}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--suite", default="ColorSuite")
@@ -78,6 +99,9 @@ def main() -> None:
     text_model = CompressorVLA(PolicyConfig(text_encoder={"pretrained": args.text_encoder}))
     encoders[f"{args.text_encoder} (raw mean-pooled)"] = (text_model, True)
     encoders[f"{args.text_encoder} (random projector)"] = (text_model, False)
+    fitted = CompressorVLA(PolicyConfig(text_encoder={"pretrained": args.text_encoder}))
+    fitted.fit_instruction_standardisation([t for _, t in train])  # what the trainer does with a dataset's instructions
+    encoders[f"{args.text_encoder} (standardised, projector at init)"] = (fitted, False)
     for path in args.checkpoint:
         encoders[f"trained: {path}"] = (CompressorVLA.from_pretrained(resolve_policy_dir(path)), False)
 
@@ -85,13 +109,14 @@ def main() -> None:
     for name, (model, raw) in encoders.items():
         result = score(pooled(model, [t for _, t in train], raw), [i for i, _ in train],
                        pooled(model, [t for _, t in held], raw), [i for i, _ in held])
-        rows.append({"encoder": name, **result})
+        rows.append({"encoder": name, **result, **separation(model, train, raw)})
 
     print(f"\n{args.suite}: {len(held)} held-out paraphrases of {len(tasks)} tasks against {len(train)} training phrasings "
           f"(chance {1 / len(tasks):.0%})")
-    print(f"{'encoder':<60} {'nearest task':>12} {'margin':>7}")
+    print(f"{'encoder':<60} {'nearest task':>12} {'margin':>7} {'cos across tasks':>16} {'token scale':>11}")
     for r in rows:
-        print(f"{r['encoder']:<60} {r['nearest_task_accuracy']:12.0%} {r['margin']:7.3f}")
+        scale = "-" if r["token_scale"] is None else f"{r['token_scale']:.2f}"
+        print(f"{r['encoder']:<60} {r['nearest_task_accuracy']:12.0%} {r['margin']:7.3f} {r['cos_across_tasks']:16.3f} {scale:>11}")
     missed = {r["encoder"]: [held[j][1] for j, ok in enumerate(r["per_paraphrase_correct"]) if not ok] for r in rows}
     write_text_atomic(args.output, json.dumps({"suite": args.suite, "heldout": [t for _, t in held], "rows": rows,
                                                "missed": missed}, indent=2))

@@ -233,6 +233,7 @@ class BCTrainer:
         self.logger = logger
         if normalise:
             policy.model.set_normalization(**dataset.stats)
+            policy.model.fit_instruction_standardisation(dataset.instructions)
         self.fsdp = self.dist.enabled and cfg.strategy == "fsdp"
         self.sharded = cfg.checkpoint_format == "sharded"
         if self.sharded and not self.fsdp:

@@ -76,11 +76,21 @@ def build_text_model(pretrained: str | None, hf_config: dict | None) -> nn.Modul
 class PretrainedTextEncoder(nn.Module):
     """A transformers text encoder's last hidden states, projected to the LLM width.
 
+    Each feature is standardised before the projector by the per-feature mean and std of a dataset's
+    instructions (:meth:`fit_standardisation`, which the trainer calls with the dataset statistics of
+    state and actions), and the projector starts at the LLM's embedding scale (``init_std``). Raw,
+    the features carry a large component every token shares: after 6,000 training steps on the colour
+    suite the projected tokens were ~43x the norm of the LLM's own embeddings and ``L_pooled`` of "pick
+    up the red cube ..." and "... blue cube ..." had cosine 0.994 (session 38), so the colour word was
+    a rounding error of the compressor's guidance and the policy fell to chance.
+
     Args:
         model: a transformers encoder (``BertModel`` for all-MiniLM-L6-v2) taking ``input_ids`` and
             ``attention_mask``.
         width: the LLM's hidden size D.
         cache: keep each instruction's features (``finetune="frozen"``: the encoder never changes).
+        init_std: the projector's output std per dimension for standardised features (the LLM input
+            embeddings' std, so instruction tokens enter the sequence at the scale of the others).
 
     Shapes: ids (B, L) long, mask (B, L) bool -> (B, L, D). Padded positions are the caller's to
     mask (``masked_mean``, the LLM's attention mask).
@@ -91,18 +101,39 @@ class PretrainedTextEncoder(nn.Module):
     its back (an EMA, a weight sync) would not clear it: that is why it is only for a frozen encoder.
     """
 
-    def __init__(self, model: nn.Module, width: int, *, cache: bool = True):
+    #: the standardisation buffers (identity until fitted; a policy saved before they existed loads with them so)
+    STATS = ("feature_mean", "feature_std")
+
+    def __init__(self, model: nn.Module, width: int, *, cache: bool = True, init_std: float = 0.02):
         super().__init__()
         self.model = model
+        dim = model.config.hidden_size
         # no bias: a shared offset on every instruction only shrinks the angles between them
-        self.projector = nn.Linear(model.config.hidden_size, width, bias=False)
+        self.projector = nn.Linear(dim, width, bias=False)
+        nn.init.normal_(self.projector.weight, std=init_std / dim**0.5)  # unit-variance features -> init_std per output
+        self.register_buffer("feature_mean", torch.zeros(dim))
+        self.register_buffer("feature_std", torch.ones(dim))
         self.cache = cache
         self._cache: dict[tuple[int, ...], torch.Tensor] = {}
 
+    @torch.no_grad()
+    def fit_standardisation(self, ids: torch.Tensor, mask: torch.Tensor) -> None:
+        """Set each feature's mean and std to those over every token of these instructions (B, L),
+        e.g. every instruction a dataset's rows carry. Stds are floored at 1e-6."""
+        if not mask.any():
+            raise ValueError("fit_standardisation needs at least one instruction token (the mask is all False)")
+        features = self.features(ids, mask)[mask.bool()].float()  # (tokens, Dt)
+        std = features.std(0, correction=0) if features.shape[0] > 1 else torch.ones_like(self.feature_std)
+        self.feature_mean.copy_(features.mean(0))
+        self.feature_std.copy_(std.clamp_min(1e-6))
+
     # a method, not a registered hook: a hook closure would make the module unpicklable (spawned collectors pickle it)
-    def _load_from_state_dict(self, *args, **kwargs):
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
         self._cache.clear()
-        return super()._load_from_state_dict(*args, **kwargs)
+        before = len(missing_keys)
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
+        # a policy saved before standardisation existed: it trained on raw features, which the identity keeps
+        missing_keys[before:] = [k for k in missing_keys[before:] if k not in {prefix + name for name in self.STATS}]
 
     def _apply(self, fn, *args, **kwargs):
         self._cache.clear()
@@ -140,5 +171,5 @@ class PretrainedTextEncoder(nn.Module):
         return {r: hidden[i, : len(r)].float().cpu().clone() for i, r in enumerate(rows)}
 
     def forward(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        features = self.features(ids, mask)
+        features = (self.features(ids, mask) - self.feature_mean) / self.feature_std
         return self.projector(features.to(self.projector.weight.dtype))  # (B, L, D)

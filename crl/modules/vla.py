@@ -67,7 +67,8 @@ class CompressorVLA(nn.Module):
         if text_cfg.enabled:
             model = build_text_model(text_cfg.pretrained if _load_pretrained else None, text_cfg.hf_config)
             text_cfg.hf_config = {k: v for k, v in model.config.to_dict().items() if k != "_name_or_path"}  # where, not what
-            self.text_encoder = PretrainedTextEncoder(model, width, cache=text_cfg.finetune == "frozen")
+            embedding_std = self.language_model.get_input_embeddings().weight.detach().float().std().item()
+            self.text_encoder = PretrainedTextEncoder(model, width, cache=text_cfg.finetune == "frozen", init_std=embedding_std)
             source = text_cfg.tokenizer or (resolve_text_encoder(text_cfg.pretrained) if text_cfg.pretrained else None)
             if source is None:  # never the LLM's byte-level tokenizer for another model's vocabulary
                 raise ValueError("text_encoder.hf_config without text_encoder.tokenizer: the encoder's own tokenizer is needed "
@@ -213,6 +214,16 @@ class CompressorVLA(nn.Module):
             if not torch.isfinite(value).all():
                 raise ValueError(f"{name} holds non-finite values ({value.tolist()}): normalisation would make every action NaN")
             buffer.copy_(value.clamp_min(1e-6) if name.endswith("std") else value)
+
+    def fit_instruction_standardisation(self, instructions: Sequence[str]) -> None:
+        """With a pretrained text encoder, standardise its features by those of ``instructions`` (a
+        dataset's; :class:`crl.modules.text.PretrainedTextEncoder`). Without one, nothing to fit."""
+        if self.text_encoder is None:
+            return
+        if not instructions:
+            raise ValueError("fit_instruction_standardisation needs the dataset's instructions; got none")
+        ids, mask = self.instructions(list(instructions), device=self.device)
+        self.text_encoder.fit_standardisation(ids, mask)
 
     def normalise_state(self, state: torch.Tensor) -> torch.Tensor:
         if state.shape[-1] != self.config.proprio_dim:

@@ -173,6 +173,44 @@ class TestPretrainedTextEncoder:
         assert resolve_text_encoder(str(tmp_path)) == str(tmp_path)
         assert check_text_encoder(str(tiny_bert)) == str(tiny_bert)
 
+    def test_standardisation_is_fitted_on_instructions_and_travels_with_the_checkpoint(self, tiny_bert, tmp_path):
+        policy = text_policy(tiny_bert).eval()
+        model, texts = policy.model, ["pick up the red cube", "lift the blue block", "stack the green cube on the red cube"]
+        model.fit_instruction_standardisation(texts)
+        encoder = model.text_encoder
+        ids, mask = model.instructions(texts)
+        standardised = ((encoder.features(ids, mask) - encoder.feature_mean) / encoder.feature_std)[mask.bool()]
+        torch.testing.assert_close(standardised.mean(0), torch.zeros(32), atol=1e-4, rtol=0)
+        torch.testing.assert_close(standardised.std(0, correction=0), torch.ones(32), atol=1e-4, rtol=0)
+        policy.save_pretrained(tmp_path / "policy")
+        reloaded = CompressorVLAPolicy.from_pretrained(tmp_path / "policy").eval()
+        assert torch.equal(reloaded.model.text_encoder.feature_std, encoder.feature_std)
+        data = batch(n=2, instruction="lift the green block")
+        torch.testing.assert_close(reloaded(data.clone())[keys.ACTION_CHUNK_KEY], policy(data.clone())[keys.ACTION_CHUNK_KEY])
+        with pytest.raises(ValueError, match="instructions"):
+            model.fit_instruction_standardisation([])
+
+    def test_instruction_tokens_start_at_the_scale_of_the_llms_embeddings(self, tiny_bert):
+        # unscaled, a MiniLM policy's instruction tokens were ~12x the other tokens of the sequence at init, ~59x
+        # after training, and the policy fell to chance (session 38)
+        model = text_policy(tiny_bert).model
+        texts = ["pick up the red cube", "lift the blue block", "move the green cube to the goal"]
+        model.fit_instruction_standardisation(texts)
+        ids, mask = model.instructions(texts)
+        with torch.no_grad():
+            tokens = model.embed_instruction(ids, mask).norm(dim=-1)[mask.bool()].mean()
+        rows = model.language_model.get_input_embeddings().weight.detach().norm(dim=-1).mean()
+        assert 0.5 < float(tokens / rows) < 2.0
+
+    def test_a_policy_saved_before_standardisation_loads_with_the_identity(self, tiny_bert):
+        encoder = text_policy(tiny_bert).model.text_encoder
+        state = {k: v for k, v in encoder.state_dict().items() if k not in PretrainedTextEncoder.STATS}
+        encoder.feature_std.fill_(3.0)
+        encoder.load_state_dict(state)  # strict: the two buffers may be absent, nothing else may
+        assert torch.equal(encoder.feature_std, torch.full_like(encoder.feature_std, 3.0))  # left as they were
+        with pytest.raises(RuntimeError, match="projector.weight"):
+            encoder.load_state_dict({k: v for k, v in state.items() if k != "projector.weight"})
+
     def test_projector_maps_to_the_llm_width(self, tiny_bert):
         encoder = PretrainedTextEncoder(build_text_model(str(tiny_bert), None), width=48)
         ids = torch.tensor([[2, 5, 6, 3]])
@@ -192,3 +230,23 @@ class TestMiniLM:
         sim = sentence @ sentence.T
         # the paraphrase is nearest its own task's phrasing, not the same words about another cube or task
         assert sim[2, 0] > sim[2, 1] and sim[2, 0] > sim[2, 3]
+
+    def test_standardised_the_colour_word_separates_the_instructions(self):
+        # raw, the pick phrasings of four colours are nearly one direction (mean-pooled cosine 0.88; 0.99 once
+        # projected by session 38's trained policy);
+        # standardised by their own statistics they are apart, and a paraphrase stays nearest its own colour
+        policy = CompressorVLAPolicy(PolicyConfig(action_dim=4, proprio_dim=5, text_encoder={"pretrained": "all-minilm-l6-v2"}))
+        model = policy.model
+        colours = ["red", "green", "blue", "yellow"]
+        texts = [f"pick up the {c} cube and move it to the goal" for c in colours]
+        ids, mask = model.instructions(texts)
+        raw = torch.nn.functional.normalize(masked_mean(model.text_encoder.features(ids, mask), mask), dim=-1)
+        model.fit_instruction_standardisation(texts)
+        with torch.no_grad():
+            fitted = torch.nn.functional.normalize(model.pooled_instruction(ids, mask), dim=-1)
+        off = ~torch.eye(4, dtype=torch.bool)
+        assert (raw @ raw.T)[off].mean() > 0.8 and (fitted @ fitted.T)[off].mean() < 0.5
+        held_ids, held_mask = model.instructions([f"to the goal, carry the {c} box" for c in colours])
+        with torch.no_grad():
+            held = torch.nn.functional.normalize(model.pooled_instruction(held_ids, held_mask), dim=-1)
+        assert torch.equal((held @ fitted.T).argmax(-1), torch.arange(4))

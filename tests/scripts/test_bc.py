@@ -60,6 +60,7 @@ class TestBCScript:
         assert (run / "last" / "policy" / "text_tokenizer").is_dir()
         policy = CompressorVLAPolicy.from_pretrained(run / "last" / "policy")  # without the source directory's weights
         assert policy.model.text_encoder is not None and policy.config.text_encoder.hf_config["hidden_size"] == 32
+        assert not torch.equal(policy.model.text_encoder.feature_std, torch.ones(32))  # fitted on the demos' instructions
         assert json.loads((run / "results.json").read_text())["episodes"] == 2
         again = bc(*common, "train.steps=25")
         assert again.returncode == 0, again.stderr[-3000:]
