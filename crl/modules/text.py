@@ -80,9 +80,9 @@ class PretrainedTextEncoder(nn.Module):
     instructions (:meth:`fit_standardisation`, which the trainer calls with the dataset statistics of
     state and actions), and the projector starts at the LLM's embedding scale (``init_std``). Raw,
     the features carry a large component every token shares: after 6,000 training steps on the colour
-    suite the projected tokens were ~43x the norm of the LLM's own embeddings and ``L_pooled`` of "pick
-    up the red cube ..." and "... blue cube ..." had cosine 0.994 (session 38), so the colour word was
-    a rounding error of the compressor's guidance and the policy fell to chance.
+    suite the projected tokens were 59x the norm of the LLM's embedding rows and ``L_pooled`` of the
+    different tasks' phrasings had mean cosine 0.97 (session 38, ``benchmarks/instruction_embeddings.py``),
+    so the colour word was a rounding error of the compressor's guidance and the policy fell to chance.
 
     Args:
         model: a transformers encoder (``BertModel`` for all-MiniLM-L6-v2) taking ``input_ids`` and
