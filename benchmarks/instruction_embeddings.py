@@ -58,16 +58,16 @@ def score(vectors_train: torch.Tensor, train_tasks: list[int], vectors_held: tor
             "per_paraphrase_correct": (nearest == held_tasks_t).tolist()}
 
 
-def separation(model: CompressorVLA, train: list[tuple[int, str]], raw: bool = False) -> dict:
+def separation(model: CompressorVLA, train: list[tuple[int, str]], vectors: torch.Tensor, raw: bool = False) -> dict:
     """How far apart the tasks' instruction vectors are, and at what scale the tokens enter the LLM.
 
     ``cos_across_tasks``: mean cosine of ``L_pooled`` between training phrasings of different tasks (near
     1: the instructions are one vector to the compressor, whatever the colour word). ``token_scale``: the
     instruction tokens' mean norm over the mean norm of the LLM's input embedding rows (the BOS token's
     neighbours in the sequence; 1 is the scale of the others; None for raw features, which are not in the
-    LLM's width)."""
+    LLM's width). ``vectors``: the training phrasings' ``pooled(model, ..., raw)``, as :func:`score` takes them."""
     texts, task = [t for _, t in train], torch.tensor([i for i, _ in train])
-    vectors = torch.nn.functional.normalize(pooled(model, texts, raw), dim=-1)
+    vectors = torch.nn.functional.normalize(vectors, dim=-1)
     other = task[:, None] != task[None, :]
     cos = float((vectors @ vectors.T)[other].mean())
     if raw:
@@ -107,9 +107,9 @@ def main() -> None:
 
     rows = []
     for name, (model, raw) in encoders.items():
-        result = score(pooled(model, [t for _, t in train], raw), [i for i, _ in train],
-                       pooled(model, [t for _, t in held], raw), [i for i, _ in held])
-        rows.append({"encoder": name, **result, **separation(model, train, raw)})
+        vectors_train = pooled(model, [t for _, t in train], raw)
+        result = score(vectors_train, [i for i, _ in train], pooled(model, [t for _, t in held], raw), [i for i, _ in held])
+        rows.append({"encoder": name, **result, **separation(model, train, vectors_train, raw)})
 
     print(f"\n{args.suite}: {len(held)} held-out paraphrases of {len(tasks)} tasks against {len(train)} training phrasings "
           f"(chance {1 / len(tasks):.0%})")
