@@ -191,7 +191,7 @@ class TestPretrainedTextEncoder:
             model.fit_instruction_standardisation([])
 
     def test_instruction_tokens_start_at_the_scale_of_the_llms_embeddings(self, tiny_bert):
-        # unscaled, a MiniLM policy's instruction tokens were ~12x the other tokens of the sequence at init, ~59x
+        # unscaled, a MiniLM policy's instruction tokens were ~59x the other tokens of the sequence
         # after training, and the policy fell to chance (session 38)
         model = text_policy(tiny_bert).model
         texts = ["pick up the red cube", "lift the blue block", "move the green cube to the goal"]
