@@ -55,6 +55,9 @@ train:
                          # instruction words together (crl/data/recolour.py: 24 colourings of each demo's layout); 0: none
   recolour_from: 0       # the first step whose rows are recoloured: the scenes as rendered before it; 0: from the start. Recoloured
                          # from step 0 the words stay unused; from step 1,500 of 4,000 the grounding probe reaches 98% on new scenes
+  synonym_share: 0.0     # the colour suite: this share of rows with each colour word replaced by a training synonym
+                         # (crl/envs/tasks.py COLOR_TRAIN_SYNONYMS: scarlet, lime, navy, amber, ...; never a held-out word),
+                         # from train.recolour_from on, after the recolouring; 0: the demos' own words
   keep_every: null       # N: also keep the policy of every N-th step in <checkpoint_dir>/steps/step-<N>/ (to measure a run along its way)
   replan_interval: null  # null: the task's (TaskSpec.replan_interval): whole chunks (8 of 8 beat 4 of 8 on PickCube), 4 on TwoRobotStackCube
   precision: fp32        # or bf16: autocast (the 7B config on a GPU); weights and optimizer state stay fp32

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -172,18 +173,36 @@ def train_config(cfg: DictConfig) -> TrainConfig:
 def batch_augment(cfg: DictConfig):
     """What the trainer applies to each sampled batch: ``train.recolour_share > 0``: the colour
     suite's cube colours permuted in that share of rows (:class:`~crl.data.recolour.CubeRecolour`);
-    ``None`` otherwise. Refused for a task that is not one of the colour suite's."""
-    share = train_config(cfg).recolour_share  # validated there, with the other train.* values
-    if not share:
+    ``train.synonym_share > 0``: the colour words of that share of rows replaced by training synonyms
+    (:class:`~crl.data.instructions.InstructionSynonyms`, after the recolouring); both: the two in a
+    :class:`~crl.data.instructions.Chain`; ``None`` otherwise. Refused for a task that is not one of
+    the colour suite's, and for a training synonym that a held-out phrasing of the tasks uses."""
+    train = train_config(cfg)  # the shares validated there, with the other train.* values
+    augments = []
+    if not train.recolour_share and not train.synonym_share:
         return None
+    from crl.data.instructions import Chain, InstructionSynonyms
     from crl.data.recolour import CubeRecolour
-    from crl.envs.tasks import COLOR_RGBA, color_tasks
+    from crl.envs.tasks import COLOR_RGBA, COLOR_TRAIN_SYNONYMS, color_tasks
 
-    others = [name for name in suite_tasks(cfg) if name not in color_tasks()]
-    if others:
-        raise ValueError(f"train.recolour_share={share} permutes the colour suite's cube colours, but env={cfg.env.id} trains "
-                         f"{others}, which are not colour-suite tasks ({list(color_tasks())}); set train.recolour_share=0")
-    return CubeRecolour(COLOR_RGBA, share)
+    tasks = suite_tasks(cfg)
+    for name, share in (("recolour_share", train.recolour_share), ("synonym_share", train.synonym_share)):
+        others = [task for task in tasks if task not in color_tasks()]
+        if share and others:
+            raise ValueError(f"train.{name}={share} rewrites the colour suite's colours, but env={cfg.env.id} trains "
+                             f"{others}, which are not colour-suite tasks ({list(color_tasks())}); set train.{name}=0")
+    if train.recolour_share:
+        augments.append(CubeRecolour(COLOR_RGBA, train.recolour_share))
+    if train.synonym_share:
+        synonyms = InstructionSynonyms(COLOR_TRAIN_SYNONYMS, train.synonym_share)
+        for task in tasks:
+            for text in get_task(task).heldout_instructions:
+                seen = sorted(synonyms.words & set(re.findall(r"\w+", text)))
+                if seen:  # evaluating on a word trained on would not be a held-out paraphrase
+                    raise ValueError(f"training synonym(s) {seen} appear in {task}'s held-out phrasing {text!r}: "
+                                     "COLOR_TRAIN_SYNONYMS must be disjoint from every held-out word")
+        augments.append(synonyms)
+    return augments[0] if len(augments) == 1 else Chain(*augments)
 
 
 def suite_tasks(cfg: DictConfig) -> tuple[str, ...]:

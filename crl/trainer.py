@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from crl import keys
 from crl.data.dataset import DemoDataset
+from crl.data.instructions import instruction_variants
 from crl.data.samplers import WeightedSampler, first_steps_weights
 from crl.distributed import (CHECKPOINT_FORMATS, PRECISIONS, STRATEGIES, Distributed, autocast, full_state_dicts, fully_shard_policy,
                              load_full_state_dicts, load_sharded, save_sharded)
@@ -70,6 +71,7 @@ class TrainConfig:
     first_steps_until: int | None = None  # N: ``first_steps_share`` holds for steps < N, uniform draws from N (None: throughout)
     recolour_share: float = 0.0  # the colour suite: this share of rows with the cubes' colours permuted (crl.data.recolour)
     recolour_from: int = 0  # the first step whose batches go through ``augment`` (a curriculum: plain rows before it)
+    synonym_share: float = 0.0  # the colour suite: this share of rows with their colour words replaced by training synonyms
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "log_every", "eval_every", "checkpoint_every"):
@@ -91,6 +93,8 @@ class TrainConfig:
             raise ValueError(f"train.first_steps_share={self.first_steps_share} must be in [0, 1) (0: every row equally likely)")
         if not 0.0 <= self.recolour_share <= 1.0:
             raise ValueError(f"train.recolour_share={self.recolour_share} must be in [0, 1] (0: no row recoloured)")
+        if not 0.0 <= self.synonym_share <= 1.0:
+            raise ValueError(f"train.synonym_share={self.synonym_share} must be in [0, 1] (0: every row keeps its words)")
         if self.first_steps < 1:
             raise ValueError(f"train.first_steps={self.first_steps} must be >= 1")
         if not 0 <= self.recolour_from < self.steps:
@@ -192,9 +196,11 @@ class BCTrainer:
         augment: ``augment(batch, generator) -> batch`` on each sampled global batch, whose rows
             hold their instructions as text by then (before the random shift and the split over
             processes): e.g. :class:`~crl.data.recolour.CubeRecolour`, which changes a row's frames
-            and words together. Its draws come from the trainer's generator, so a resumed run
-            repeats them. It runs from step ``cfg.recolour_from`` on (the steps before it train
-            on the rows as they are).
+            and words together, or :class:`~crl.data.instructions.InstructionSynonyms` (words only;
+            a :class:`~crl.data.instructions.Chain` of both). Its draws come from the trainer's
+            generator, so a resumed run repeats them. It runs from step ``cfg.recolour_from`` on (the
+            steps before it train on the rows as they are). A text encoder's standardisation is
+            fitted on the dataset's instructions and every synonym rewrite of them.
 
         device: where the policy, the batches and the loss live (the simulators of evaluation
             stay on the CPU; the policy moves their observations).
@@ -233,7 +239,8 @@ class BCTrainer:
         self.logger = logger
         if normalise:
             policy.model.set_normalization(**dataset.stats)
-            policy.model.fit_instruction_standardisation(dataset.instructions)
+            # on every phrasing the batches can show: the synonyms an augment writes too
+            policy.model.fit_instruction_standardisation(instruction_variants(dataset.instructions, augment))
         self.fsdp = self.dist.enabled and cfg.strategy == "fsdp"
         self.sharded = cfg.checkpoint_format == "sharded"
         if self.sharded and not self.fsdp:

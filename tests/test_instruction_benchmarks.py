@@ -79,6 +79,15 @@ class TestPointing:
         assert out == {"top1": 0.5, "cosine": pytest.approx(0.2), "change": pytest.approx(0.3), "pairs": 2}
         assert following.summarise([(1.0, 1.0)], [])["change"] is None
 
+    def test_a_template_names_each_cube_by_its_word_or_its_held_out_synonym(self, following):
+        phrases = following.template_phrases("grab the {synonym} block, not the {colour} one")
+        assert phrases["PickRedCube"] == "grab the crimson block, not the red one"
+        assert phrases["PickYellowCube"] == "grab the golden block, not the yellow one" and len(phrases) == 4
+        with pytest.raises(ValueError, match="names no cube"):
+            following.template_phrases("pick up the cube")
+        with pytest.raises(ValueError, match="unknown field 'shape'"):
+            following.template_phrases("pick up the {colour} {shape}")
+
 
 class TestGroundingProbe:
     def test_keeps_the_first_steps_rows_only(self, probe):

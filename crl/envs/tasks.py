@@ -345,6 +345,10 @@ COLOR_TASK_VERSION = "v2"
 STACK_PAIRS = (("red", "yellow"), ("blue", "green"))
 #: held-out colour words: never in a training phrasing
 COLOR_SYNONYMS = {"red": "crimson", "green": "emerald", "blue": "azure", "yellow": "golden"}
+#: training-only colour words (``train.synonym_share``, :class:`crl.data.instructions.InstructionSynonyms`):
+#: disjoint from the held-out ones above and from every word of a held-out phrasing
+COLOR_TRAIN_SYNONYMS = {"red": ("scarlet", "ruby", "cherry"), "green": ("lime", "jade", "mint"),
+                        "blue": ("navy", "cobalt", "sapphire"), "yellow": ("amber", "lemon", "canary")}
 #: the colour tasks' proprio: no is_grasped (it would say which cube is held), goal_pos in both families
 COLOR_PROPRIO = ("qpos", "tcp_pose", "goal_pos")
 

@@ -235,6 +235,24 @@ class TestCheckConfig:
         assert isinstance(recolour, CubeRecolour) and recolour.share == 0.5
         assert batch_augment(compose_bc("env=PickBlueCube", "train.recolour_share=1", name="correct")) is not None
 
+    def test_synonyms_are_chained_after_the_recolouring_and_never_a_held_out_word(self, monkeypatch):
+        from crl.data.instructions import Chain, InstructionSynonyms
+        from crl.data.recolour import CubeRecolour
+        from crl.envs import tasks
+        from crl.pipeline import batch_augment
+
+        alone = batch_augment(compose_bc("env=ColorSuite", "train.synonym_share=0.5"))
+        assert isinstance(alone, InstructionSynonyms) and alone.share == 0.5
+        both = batch_augment(compose_bc("env=ColorSuite", "train.recolour_share=1", "train.synonym_share=0.5"))
+        assert isinstance(both, Chain) and [type(a) for a in both.augments] == [CubeRecolour, InstructionSynonyms]
+        with pytest.raises(ValueError, match=r"train.synonym_share=0.5 rewrites the colour suite's colours, but env=PickCube"):
+            batch_augment(compose_bc("env=PickCube", "train.synonym_share=0.5"))
+        with pytest.raises(ValueError, match=r"train.synonym_share=2.0 must be in \[0, 1\]"):
+            batch_augment(compose_bc("env=ColorSuite", "train.synonym_share=2.0"))
+        monkeypatch.setattr(tasks, "COLOR_TRAIN_SYNONYMS", {**tasks.COLOR_TRAIN_SYNONYMS, "red": ("scarlet", "crimson")})
+        with pytest.raises(ValueError, match=r"training synonym\(s\) \['crimson'\] appear in PickRedCube's held-out phrasing"):
+            batch_augment(compose_bc("env=ColorSuite", "env.tasks=[PickRedCube]", "train.synonym_share=0.5"))
+
     def test_train_steps_default_to_the_tasks_recipe(self):
         from crl.envs import get_task
         from crl.pipeline import train_config
