@@ -178,7 +178,6 @@ def batch_augment(cfg: DictConfig):
     :class:`~crl.data.instructions.Chain`; ``None`` otherwise. Refused for a task that is not one of
     the colour suite's, and for a training synonym that a held-out phrasing of the tasks uses."""
     train = train_config(cfg)  # the shares validated there, with the other train.* values
-    augments = []
     if not train.recolour_share and not train.synonym_share:
         return None
     from crl.data.instructions import Chain, InstructionSynonyms
@@ -186,11 +185,12 @@ def batch_augment(cfg: DictConfig):
     from crl.envs.tasks import COLOR_RGBA, COLOR_TRAIN_SYNONYMS, color_tasks
 
     tasks = suite_tasks(cfg)
+    others = [task for task in tasks if task not in color_tasks()]
     for name, share in (("recolour_share", train.recolour_share), ("synonym_share", train.synonym_share)):
-        others = [task for task in tasks if task not in color_tasks()]
         if share and others:
             raise ValueError(f"train.{name}={share} rewrites the colour suite's colours, but env={cfg.env.id} trains "
                              f"{others}, which are not colour-suite tasks ({list(color_tasks())}); set train.{name}=0")
+    augments = []
     if train.recolour_share:
         augments.append(CubeRecolour(COLOR_RGBA, train.recolour_share))
     if train.synonym_share:
