@@ -186,9 +186,10 @@ def batch_augment(cfg: DictConfig):
 
     tasks = suite_tasks(cfg)
     others = [task for task in tasks if task not in color_tasks()]
-    for name, share in (("recolour_share", train.recolour_share), ("synonym_share", train.synonym_share)):
+    for name, share, does in (("recolour_share", train.recolour_share, "permutes the colour suite's cube colours"),
+                              ("synonym_share", train.synonym_share, "rewrites the colour suite's colour words")):
         if share and others:
-            raise ValueError(f"train.{name}={share} rewrites the colour suite's colours, but env={cfg.env.id} trains "
+            raise ValueError(f"train.{name}={share} {does}, but env={cfg.env.id} trains "
                              f"{others}, which are not colour-suite tasks ({list(color_tasks())}); set train.{name}=0")
     augments = []
     if train.recolour_share:

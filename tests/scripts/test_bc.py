@@ -245,7 +245,7 @@ class TestCheckConfig:
         assert isinstance(alone, InstructionSynonyms) and alone.share == 0.5
         both = batch_augment(compose_bc("env=ColorSuite", "train.recolour_share=1", "train.synonym_share=0.5"))
         assert isinstance(both, Chain) and [type(a) for a in both.augments] == [CubeRecolour, InstructionSynonyms]
-        with pytest.raises(ValueError, match=r"train.synonym_share=0.5 rewrites the colour suite's colours, but env=PickCube"):
+        with pytest.raises(ValueError, match=r"train.synonym_share=0.5 rewrites the colour suite's colour words, but env=PickCube"):
             batch_augment(compose_bc("env=PickCube", "train.synonym_share=0.5"))
         with pytest.raises(ValueError, match=r"train.synonym_share=2.0 must be in \[0, 1\]"):
             batch_augment(compose_bc("env=ColorSuite", "train.synonym_share=2.0"))
