@@ -22,9 +22,20 @@ from tensordict import NonTensorStack, TensorDictBase
 
 from crl import keys
 
-__all__ = ["InstructionSynonyms", "Chain", "instruction_variants"]
+__all__ = ["InstructionSynonyms", "Chain", "instruction_variants", "row_instructions", "whole_words"]
 
 Augment = Callable[[TensorDictBase, "torch.Generator | None"], TensorDictBase]
+
+
+def whole_words(words: Iterable[str]) -> re.Pattern:
+    """A pattern matching any of ``words`` as a whole word (never part of a longer one), as group 1."""
+    return re.compile(r"\b(" + "|".join(map(re.escape, words)) + r")\b")
+
+
+def row_instructions(batch: TensorDictBase) -> list[str]:
+    """The instruction text of each row of ``batch`` (one instruction stored for all rows, or one each)."""
+    texts = batch.get_non_tensor(keys.INSTRUCTION_KEY)
+    return [texts] * batch.shape[0] if isinstance(texts, str) else list(texts)
 
 
 class InstructionSynonyms:
@@ -52,15 +63,16 @@ class InstructionSynonyms:
             raise ValueError(f"synonym share={share} must be in (0, 1] (0 turns the rewriting off: build none)")
         if not synonyms:
             raise ValueError("no words to rewrite: synonyms is empty")
+        for word, others in synonyms.items():
+            if not others or isinstance(others, str):
+                raise ValueError(f"synonyms[{word!r}]={others!r} must be a non-empty list of words")
         self.synonyms = {word: tuple(others) for word, others in synonyms.items()}
         for word, others in self.synonyms.items():
-            if not others or isinstance(synonyms[word], str):
-                raise ValueError(f"synonyms[{word!r}]={synonyms[word]!r} must be a non-empty list of words")
             clash = sorted(set(others) & set(self.synonyms))
             if clash:
                 raise ValueError(f"synonyms[{word!r}] has {clash}, which the table rewrites too: a synonym must be a new word")
         self.share = share
-        self._words = re.compile(r"\b(" + "|".join(map(re.escape, self.synonyms)) + r")\b")
+        self._words = whole_words(self.synonyms)
 
     @property
     def words(self) -> set[str]:
@@ -81,10 +93,8 @@ class InstructionSynonyms:
         return ["".join(c) for c in itertools.product(*choices)]
 
     def __call__(self, batch: TensorDictBase, generator: torch.Generator | None = None) -> TensorDictBase:
-        size = batch.shape[0]
-        texts = batch.get_non_tensor(keys.INSTRUCTION_KEY)
-        texts = [texts] * size if isinstance(texts, str) else list(texts)  # one instruction for all rows, or one each
-        chosen = torch.rand(size, generator=generator) < self.share
+        texts = row_instructions(batch)
+        chosen = torch.rand(batch.shape[0], generator=generator) < self.share
         for row in chosen.nonzero().flatten().tolist():
             texts[row] = self.rewrite(texts[row], generator)
         batch.set(keys.INSTRUCTION_KEY, NonTensorStack.from_list(texts))

@@ -30,13 +30,13 @@ chunk (``train.recolour_from``, session 30: from step 1,500 of the grounding pro
 
 from __future__ import annotations
 
-import re
 from typing import Mapping, Sequence
 
 import torch
 from tensordict import NonTensorStack, TensorDictBase
 
 from crl import keys
+from crl.data.instructions import row_instructions, whole_words
 
 __all__ = ["CubeRecolour", "rendered_chroma"]
 
@@ -89,7 +89,7 @@ class CubeRecolour:
             raise ValueError(f"tolerance={tolerance} cannot tell every pair of {list(palette)} apart: their rendered "
                              f"chromas differ by {gaps.min():.3f} at least (needs > 2 x tolerance)")
         self.share, self.tolerance, self.min_level = share, tolerance, min_level
-        self._words = re.compile(r"\b(" + "|".join(map(re.escape, self.names)) + r")\b")
+        self._words = whole_words(self.names)
 
     def label(self, images: torch.Tensor) -> torch.Tensor:
         """Which colour's cube each pixel shows: (B, 3, H, W) uint8 -> (B, H, W) long, -1 for none."""
@@ -128,8 +128,7 @@ class CubeRecolour:
         for key in cameras:
             images = batch.get(key)
             images[rows] = self.recolour(images[rows], perm[rows])
-        texts = batch.get_non_tensor(keys.INSTRUCTION_KEY)
-        texts = [texts] * size if isinstance(texts, str) else list(texts)  # one instruction for all rows, or one each
+        texts = row_instructions(batch)
         for row in rows.tolist():
             texts[row] = self.rewrite(texts[row], perm[row].tolist())
         batch.set(keys.INSTRUCTION_KEY, NonTensorStack.from_list(texts))
