@@ -25,6 +25,8 @@ $(STAMP): pyproject.toml
 	fi
 	@echo "[setup] installing crl and its dependencies (pip install -e .[test,text])"
 	@$(PY) -m pip install -q -e ".[test,text]"
+	@echo "[setup] installing WordLlama's static text embedding (--no-deps: it pins numpy>=2; crl reads its files only)"
+	@$(PY) -m pip install -q --no-deps wordllama==0.4.0.post1
 	@touch $@
 	@echo "[setup] python environment ready"
 

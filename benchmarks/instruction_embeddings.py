@@ -15,6 +15,12 @@ with ``text_encoder.pretrained=all-minilm-l6-v2`` (its projector is random at in
 mean-pooled MiniLM features are also shown), and any trained ``--checkpoint`` (what the policy
 actually learnt). This is a property of the embeddings, not a success rate: a policy can still
 ignore a well-placed vector, or act well from a poorly placed one.
+
+Colour words (the suite's held-out gap is its colour synonyms, session 39): for each ``--text-encoder``,
+standardised by the pick tasks' training phrasings as the trainer does, the sentence vector of the
+training phrasing with each colour's held-out synonym (crimson, emerald, azure, golden) and each of the
+training-only synonyms (``COLOR_TRAIN_SYNONYMS``), centred on the four colours' mean: is it nearest
+its own colour? And the colour token itself where the word is one token.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from crl.envs.tasks import get_suite, get_task  # noqa: E402
+from crl.envs.tasks import COLOR_SYNONYMS, COLOR_TRAIN_SYNONYMS, COLORS, color_tasks, get_suite, get_task  # noqa: E402
 from crl.io import write_text_atomic  # noqa: E402
 from crl.modules.config import PolicyConfig  # noqa: E402
 from crl.modules.language import masked_mean  # noqa: E402
@@ -79,11 +85,56 @@ def separation(model: CompressorVLA, train: list[tuple[int, str]], vectors: torc
     return {"cos_across_tasks": cos, "token_scale": float(norms.mean() / rows.mean())}
 
 
+def readout_probe(model: CompressorVLA, names: list[str], steps: int = 2000, lr: float = 0.05) -> dict:
+    """Does a colour readout fitted on the training phrasings carry over to held-out words?
+
+    The policy has to learn which cube a phrasing names from the training phrasings alone; the simplest such
+    learner is a linear readout of ``L_pooled``'s input (the standardised features, mean-pooled), fitted here
+    by full-batch gradient descent on cross-entropy from zero (deterministic), as the trainer would fit it.
+    Scored on each kind of held-out phrasing (one per task) and on the first training phrasing with an
+    unseen colour word: the held-out synonym (``COLOR_SYNONYMS``) and each training-only one
+    (``COLOR_TRAIN_SYNONYMS``, never trained on here). ``names``: colour-suite tasks naming one colour each
+    (the pick tasks). Chance 1 / len(names)."""
+    encoder, tasks = model.text_encoder, [get_task(name) for name in names]
+    train = [(i, text) for i, t in enumerate(tasks) for text in t.phrasings("train")]
+    model.fit_instruction_standardisation([text for _, text in train])
+
+    def features(texts: list[str]) -> torch.Tensor:
+        ids, mask = model.instructions(texts)
+        with torch.no_grad():
+            return masked_mean((encoder.features(ids, mask) - encoder.feature_mean) / encoder.feature_std, mask)
+
+    x, y = features([text for _, text in train]), torch.tensor([i for i, _ in train])
+    weight = torch.zeros(x.shape[1], len(tasks), requires_grad=True)
+    optimiser = torch.optim.SGD([weight], lr=lr)
+    for _ in range(steps):
+        loss = torch.nn.functional.cross_entropy(x @ weight, y)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+
+    def correct(rows: list[tuple[int, str]]) -> list[bool]:
+        with torch.no_grad():
+            return ((features([text for _, text in rows]) @ weight).argmax(-1) == torch.tensor([i for i, _ in rows])).tolist()
+
+    colours = [color_tasks()[name][0] for name in names]
+    first = [t.phrasings("train")[0] for t in tasks]
+    sets = {f"held-out phrasing {k + 1}": [(i, t.phrasings("heldout")[k]) for i, t in enumerate(tasks)]
+            for k in range(len(tasks[0].phrasings("heldout")))}
+    sets["held-out synonym in a training phrasing"] = [(i, first[i].replace(c, COLOR_SYNONYMS[c])) for i, c in enumerate(colours)]
+    sets["training-only synonym in a training phrasing"] = [(i, first[i].replace(c, w)) for i, c in enumerate(colours)
+                                                             for w in COLOR_TRAIN_SYNONYMS[c]]
+    results = {name: correct(rows) for name, rows in sets.items()}
+    return {"final_loss": float(loss), "texts": {name: [text for _, text in rows] for name, rows in sets.items()},
+            "correct": results, "accuracy": {name: sum(r) / len(r) for name, r in results.items()}}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--suite", default="ColorSuite")
     parser.add_argument("--checkpoint", type=Path, nargs="*", default=[], help="trained runs or policy directories")
-    parser.add_argument("--text-encoder", default="all-minilm-l6-v2")
+    parser.add_argument("--text-encoder", nargs="+", default=["all-minilm-l6-v2"],
+                        help="one or more: all-minilm-l6-v2, wordllama-l2-256, or a model directory")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/instruction_embeddings.json"))
     args = parser.parse_args()
@@ -96,12 +147,17 @@ def main() -> None:
 
     torch.manual_seed(args.seed)
     encoders: dict[str, tuple[CompressorVLA, bool]] = {"llm_embeddings (random init)": (CompressorVLA(PolicyConfig()), False)}
-    text_model = CompressorVLA(PolicyConfig(text_encoder={"pretrained": args.text_encoder}))
-    encoders[f"{args.text_encoder} (raw mean-pooled)"] = (text_model, True)
-    encoders[f"{args.text_encoder} (random projector)"] = (text_model, False)
-    fitted = CompressorVLA(PolicyConfig(text_encoder={"pretrained": args.text_encoder}))
-    fitted.fit_instruction_standardisation([t for _, t in train])  # what the trainer does with a dataset's instructions
-    encoders[f"{args.text_encoder} (standardised, projector at init)"] = (fitted, False)
+    colour_rows = []
+    pick_tasks = [f"Pick{c.title()}Cube" for c in COLORS]  # the suite's pick tasks, one colour each
+    for name in args.text_encoder:
+        text_model = CompressorVLA(PolicyConfig(text_encoder={"pretrained": name}))
+        encoders[f"{name} (raw mean-pooled)"] = (text_model, True)
+        encoders[f"{name} (random projector)"] = (text_model, False)
+        fitted = CompressorVLA(PolicyConfig(text_encoder={"pretrained": name}))
+        fitted.fit_instruction_standardisation([t for _, t in train])  # what the trainer does with a dataset's instructions
+        encoders[f"{name} (standardised, projector at init)"] = (fitted, False)
+        picks = CompressorVLA(PolicyConfig(text_encoder={"pretrained": name}))  # standardised on the pick tasks' phrasings
+        colour_rows.append({"encoder": name, **readout_probe(picks, pick_tasks)})
     for path in args.checkpoint:
         encoders[f"trained: {path}"] = (CompressorVLA.from_pretrained(resolve_policy_dir(path)), False)
 
@@ -118,8 +174,16 @@ def main() -> None:
         scale = "-" if r["token_scale"] is None else f"{r['token_scale']:.2f}"
         print(f"{r['encoder']:<60} {r['nearest_task_accuracy']:12.0%} {r['margin']:7.3f} {r['cos_across_tasks']:16.3f} {scale:>11}")
     missed = {r["encoder"]: [held[j][1] for j, ok in enumerate(r["per_paraphrase_correct"]) if not ok] for r in rows}
+
+    print(f"\ncolour readout fitted on the pick tasks' training phrasings, top-1 on unseen phrasings (chance {1 / len(pick_tasks):.0%})")
+    names = list(colour_rows[0]["accuracy"])
+    for r in colour_rows:
+        print(f"  {r['encoder']} (fit loss {r['final_loss']:.3f})")
+        for name in names:
+            wrong = [t for t, ok in zip(r["texts"][name], r["correct"][name]) if not ok]
+            print(f"    {name:<46} {r['accuracy'][name]:5.0%}" + (f"  missed: {'; '.join(wrong)}" if wrong else ""))
     write_text_atomic(args.output, json.dumps({"suite": args.suite, "heldout": [t for _, t in held], "rows": rows,
-                                               "missed": missed}, indent=2))
+                                               "missed": missed, "colour_words": colour_rows}, indent=2))
     print(f"wrote {args.output}")
 
 

@@ -95,6 +95,9 @@ class CompressorVLA(nn.Module):
 
         self.language_model = _apply_finetune(self.language_model, llm_cfg, config, loaded=bool(llm_cfg.pretrained))
         if self.text_encoder is not None:
+            if text_cfg.finetune == "lora" and not any(isinstance(m, nn.Linear) for m in self.text_encoder.model.modules()):
+                raise ValueError(f"text_encoder.finetune='lora': {type(self.text_encoder.model).__name__} has no linear layer "
+                                 "for LoRA to adapt (a static embedding); use 'frozen' or 'full'")
             self.text_encoder.model = _apply_finetune(self.text_encoder.model, text_cfg, config, loaded=True)
         for backbone in self.vision_tower.backbones:
             if isinstance(backbone, HFPatchEncoder):
