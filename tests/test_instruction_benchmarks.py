@@ -108,3 +108,41 @@ class TestGroundingProbe:
         assert [probe.other_task_phrasing(i, 8) for i in range(8)] == [2, 3, 4, 5, 6, 7, 0, 1]
         with pytest.raises(ValueError, match="7 instructions do not split evenly"):
             probe.other_task_phrasing(0, 7)
+
+
+class TestColourReadout:
+    def test_a_readout_carries_to_synonyms_placed_on_their_colour_and_not_to_misplaced_ones(self, embeddings, tmp_path):
+        """A static embedding built so that each held-out synonym is its colour's vector and each training-only
+        synonym the next colour's: the probe must score the first 100% and the second 0%."""
+        import re
+
+        from tokenizers import Tokenizer, models, pre_tokenizers
+
+        from crl.envs.tasks import COLOR_SYNONYMS, COLOR_TRAIN_SYNONYMS, COLORS, get_task
+        from crl.modules import PolicyConfig
+        from crl.modules.text import save_static_embedding
+        from crl.modules.vla import CompressorVLA
+
+        names = [f"Pick{c.title()}Cube" for c in COLORS]
+        texts = [p for n in names for p in (*get_task(n).phrasings("train"), *get_task(n).phrasings("heldout"))]
+        words = sorted({w for t in texts for w in re.findall(r"\w+|[^\w\s]", t)}
+                       | {w for ws in COLOR_TRAIN_SYNONYMS.values() for w in ws})
+        vocab = {"<unk>": 0, **{w: i + 1 for i, w in enumerate(words)}}
+        torch.manual_seed(0)
+        table = 0.1 * torch.randn(len(vocab), 16)
+        for k, colour in enumerate(COLORS):
+            direction = torch.zeros(16)
+            direction[k] = 3.0
+            table[vocab[colour]] = table[vocab[COLOR_SYNONYMS[colour]]] = direction
+            for w in COLOR_TRAIN_SYNONYMS[COLORS[(k + 1) % 4]]:
+                table[vocab[w]] = direction  # a training-only synonym placed on the next colour
+        backend = Tokenizer(models.WordLevel(vocab=vocab, unk_token="<unk>"))
+        backend.pre_tokenizer = pre_tokenizers.Whitespace()
+        path = save_static_embedding(tmp_path / "table", table, backend.to_str())
+
+        result = embeddings.readout_probe(CompressorVLA(PolicyConfig(text_encoder={"pretrained": str(path)})), names)
+        accuracy = result["accuracy"]
+        assert accuracy["held-out phrasing 1"] == accuracy["held-out phrasing 2"] == 1.0
+        assert accuracy["held-out synonym in a training phrasing"] == 1.0
+        assert accuracy["training-only synonym in a training phrasing"] == 0.0
+        assert result["texts"]["held-out synonym in a training phrasing"][2] == "pick up the azure cube and move it to the goal"
