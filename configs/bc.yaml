@@ -58,6 +58,8 @@ train:
   synonym_share: 0.0     # the colour suite: this share of rows with each colour word replaced by a training synonym
                          # (crl/envs/tasks.py COLOR_TRAIN_SYNONYMS: scarlet, lime, navy, amber, ...; never a held-out word),
                          # from train.recolour_from on, after the recolouring; 0: the demos' own words
+  word_dropout: 0.0      # the colour suite: each word of a row's instruction but the colour words dropped with this chance
+                         # (crl.data.instructions.WordDropout), from train.recolour_from on, after the synonyms; 0: none
   keep_every: null       # N: also keep the policy of every N-th step in <checkpoint_dir>/steps/step-<N>/ (to measure a run along its way)
   replan_interval: null  # null: the task's (TaskSpec.replan_interval): whole chunks (8 of 8 beat 4 of 8 on PickCube), 4 on TwoRobotStackCube
   precision: fp32        # or bf16: autocast (the 7B config on a GPU); weights and optimizer state stay fp32

@@ -174,20 +174,23 @@ def batch_augment(cfg: DictConfig):
     """What the trainer applies to each sampled batch: ``train.recolour_share > 0``: the colour
     suite's cube colours permuted in that share of rows (:class:`~crl.data.recolour.CubeRecolour`);
     ``train.synonym_share > 0``: the colour words of that share of rows replaced by training synonyms
-    (:class:`~crl.data.instructions.InstructionSynonyms`, after the recolouring); both: the two in a
-    :class:`~crl.data.instructions.Chain`; ``None`` otherwise. Refused for a task that is not one of
-    the colour suite's, and for a training synonym that a held-out phrasing of the tasks uses."""
+    (:class:`~crl.data.instructions.InstructionSynonyms`, after the recolouring); ``train.word_dropout > 0``:
+    every other word of each row's instruction dropped with that chance (:class:`~crl.data.instructions.WordDropout`,
+    last); several: in that order in a :class:`~crl.data.instructions.Chain`; ``None`` otherwise. Refused
+    for a task that is not one of the colour suite's, and for a training synonym that a held-out phrasing
+    of the tasks uses."""
     train = train_config(cfg)  # the shares validated there, with the other train.* values
-    if not train.recolour_share and not train.synonym_share:
+    if not train.recolour_share and not train.synonym_share and not train.word_dropout:
         return None
-    from crl.data.instructions import Chain, InstructionSynonyms
+    from crl.data.instructions import Chain, InstructionSynonyms, WordDropout
     from crl.data.recolour import CubeRecolour
-    from crl.envs.tasks import COLOR_RGBA, COLOR_TRAIN_SYNONYMS, color_tasks
+    from crl.envs.tasks import COLOR_RGBA, COLOR_TRAIN_SYNONYMS, COLORS, color_tasks
 
     tasks = suite_tasks(cfg)
     others = [task for task in tasks if task not in color_tasks()]
     for name, share, does in (("recolour_share", train.recolour_share, "permutes the colour suite's cube colours"),
-                              ("synonym_share", train.synonym_share, "rewrites the colour suite's colour words")):
+                              ("synonym_share", train.synonym_share, "rewrites the colour suite's colour words"),
+                              ("word_dropout", train.word_dropout, "keeps only the colour suite's colour words for sure")):
         if share and others:
             raise ValueError(f"train.{name}={share} {does}, but env={cfg.env.id} trains "
                              f"{others}, which are not colour-suite tasks ({list(color_tasks())}); set train.{name}=0")
@@ -203,6 +206,8 @@ def batch_augment(cfg: DictConfig):
                     raise ValueError(f"training synonym(s) {seen} appear in {task}'s held-out phrasing {text!r}: "
                                      "COLOR_TRAIN_SYNONYMS must be disjoint from every held-out word")
         augments.append(synonyms)
+    if train.word_dropout:  # the palette words and their synonyms say which cube: never dropped
+        augments.append(WordDropout(train.word_dropout, keep={*COLORS, *(w for ws in COLOR_TRAIN_SYNONYMS.values() for w in ws)}))
     return augments[0] if len(augments) == 1 else Chain(*augments)
 
 

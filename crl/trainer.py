@@ -72,6 +72,7 @@ class TrainConfig:
     recolour_share: float = 0.0  # the colour suite: this share of rows with the cubes' colours permuted (crl.data.recolour)
     recolour_from: int = 0  # the first step whose batches go through ``augment`` (a curriculum: plain rows before it)
     synonym_share: float = 0.0  # the colour suite: this share of rows with their colour words replaced by training synonyms
+    word_dropout: float = 0.0  # the colour suite: each word of a row's instruction but its colour words dropped with this chance
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "log_every", "eval_every", "checkpoint_every"):
@@ -95,6 +96,8 @@ class TrainConfig:
             raise ValueError(f"train.recolour_share={self.recolour_share} must be in [0, 1] (0: no row recoloured)")
         if not 0.0 <= self.synonym_share <= 1.0:
             raise ValueError(f"train.synonym_share={self.synonym_share} must be in [0, 1] (0: every row keeps its words)")
+        if not 0.0 <= self.word_dropout <= 1.0:
+            raise ValueError(f"train.word_dropout={self.word_dropout} must be in [0, 1] (0: every row keeps its words)")
         if self.first_steps < 1:
             raise ValueError(f"train.first_steps={self.first_steps} must be >= 1")
         if not 0 <= self.recolour_from < self.steps:

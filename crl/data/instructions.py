@@ -22,7 +22,7 @@ from tensordict import NonTensorStack, TensorDictBase
 
 from crl import keys
 
-__all__ = ["InstructionSynonyms", "Chain", "instruction_variants", "row_instructions", "whole_words"]
+__all__ = ["InstructionSynonyms", "WordDropout", "Chain", "instruction_variants", "row_instructions", "whole_words"]
 
 Augment = Callable[[TensorDictBase, "torch.Generator | None"], TensorDictBase]
 
@@ -97,6 +97,43 @@ class InstructionSynonyms:
         chosen = torch.rand(batch.shape[0], generator=generator) < self.share
         for row in chosen.nonzero().flatten().tolist():
             texts[row] = self.rewrite(texts[row], generator)
+        batch.set(keys.INSTRUCTION_KEY, NonTensorStack.from_list(texts))
+        return batch
+
+
+class WordDropout:
+    """Drop each word of a batch's instructions with probability ``p``, except the words that say what to do.
+
+    Word dropout (Iyyer et al., 2015, for text classifiers): a policy that may lose any of "pick", "up",
+    "cube", "goal" on any row cannot tie the named cube to one exact sequence of tokens, only to the words
+    that are never dropped (``keep``: for the colour suite its colour words, the only ones that tell its
+    tasks apart). Session 40's static-embedding policy followed "grab the {colour} cube and bring it to the
+    goal" on 97% of new scenes and "grab the {colour} block and bring it to the target" on 54%: it had
+    learnt the phrasings, not the colour word. Words are split on whitespace (punctuation stays with its
+    word, "goal," is the word "goal"); a row whose words would all go keeps its instruction.
+
+    Example:
+        >>> WordDropout(1.0, keep={"red"}).rewrite("lift the red cube")
+        'red'
+
+    Args:
+        p: each droppable word's chance of being dropped, in (0, 1].
+        keep: words never dropped (whole words, compared without punctuation).
+    """
+
+    def __init__(self, p: float, keep: Iterable[str]):
+        if not 0.0 < p <= 1.0:
+            raise ValueError(f"word dropout p={p} must be in (0, 1] (0 turns it off: build none)")
+        self.p, self.keep = p, frozenset(keep)
+
+    def rewrite(self, text: str, generator: torch.Generator | None = None) -> str:
+        words = text.split()
+        dropped = torch.rand(len(words), generator=generator) < self.p
+        kept = [w for w, d in zip(words, dropped.tolist()) if not d or w.strip(".,;:!?") in self.keep]
+        return " ".join(kept) if kept else text
+
+    def __call__(self, batch: TensorDictBase, generator: torch.Generator | None = None) -> TensorDictBase:
+        texts = [self.rewrite(t, generator) for t in row_instructions(batch)]
         batch.set(keys.INSTRUCTION_KEY, NonTensorStack.from_list(texts))
         return batch
 

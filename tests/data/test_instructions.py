@@ -1,4 +1,4 @@
-"""crl.data.instructions: training synonyms for a row's words, and augmentations chained."""
+"""crl.data.instructions: training synonyms for a row's words, word dropout, and augmentations chained."""
 
 import re
 
@@ -7,7 +7,7 @@ import torch
 from tensordict import NonTensorStack, TensorDict
 
 from crl import keys
-from crl.data.instructions import Chain, InstructionSynonyms, instruction_variants
+from crl.data.instructions import Chain, InstructionSynonyms, WordDropout, instruction_variants
 from crl.data.recolour import CubeRecolour, rendered_chroma
 from crl.envs.tasks import COLOR_RGBA, COLOR_SYNONYMS, COLOR_TRAIN_SYNONYMS, COLORS, color_tasks, get_task
 
@@ -90,3 +90,26 @@ class TestTrainingSynonyms:
         assert instruction_variants(texts, Chain(CubeRecolour(COLOR_RGBA, share=1.0), swap)) == instruction_variants(texts, swap)
         with pytest.raises(ValueError, match="Chain\\(\\) of no augmentations"):
             Chain()
+
+
+class TestWordDropout:
+    def test_the_kept_words_always_stay_and_the_others_go_at_the_rate_asked(self):
+        dropout, generator = WordDropout(0.4, keep={"red"}), torch.Generator().manual_seed(0)
+        text = "to the goal, carry the red box"
+        kept_other = 0
+        for _ in range(500):
+            words = dropout.rewrite(text, generator).split()
+            assert "red" in words and set(words) <= set(text.split())
+            source = iter(text.split())
+            assert all(w in source for w in words)  # a subsequence: order kept, nothing added
+            kept_other += len(words) - 1
+        assert kept_other / (500 * 6) == pytest.approx(0.6, abs=0.03)  # six droppable words, each kept 60%
+
+    def test_a_row_never_loses_every_word_and_batches_are_rewritten_per_row(self):
+        everything = WordDropout(1.0, keep=())
+        assert everything.rewrite("lift the cube") == "lift the cube"
+        batch = WordDropout(1.0, keep=set(COLORS))(batch_of(["lift the blue cube", "pick up the red cube"]))
+        assert batch.get_non_tensor(keys.INSTRUCTION_KEY) == ["blue", "red"]
+        for p in (0.0, 1.5):
+            with pytest.raises(ValueError, match=rf"word dropout p={p} must be in \(0, 1\]"):
+                WordDropout(p, keep=())

@@ -253,6 +253,22 @@ class TestCheckConfig:
         with pytest.raises(ValueError, match=r"training synonym\(s\) \['crimson'\] appear in PickRedCube's held-out phrasing"):
             batch_augment(compose_bc("env=ColorSuite", "env.tasks=[PickRedCube]", "train.synonym_share=0.5"))
 
+    def test_word_dropout_comes_last_and_keeps_every_colour_word(self):
+        from crl.data.instructions import Chain, InstructionSynonyms, WordDropout
+        from crl.data.recolour import CubeRecolour
+        from crl.envs.tasks import COLOR_TRAIN_SYNONYMS, COLORS
+        from crl.pipeline import batch_augment
+
+        chain = batch_augment(compose_bc("env=ColorSuite", "train.recolour_share=1", "train.synonym_share=0.5", "train.word_dropout=0.3"))
+        assert [type(a) for a in chain.augments] == [CubeRecolour, InstructionSynonyms, WordDropout]
+        dropout = chain.augments[-1]
+        assert dropout.p == 0.3 and dropout.keep == {*COLORS, *(w for ws in COLOR_TRAIN_SYNONYMS.values() for w in ws)}
+        assert isinstance(batch_augment(compose_bc("env=ColorSuite", "train.word_dropout=0.3")), WordDropout)
+        with pytest.raises(ValueError, match=r"train.word_dropout=0.3 keeps only the colour suite's colour words for sure, but env=PickCube"):
+            batch_augment(compose_bc("env=PickCube", "train.word_dropout=0.3"))
+        with pytest.raises(ValueError, match=r"train.word_dropout=-0.1 must be in \[0, 1\]"):
+            batch_augment(compose_bc("env=ColorSuite", "train.word_dropout=-0.1"))
+
     def test_train_steps_default_to_the_tasks_recipe(self):
         from crl.envs import get_task
         from crl.pipeline import train_config
