@@ -85,7 +85,7 @@ def separation(model: CompressorVLA, train: list[tuple[int, str]], vectors: torc
     return {"cos_across_tasks": cos, "token_scale": float(norms.mean() / rows.mean())}
 
 
-def readout_probe(model: CompressorVLA, names: list[str], steps: int = 2000, lr: float = 0.05) -> dict:
+def readout_probe(model: CompressorVLA, names: list[str], steps: int = 2000, lr: float = 0.05, synonyms: bool = False) -> dict:
     """Does a colour readout fitted on the training phrasings carry over to held-out words?
 
     The policy has to learn which cube a phrasing names from the training phrasings alone; the simplest such
@@ -94,9 +94,13 @@ def readout_probe(model: CompressorVLA, names: list[str], steps: int = 2000, lr:
     Scored on each kind of held-out phrasing (one per task) and on the first training phrasing with an
     unseen colour word: the held-out synonym (``COLOR_SYNONYMS``) and each training-only one
     (``COLOR_TRAIN_SYNONYMS``, never trained on here). ``names``: colour-suite tasks naming one colour each
-    (the pick tasks). Chance 1 / len(names)."""
+    (the pick tasks). ``synonyms``: the fit also sees every training phrasing with each training-only synonym
+    (what ``train.synonym_share`` adds), and is then scored on the held-out words only. Chance 1 / len(names)."""
     encoder, tasks = model.text_encoder, [get_task(name) for name in names]
+    colours = [color_tasks()[name][0] for name in names]
     train = [(i, text) for i, t in enumerate(tasks) for text in t.phrasings("train")]
+    if synonyms:
+        train += [(i, text.replace(colours[i], w)) for i, text in list(train) for w in COLOR_TRAIN_SYNONYMS[colours[i]]]
     model.fit_instruction_standardisation([text for _, text in train])
 
     def features(texts: list[str]) -> torch.Tensor:
@@ -117,13 +121,13 @@ def readout_probe(model: CompressorVLA, names: list[str], steps: int = 2000, lr:
         with torch.no_grad():
             return ((features([text for _, text in rows]) @ weight).argmax(-1) == torch.tensor([i for i, _ in rows])).tolist()
 
-    colours = [color_tasks()[name][0] for name in names]
     first = [t.phrasings("train")[0] for t in tasks]
     sets = {f"held-out phrasing {k + 1}": [(i, t.phrasings("heldout")[k]) for i, t in enumerate(tasks)]
             for k in range(len(tasks[0].phrasings("heldout")))}
     sets["held-out synonym in a training phrasing"] = [(i, first[i].replace(c, COLOR_SYNONYMS[c])) for i, c in enumerate(colours)]
-    sets["training-only synonym in a training phrasing"] = [(i, first[i].replace(c, w)) for i, c in enumerate(colours)
-                                                             for w in COLOR_TRAIN_SYNONYMS[c]]
+    if not synonyms:
+        sets["training-only synonym in a training phrasing"] = [(i, first[i].replace(c, w)) for i, c in enumerate(colours)
+                                                                 for w in COLOR_TRAIN_SYNONYMS[c]]
     results = {name: correct(rows) for name, rows in sets.items()}
     return {"final_loss": float(loss), "texts": {name: [text for _, text in rows] for name, rows in sets.items()},
             "correct": results, "accuracy": {name: sum(r) / len(r) for name, r in results.items()}}
@@ -157,7 +161,9 @@ def main() -> None:
         fitted.fit_instruction_standardisation([t for _, t in train])  # what the trainer does with a dataset's instructions
         encoders[f"{name} (standardised, projector at init)"] = (fitted, False)
         picks = CompressorVLA(PolicyConfig(text_encoder={"pretrained": name}))  # standardised on the pick tasks' phrasings
-        colour_rows.append({"encoder": name, **readout_probe(picks, pick_tasks)})
+        colour_rows.append({"encoder": name, "fit": "training phrasings", **readout_probe(picks, pick_tasks)})
+        colour_rows.append({"encoder": name, "fit": "+ training-only synonyms",
+                            **readout_probe(picks, pick_tasks, synonyms=True)})
     for path in args.checkpoint:
         encoders[f"trained: {path}"] = (CompressorVLA.from_pretrained(resolve_policy_dir(path)), False)
 
@@ -176,10 +182,9 @@ def main() -> None:
     missed = {r["encoder"]: [held[j][1] for j, ok in enumerate(r["per_paraphrase_correct"]) if not ok] for r in rows}
 
     print(f"\ncolour readout fitted on the pick tasks' training phrasings, top-1 on unseen phrasings (chance {1 / len(pick_tasks):.0%})")
-    names = list(colour_rows[0]["accuracy"])
     for r in colour_rows:
-        print(f"  {r['encoder']} (fit loss {r['final_loss']:.3f})")
-        for name in names:
+        print(f"  {r['encoder']}, fitted on the {r['fit']} (fit loss {r['final_loss']:.3f})")
+        for name in r["accuracy"]:
             wrong = [t for t, ok in zip(r["texts"][name], r["correct"][name]) if not ok]
             print(f"    {name:<46} {r['accuracy'][name]:5.0%}" + (f"  missed: {'; '.join(wrong)}" if wrong else ""))
     write_text_atomic(args.output, json.dumps({"suite": args.suite, "heldout": [t for _, t in held], "rows": rows,
