@@ -17,8 +17,10 @@ transformers' ``AutoModel`` as ``crl_static_embedding``) goes through the same p
 ``l2_supercat_256`` (token embeddings distilled from LLaMA-2-family models and trained for sentence
 similarity, 32,000 x 256) is one: ``text_encoder.pretrained=wordllama-l2-256`` converts the weights
 and tokenizer the ``wordllama`` wheel ships into a model directory once (:func:`wordllama_model_dir`).
-Unlike MiniLM's contextual features it places the suite's held-out colour synonyms (crimson, emerald,
-azure, golden) nearest their own colour (``benchmarks/instruction_embeddings.py``, session 40).
+A colour readout fitted on the pick tasks' training phrasings carries to 3 of the 4 held-out synonym
+phrasings through it against 1 of 4 through MiniLM (``benchmarks/instruction_embeddings.py``), yet a
+policy trained on it followed the held-out phrasings less than MiniLM's (35% against 48%, session 40):
+context-free vectors leave it keyed on the training phrasings' exact words.
 """
 
 from __future__ import annotations
