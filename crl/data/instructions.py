@@ -8,7 +8,10 @@ cube and move it to the goal" 97%, "grab the {colour} block and bring it to the 
 noun changed), "pick up the {synonym} cube and move it to the goal" 42% (the colour word alone
 changed: crimson, emerald, azure, golden). :class:`InstructionSynonyms` trains on several words per
 colour (``crl.envs.tasks.COLOR_TRAIN_SYNONYMS``, disjoint from the held-out ones), so the policy learns
-what the colour words share rather than four tokens.
+what the colour words share rather than four tokens. :class:`WordDropout` drops the other words, so the
+policy cannot key on a training phrasing's exact words (session 40: a static-embedding policy trained
+with ``train.word_dropout=0.3`` followed every phrasing that keeps the palette word as well as the
+training one, 96% first-chunk top-1, against 54-97% without).
 """
 
 from __future__ import annotations
