@@ -129,7 +129,7 @@ def readout_probe(model: CompressorVLA, names: list[str], steps: int = 2000, lr:
         sets["training-only synonym in a training phrasing"] = [(i, first[i].replace(c, w)) for i, c in enumerate(colours)
                                                                  for w in COLOR_TRAIN_SYNONYMS[c]]
     results = {name: correct(rows) for name, rows in sets.items()}
-    return {"final_loss": float(loss), "texts": {name: [text for _, text in rows] for name, rows in sets.items()},
+    return {"final_loss": loss.item(), "texts": {name: [text for _, text in rows] for name, rows in sets.items()},
             "correct": results, "accuracy": {name: sum(r) / len(r) for name, r in results.items()}}
 
 
