@@ -16,11 +16,10 @@ mean-pooled MiniLM features are also shown), and any trained ``--checkpoint`` (w
 actually learnt). This is a property of the embeddings, not a success rate: a policy can still
 ignore a well-placed vector, or act well from a poorly placed one.
 
-Colour words (the suite's held-out gap is its colour synonyms, session 39): for each ``--text-encoder``,
-standardised by the pick tasks' training phrasings as the trainer does, the sentence vector of the
-training phrasing with each colour's held-out synonym (crimson, emerald, azure, golden) and each of the
-training-only synonyms (``COLOR_TRAIN_SYNONYMS``), centred on the four colours' mean: is it nearest
-its own colour? And the colour token itself where the word is one token.
+Colour readout (the suite's held-out gap is its colour synonyms, session 39; :func:`readout_probe`):
+for each ``--text-encoder``, a linear colour readout of the standardised, mean-pooled features fitted
+on the pick tasks' training phrasings (and once more with the training-only synonym rewrites added),
+scored on each held-out phrasing and on unseen colour words in a training phrasing.
 """
 
 from __future__ import annotations
@@ -106,7 +105,7 @@ def readout_probe(model: CompressorVLA, names: list[str], steps: int = 2000, lr:
     def features(texts: list[str]) -> torch.Tensor:
         ids, mask = model.instructions(texts)
         with torch.no_grad():
-            return masked_mean((encoder.features(ids, mask) - encoder.feature_mean) / encoder.feature_std, mask)
+            return masked_mean(encoder.standardised(ids, mask), mask)
 
     x, y = features([text for _, text in train]), torch.tensor([i for i, _ in train])
     weight = torch.zeros(x.shape[1], len(tasks), requires_grad=True)

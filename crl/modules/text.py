@@ -288,6 +288,9 @@ class PretrainedTextEncoder(nn.Module):
             self.model.train(was_training)
         return {r: hidden[i, : len(r)].float().cpu().clone() for i, r in enumerate(rows)}
 
+    def standardised(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The features the projector reads (B, L, Dt): :meth:`features` by the fitted mean and std."""
+        return (self.features(ids, mask) - self.feature_mean) / self.feature_std
+
     def forward(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        features = (self.features(ids, mask) - self.feature_mean) / self.feature_std
-        return self.projector(features.to(self.projector.weight.dtype))  # (B, L, D)
+        return self.projector(self.standardised(ids, mask).to(self.projector.weight.dtype))  # (B, L, D)
