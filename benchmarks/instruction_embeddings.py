@@ -38,6 +38,7 @@ from crl.io import write_text_atomic  # noqa: E402
 from crl.modules.config import PolicyConfig  # noqa: E402
 from crl.modules.language import masked_mean  # noqa: E402
 from crl.modules.vla import CompressorVLA  # noqa: E402
+from crl.modules.text import KNOWN_TEXT_ENCODERS  # noqa: E402
 from crl.pipeline import resolve_policy_dir  # noqa: E402
 
 
@@ -137,7 +138,7 @@ def main() -> None:
     parser.add_argument("--suite", default="ColorSuite")
     parser.add_argument("--checkpoint", type=Path, nargs="*", default=[], help="trained runs or policy directories")
     parser.add_argument("--text-encoder", nargs="+", default=["all-minilm-l6-v2"],
-                        help="one or more: all-minilm-l6-v2, wordllama-l2-256, or a model directory")
+                        help=f"one or more: {', '.join(KNOWN_TEXT_ENCODERS)}, or a model directory")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/instruction_embeddings.json"))
     args = parser.parse_args()
