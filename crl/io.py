@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["write_text_atomic", "replace_directory", "recover_directory", "with_extension"]
+__all__ = ["write_text_atomic", "replace_directory", "staged_directory", "recover_directory", "with_extension"]
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
@@ -53,6 +56,22 @@ def replace_directory(staging: str | os.PathLike, final: str | os.PathLike) -> P
     for leftover in _old_copies(final):  # from runs that crashed after their first rename
         shutil.rmtree(leftover, ignore_errors=True)
     return final
+
+
+@contextlib.contextmanager
+def staged_directory(final: str | os.PathLike) -> Iterator[Path]:
+    """A fresh staging directory beside ``final`` (hidden, same file system) to write into; when the
+    block ends it becomes ``final`` through :func:`replace_directory`, and if the block raises it is
+    removed and ``final`` is left as it was."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=final.parent))
+    try:
+        yield staging
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    replace_directory(staging, final)
 
 
 def recover_directory(final: str | os.PathLike) -> bool:

@@ -1,8 +1,11 @@
-"""crl.io: results file names keep their dots; atomic writes leave no temporary file."""
+"""crl.io: results file names keep their dots; atomic writes leave no temporary file; a staged directory
+replaces the old one only when complete."""
 
 from pathlib import Path
 
-from crl.io import with_extension, write_text_atomic
+import pytest
+
+from crl.io import staged_directory, with_extension, write_text_atomic
 
 
 def test_a_results_stem_keeps_its_dots():
@@ -18,3 +21,18 @@ def test_a_stem_given_with_its_extension_is_not_doubled():
 def test_an_atomic_write_leaves_only_the_file(tmp_path):
     path = write_text_atomic(tmp_path / "a" / "r.json", "{}")
     assert path.read_text() == "{}" and [p.name for p in path.parent.iterdir()] == ["r.json"]
+
+
+def test_a_staged_directory_replaces_the_old_one_only_when_its_block_completes(tmp_path):
+    final = tmp_path / "cache" / "model"
+    with staged_directory(final) as staging:
+        (staging / "weights").write_text("old")
+    with pytest.raises(RuntimeError, match="cut off"):
+        with staged_directory(final) as staging:
+            (staging / "weights").write_text("new")
+            raise RuntimeError("cut off")
+    assert (final / "weights").read_text() == "old"  # the failed write left the old copy as it was
+    assert [p.name for p in final.parent.iterdir()] == ["model"]  # and no staging directory behind
+    with staged_directory(final) as staging:
+        (staging / "weights").write_text("new")
+    assert (final / "weights").read_text() == "new" and [p.name for p in final.parent.iterdir()] == ["model"]

@@ -19,14 +19,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Sequence
 
 import torch
 from torch import nn
 
-from crl.io import replace_directory
+from crl.io import staged_directory
 from crl.modules.compressor import MLPProjector
 from crl.modules.config import PolicyConfig
 from crl.modules.heads import L1RegressionActionHead, ProprioProjector
@@ -248,17 +247,15 @@ class CompressorVLA(nn.Module):
         all but the weights, which the caller writes as ``model.dcp/`` (sharded, :func:`crl.distributed.save_sharded`)."""
         from safetensors.torch import save_file
 
-        directory = Path(directory)
-        directory.parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
-        (staging / CONFIG_FILE).write_text(json.dumps(self.config.to_dict(), indent=2))
-        if weights:
-            state = {k: v.detach().contiguous() for k, v in (state_dict if state_dict is not None else self.state_dict()).items()}
-            save_file(state, str(staging / WEIGHTS_FILE))
-        self.tokenizer.save_pretrained(str(staging / TOKENIZER_DIR))
-        if self.text_encoder is not None:
-            self.instructions.tokenizer.save_pretrained(str(staging / TEXT_TOKENIZER_DIR))
-        return replace_directory(staging, directory)
+        with staged_directory(directory) as staging:
+            (staging / CONFIG_FILE).write_text(json.dumps(self.config.to_dict(), indent=2))
+            if weights:
+                state = {k: v.detach().contiguous() for k, v in (state_dict if state_dict is not None else self.state_dict()).items()}
+                save_file(state, str(staging / WEIGHTS_FILE))
+            self.tokenizer.save_pretrained(str(staging / TOKENIZER_DIR))
+            if self.text_encoder is not None:
+                self.instructions.tokenizer.save_pretrained(str(staging / TEXT_TOKENIZER_DIR))
+        return Path(directory)
 
     @classmethod
     def from_pretrained(cls, directory: str | os.PathLike, *, load_weights: bool = True) -> CompressorVLA:

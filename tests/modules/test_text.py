@@ -371,7 +371,7 @@ class TestMPNet:
     def test_a_colour_readout_carries_to_every_held_out_synonym(self):
         # the reason to offer it (session 41): fitted on the pick tasks' training phrasings only, a linear colour
         # readout of its standardised features names the colour of all four held-out synonyms in a training phrasing
-        # (MiniLM: 1 of 4 through the held-out phrasing, azure read as green; WordLlama misses emerald)
+        # (MiniLM and WordLlama: 3 of 4, missing azure and emerald respectively)
         from crl.envs.tasks import COLORS
         from crl.modules.vla import CompressorVLA
         from tests.conftest import load_benchmark
