@@ -35,7 +35,7 @@ from crl.modules.policy import CompressorVLAPolicy
 from crl.modules.vla import SHARDED_WEIGHTS_DIR, CompressorVLA
 from crl.objectives import ChunkBCLoss
 
-__all__ = ["TrainConfig", "BCTrainer", "paper_schedule", "parameter_groups", "random_shift", "write_history_csv", "plot_history"]
+__all__ = ["TrainConfig", "BCTrainer", "paper_schedule", "parameter_groups", "module_grad_norms", "instruction_effect", "random_shift", "write_history_csv", "plot_history"]
 
 LAST, TRAINER_STATE, KEPT_DIR = "last", "trainer.pt", "steps"
 SHARDED_OPTIMIZER_DIR = "optimizer.dcp"  # train.checkpoint_format=sharded: the optimizer state as DCP shards
@@ -153,6 +153,59 @@ def parameter_groups(model: torch.nn.Module, *, lr: float, weight_decay: float, 
     rates = {"decay": lr, "no_decay": lr, "backbone_decay": backbone_lr, "backbone_no_decay": backbone_lr}
     return [{"name": name, "params": params, "lr": rates[name], "weight_decay": 0.0 if name.endswith("no_decay") else weight_decay}
             for name, params in groups.items() if params]
+
+
+def module_grad_norms(model: torch.nn.Module) -> dict[str, float]:
+    """The gradient's L2 norm per module: the policy's top-level modules, the compressor's one level
+    down (``compressor.stc``, ``compressor.src``), each parameter in one entry; parameters without
+    a gradient are left out. Read the share of each path in the update (a plateaued path's norm
+    stays near zero while the others' do not).
+
+    Example:
+        >>> sorted(module_grad_norms(policy.model))  # after a backward pass
+        ['action_head', 'action_queries', 'compressor.src', 'compressor.stc', 'language_model', ...]
+    """
+    squares: dict[str, torch.Tensor] = {}
+    for name, param in model.named_parameters():
+        if param.grad is None:
+            continue
+        parts = name.split(".")
+        module = ".".join(parts[:2]) if parts[0] == "compressor" and len(parts) > 2 else parts[0]
+        squares[module] = squares.get(module, 0.0) + param.grad.detach().float().pow(2).sum()
+    return {module: float(total.sqrt()) for module, total in squares.items()}
+
+
+@torch.no_grad()
+def instruction_effect(policy: CompressorVLAPolicy, batch: TensorDictBase, rows: int = 16) -> float | None:
+    """How much the predicted chunk depends on the words: the mean absolute change of the normalised
+    chunk when each of the first ``rows`` rows of ``batch`` gets the next row's instruction instead of
+    its own (rows whose texts differ; action-standard-deviation units). About 0: the policy ignores the
+    instruction, the plateau of a multi-instruction dataset where a policy fits the rows without the
+    words; ``None`` where no two rows' texts differ or the rows are not the policy's input (token rows).
+
+    Example:
+        >>> instruction_effect(policy, batch)  # a colour-suite batch: ~0.003 stuck, ~0.6 following (session 42)
+    """
+    if keys.INSTRUCTION_KEY not in batch.keys() or any(key not in batch.keys(True) for key in policy.in_keys):
+        return None
+    sample = batch[: min(rows, batch.shape[0])]
+    words = sample.get_non_tensor(keys.INSTRUCTION_KEY)  # one string for every row, or one per row
+    texts = [words] * sample.shape[0] if isinstance(words, str) else list(words)
+    others = texts[1:] + texts[:1]
+    differ = torch.tensor([a != b for a, b in zip(texts, others)])
+    if not differ.any():
+        return None
+    was_training = policy.training
+    policy.eval()
+    try:
+        own = policy(sample.select(*policy.in_keys).copy()).get(keys.ACTION_CHUNK_NORMALIZED_KEY)
+        swapped = sample.select(*policy.in_keys).copy()
+        swapped.set(keys.INSTRUCTION_KEY, NonTensorStack.from_list(others))
+        theirs = policy(swapped).get(keys.ACTION_CHUNK_NORMALIZED_KEY)
+    finally:
+        policy.train(was_training)
+    change = (own - theirs).abs().flatten(1).mean(1)  # per row
+    return float(change[differ.to(change.device)].mean())
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -289,6 +342,9 @@ class BCTrainer:
         self.checkpoint_extras = None
         self.step = 0
         self.history: list[dict] = []
+        self._grad_norms: list[float] = []  # each step's global norm before clipping, since the last log row
+        self._module_grad_norms: dict[str, float] = {}  # per module, at the step of a log row
+        self._instruction_effect: float | None = None  # at the step of a log row (instruction_effect)
         self.generator = torch.Generator().manual_seed(seed)
 
     def _demo_sampler(self, dataset: DemoDataset):
@@ -459,7 +515,11 @@ class BCTrainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         params = [p for group in self.optimizer.param_groups for p in group["params"]]
-        torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
+        self._grad_norms.append(float(torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)))  # before clipping
+        if (self.step + 1) % self.cfg.log_every == 0:
+            if not self.fsdp:  # a shard's norm is not its module's
+                self._module_grad_norms = module_grad_norms(self.policy.model)
+            self._instruction_effect = instruction_effect(self.policy, batch)  # every rank: fsdp gathers in forward
         self.optimizer.step()
         self.scheduler.step()
         if self.ema is not None:
@@ -537,9 +597,15 @@ class BCTrainer:
                 if main and self.step % self.cfg.log_every == 0:
                     elapsed = time.perf_counter() - tick
                     row = {"step": self.step, "loss_bc": sum(losses) / len(losses),
-                           "lr": self.scheduler.get_last_lr()[0], "steps_per_s": len(losses) / elapsed}
+                           "lr": self.scheduler.get_last_lr()[0], "steps_per_s": len(losses) / elapsed,
+                           "grad_norm": sum(self._grad_norms) / len(self._grad_norms),
+                           **{f"grad_norm.{name}": value for name, value in self._module_grad_norms.items()}}
+                    if self._instruction_effect is not None:
+                        row["instruction_effect"] = self._instruction_effect
                     self.log(row)
-                    bar.set_postfix(loss=f"{row['loss_bc']:.4f}")
+                    self._grad_norms, self._module_grad_norms = [], {}
+                    bar.set_postfix(loss=f"{row['loss_bc']:.4f}", **({"instr": f"{row['instruction_effect']:.3f}"}
+                                                                     if "instruction_effect" in row else {}))
                     losses, tick = [], time.perf_counter()
                 evaluates = self.cfg.eval_episodes and (self.step % self.cfg.eval_every == 0 or self.step == self.cfg.steps)
                 policy = self.evaluation_policy() if evaluates and (main or self.fsdp) else None  # fsdp: every rank gathers

@@ -10,7 +10,7 @@ from crl.data.dataset import load_demo_dataset
 from crl.envs import get_task
 from crl.modules import CompressorVLAPolicy
 from crl.modules.factory import load_config_group, policy_from_config
-from crl.trainer import BCTrainer, TrainConfig, paper_schedule, random_shift
+from crl.trainer import BCTrainer, TrainConfig, instruction_effect, module_grad_norms, paper_schedule, random_shift
 
 
 def make_trainer(cache, run_dir, *, compressor=None, task="PickCube", device="cpu", **cfg):
@@ -28,6 +28,43 @@ class TestBCTrainer:
         trainer = make_trainer(smoke_cache, tmp_path, batch_size=32, random_shift=0, lr=1e-3, steps=150)
         losses = [trainer.train_step() for _ in range(120)]
         assert sum(losses[-10:]) / 10 < 0.6 * sum(losses[:10]) / 10, losses[::5]
+
+    def test_log_rows_carry_the_gradient_norm_before_clipping_and_per_module(self, smoke_cache, tmp_path):
+        trainer = make_trainer(smoke_cache, tmp_path, steps=4, log_every=2, grad_clip=1e-4)
+        trainer.run(save_at_end=False)
+        rows = [row for row in trainer.history if "loss_bc" in row]
+        assert [row["step"] for row in rows] == [2, 4]
+        for row in rows:
+            assert row["grad_norm"] > 1e-3  # the norm clipping scaled down, not the clipped 1e-4
+            modules = {name.removeprefix("grad_norm."): value for name, value in row.items() if name.startswith("grad_norm.")}
+            assert {"compressor.stc", "compressor.src", "language_model", "vision_tower", "action_head"} <= set(modules)
+            assert all(value > 0 for value in modules.values()), modules
+        # one backward: the modules' norms make up the global one, every trainable parameter counted once
+        batch = trainer.buffer.sample()
+        batch.set_non_tensor(keys.INSTRUCTION_KEY, trainer.dataset.instruction)
+        trainer.optimizer.zero_grad()
+        trainer.loss(batch)["loss_bc"].backward()
+        params = [p for group in trainer.optimizer.param_groups for p in group["params"]]
+        total = float(torch.nn.utils.clip_grad_norm_(params, float("inf")))
+        parts = module_grad_norms(trainer.policy.model)
+        assert sum(v**2 for v in parts.values()) ** 0.5 == pytest.approx(total, rel=1e-4)
+
+    def test_instruction_effect_is_the_chunk_change_under_another_rows_words(self, smoke_cache, tmp_path):
+        from tensordict import NonTensorStack
+
+        trainer = make_trainer(smoke_cache, tmp_path)
+        batch = trainer.buffer.sample()
+        batch.set_non_tensor(keys.INSTRUCTION_KEY, trainer.dataset.instruction)
+        assert instruction_effect(trainer.policy, batch) is None  # one instruction: nothing to compare
+        texts = ["pick up the red cube", "pick up the blue cube"] * (batch.shape[0] // 2)
+        batch.set(keys.INSTRUCTION_KEY, NonTensorStack.from_list(texts))
+        effect = instruction_effect(trainer.policy, batch)
+        assert effect is not None and effect > 0  # a random policy's chunk moves with the words
+        assert trainer.policy.training  # the measure leaves the mode it found
+        # a batch without frames (visual-token rows) is not the policy's input: no measure
+        assert instruction_effect(trainer.policy, batch.exclude(*trainer.policy.in_keys[:1])) is None
+        trainer.run(save_at_end=False)
+        assert all("instruction_effect" not in row for row in trainer.history)  # one-instruction rows log none
 
     def test_each_row_reaches_the_policy_with_its_own_instruction(self, smoke_cache, tmp_path):
         """Rows carry an instruction id; the trainer hands the policy each row's text (the suite's need)."""
