@@ -3,3 +3,4 @@ variant: stc_src
 k: 16
 w: 2
 num_heads: 8
+hint_init: random  # SRC's additive hint at initialisation: random (the layers' default) or zero (starts unguided, as FiLM does)

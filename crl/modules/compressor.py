@@ -123,23 +123,36 @@ class SpatialRefinementCompressor(nn.Module):
         window: w; must divide the patch grid.
         num_heads: attention heads (must divide ``dim``).
         guidance: ``"add"``, ``"film"`` or ``None``.
+        hint_init: ``"random"`` (the layers' default initialisation) or ``"zero"``: MLP_SRC's last layer
+            zero-initialised, so the hint starts at 0 and the windows' queries at the unguided
+            ``q_raw`` (as FiLM starts as the identity); ``"add"`` guidance only.
 
     Shapes: ``x`` (B, H*W, D) on an H x W grid -> ``Z_L`` (B, (H/w)*(W/w), D) in row-major window
     order, attention (B, (H/w)*(W/w), w*w).
     """
 
     GUIDANCE = ("add", "film", None)
+    HINT_INIT = ("random", "zero")
 
-    def __init__(self, dim: int, lang_dim: int, window: int = 2, num_heads: int = 8, guidance: str | None = "add"):
+    def __init__(self, dim: int, lang_dim: int, window: int = 2, num_heads: int = 8, guidance: str | None = "add",
+                 hint_init: str = "random"):
         super().__init__()
         if guidance not in self.GUIDANCE:
             raise ValueError(f"SRC guidance={guidance!r}; expected one of {self.GUIDANCE}")
+        if hint_init not in self.HINT_INIT:
+            raise ValueError(f"SRC hint_init={hint_init!r}; expected one of {self.HINT_INIT}")
+        if hint_init == "zero" and guidance != "add":
+            raise ValueError(f"SRC hint_init='zero' starts the additive hint at 0; with guidance={guidance!r} there is none "
+                             "(FiLM already starts as the identity)")
         if window < 1:
             raise ValueError(f"window size w={window} must be >= 1")
         _check_heads(dim, num_heads)
         self.window, self.guidance = window, guidance
         if guidance is not None:
             self.lang_mlp = _language_mlp(lang_dim, dim)  # MLP_SRC
+            if hint_init == "zero":
+                nn.init.zeros_(self.lang_mlp[-1].weight)
+                nn.init.zeros_(self.lang_mlp[-1].bias)
         if guidance == "film":
             self.film = FiLM(dim, dim, 1)
         self.norm_kv = nn.LayerNorm(dim)

@@ -28,9 +28,12 @@ class CompressorConfig:
     k: int = 16
     w: int = 2
     num_heads: int = 8
+    hint_init: str = "random"  # SRC's additive hint: "random" (default layer init) or "zero" (starts unguided, as FiLM)
 
     def __post_init__(self):
         get_variant(self.variant)  # an unknown name, listing the registered ones
+        if self.hint_init not in ("random", "zero"):
+            raise ValueError(f"compressor.hint_init={self.hint_init!r}; expected 'random' or 'zero'")
         if self.k < 1:
             raise ValueError(f"compressor.k={self.k} must be >= 1")
         if self.w < 1:

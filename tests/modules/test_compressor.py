@@ -68,6 +68,33 @@ class TestSpatialRefinementCompressor:
         with pytest.raises(ValueError, match="window size w=3 must divide the patch grid 8x8"):
             src(visual(), GRID, torch.randn(2, LANG))
 
+    def test_a_zero_hint_starts_unguided_and_learns(self):
+        torch.manual_seed(0)
+        x, grid = visual(), GRID
+        src = SpatialRefinementCompressor(D, LANG, window=2, num_heads=4, hint_init="zero")
+        red, blue = torch.randn(2, LANG), torch.randn(2, LANG)
+        assert torch.equal(src(x, grid, red)[0], src(x, grid, blue)[0])  # q = q_raw: the words change nothing yet
+        torch.manual_seed(0)
+        default = SpatialRefinementCompressor(D, LANG, window=2, num_heads=4)
+        assert not torch.allclose(default(x, grid, red)[0], default(x, grid, blue)[0])  # the default init's hint does
+        src(x, grid, red)[0].pow(2).sum().backward()
+        assert src.lang_mlp[-1].weight.grad.abs().sum() > 0  # the hint's first gradient is not zero
+
+    def test_zero_hint_init_needs_additive_guidance(self):
+        with pytest.raises(ValueError, match="hint_init='zero'.*guidance='film'"):
+            SpatialRefinementCompressor(D, LANG, guidance="film", hint_init="zero")
+        with pytest.raises(ValueError, match="hint_init='small'"):
+            SpatialRefinementCompressor(D, LANG, hint_init="small")
+        with pytest.raises(ValueError, match="compressor.hint_init='small'"):
+            CompressorConfig(hint_init="small")
+
+    @pytest.mark.parametrize("variant", ["stc_src", "src_only"])
+    def test_the_config_reaches_the_variants_src(self, variant):
+        module = CompressorConfig(variant=variant, hint_init="zero").spec.build(D, LANG, CompressorConfig(variant=variant, hint_init="zero"))
+        assert not module.src.lang_mlp[-1].weight.any()
+        module = CompressorConfig(variant=variant).spec.build(D, LANG, CompressorConfig(variant=variant))
+        assert module.src.lang_mlp[-1].weight.any()
+
     def test_bad_guidance(self):
         with pytest.raises(ValueError, match="guidance='concat'"):
             SpatialRefinementCompressor(D, LANG, guidance="concat")
