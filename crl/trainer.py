@@ -636,7 +636,8 @@ def write_history_csv(history: list[dict], path: Path) -> None:
 
 
 def plot_history(history: list[dict], path: Path) -> None:
-    """The training curve: loss and evaluation success against steps, as a PNG."""
+    """The training curve: loss and evaluation success against steps, as a PNG (and the
+    instruction effect, where the rows have several instructions)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -649,12 +650,18 @@ def plot_history(history: list[dict], path: Path) -> None:
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
     ax.set_yscale("log")
+    effect = [(r["step"], r["instruction_effect"]) for r in history if "instruction_effect" in r]
+    if effect:
+        ax.plot(*zip(*effect), label="instruction effect (chunk change, std units)", color="tab:orange")
     evals = [(r["step"], r["eval_success"]) for r in history if "eval_success" in r]
     if evals:
         ax2 = ax.twinx()
         ax2.plot(*zip(*evals), "o-", label="closed-loop success", color="tab:green")
         ax2.set_ylabel("success rate")
         ax2.set_ylim(-0.02, 1.02)
+    if effect:
+        ax.set_ylabel("loss; instruction effect")
+        ax.legend(loc="lower left", fontsize=8)
     ax.set_title("behaviour cloning")
     fig.tight_layout()
     tmp = path.with_suffix(".tmp.png")
