@@ -77,11 +77,15 @@ class SemanticTaskCompressor(nn.Module):
         num_queries: k.
         num_heads: attention heads (must divide ``dim``).
         guided: FiLM the queries with the instruction; ``False`` is the paper's "No Guidance".
+        query_norm: LayerNorm the (modulated) queries as the keys are (Perceiver's and Q-Former's
+            latents are); without it their small initial scale leaves the attention uniform at
+            initialisation (entropy at its maximum), so it starts blind to which token holds what.
 
     Shapes: ``x`` (B, N, D), ``lang`` (B, lang_dim) -> ``Z_G`` (B, k, D), attention (B, k, N).
     """
 
-    def __init__(self, dim: int, lang_dim: int, num_queries: int = 16, num_heads: int = 8, guided: bool = True):
+    def __init__(self, dim: int, lang_dim: int, num_queries: int = 16, num_heads: int = 8, guided: bool = True,
+                 query_norm: bool = False):
         super().__init__()
         if num_queries < 1:
             raise ValueError(f"num_queries k={num_queries} must be >= 1")
@@ -91,6 +95,7 @@ class SemanticTaskCompressor(nn.Module):
         if guided:
             self.lang_mlp = _language_mlp(lang_dim, dim)  # MLP_STC
             self.film = FiLM(dim, dim, num_queries)  # MLP_FiLM
+        self.norm_q = nn.LayerNorm(dim) if query_norm else nn.Identity()
         self.norm_kv = nn.LayerNorm(dim)
         self.attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
 
@@ -101,7 +106,7 @@ class SemanticTaskCompressor(nn.Module):
                 raise ValueError("a guided SemanticTaskCompressor needs the pooled instruction embedding")
             queries = self.film(queries, self.lang_mlp(lang))  # Q_con
         kv = self.norm_kv(x)
-        z, weights = self.attn(queries, kv, kv, need_weights=need_weights)  # (B, k, D), (B, k, N)
+        z, weights = self.attn(self.norm_q(queries), kv, kv, need_weights=need_weights)  # (B, k, D), (B, k, N)
         return z, weights
 
 
@@ -126,6 +131,8 @@ class SpatialRefinementCompressor(nn.Module):
         hint_init: ``"random"`` (the layers' default initialisation) or ``"zero"``: MLP_SRC's last layer
             zero-initialised, so the hint starts at 0 and the windows' queries at the unguided
             ``q_raw`` (as FiLM starts as the identity); ``"add"`` guidance only.
+        query_norm: LayerNorm each window's guided query as its keys are (see
+            :class:`SemanticTaskCompressor`).
 
     Shapes: ``x`` (B, H*W, D) on an H x W grid -> ``Z_L`` (B, (H/w)*(W/w), D) in row-major window
     order, attention (B, (H/w)*(W/w), w*w).
@@ -135,7 +142,7 @@ class SpatialRefinementCompressor(nn.Module):
     HINT_INIT = ("random", "zero")
 
     def __init__(self, dim: int, lang_dim: int, window: int = 2, num_heads: int = 8, guidance: str | None = "add",
-                 hint_init: str = "random"):
+                 hint_init: str = "random", query_norm: bool = False):
         super().__init__()
         if guidance not in self.GUIDANCE:
             raise ValueError(f"SRC guidance={guidance!r}; expected one of {self.GUIDANCE}")
@@ -155,6 +162,7 @@ class SpatialRefinementCompressor(nn.Module):
                 nn.init.zeros_(self.lang_mlp[-1].bias)
         if guidance == "film":
             self.film = FiLM(dim, dim, 1)
+        self.norm_q = nn.LayerNorm(dim) if query_norm else nn.Identity()
         self.norm_kv = nn.LayerNorm(dim)
         self.attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
 
@@ -174,7 +182,7 @@ class SpatialRefinementCompressor(nn.Module):
             hint = self.lang_mlp(lang).repeat_interleave(gh * gw, dim=0)  # E'_L per window: (B*gh*gw, D)
             q = q + hint[:, None] if self.guidance == "add" else self.film(q, hint)
         kv = self.norm_kv(windows)
-        z, weights = self.attn(q, kv, kv, need_weights=need_weights)  # (B*gh*gw, 1, D), (B*gh*gw, 1, w*w)
+        z, weights = self.attn(self.norm_q(q), kv, kv, need_weights=need_weights)  # (B*gh*gw, 1, D), (B*gh*gw, 1, w*w)
         z = z.view(batch, gh * gw, dim)
         if weights is not None:
             weights = weights.view(batch, gh * gw, w * w)

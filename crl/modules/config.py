@@ -29,6 +29,7 @@ class CompressorConfig:
     w: int = 2
     num_heads: int = 8
     hint_init: str = "random"  # SRC's additive hint: "random" (default layer init) or "zero" (starts unguided, as FiLM)
+    query_norm: bool = False  # LayerNorm STC's and SRC's queries as their keys are (attention not uniform at init)
 
     def __post_init__(self):
         get_variant(self.variant)  # an unknown name, listing the registered ones

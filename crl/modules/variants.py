@@ -91,9 +91,9 @@ def _compressor(stc_guided: bool | None, src_guidance: str | None | bool):
     """A builder of STC (``stc_guided``: FiLM by the instruction or not; ``None``: no STC) and SRC
     (``src_guidance``: ``"add"``, ``"film"``, ``None`` unguided; ``False``: no SRC)."""
     def build(dim: int, lang_dim: int, cfg: CompressorConfig) -> nn.Module:
-        stc = SemanticTaskCompressor(dim, lang_dim, cfg.k, cfg.num_heads, stc_guided) if stc_guided is not None else None
+        stc = SemanticTaskCompressor(dim, lang_dim, cfg.k, cfg.num_heads, stc_guided, cfg.query_norm) if stc_guided is not None else None
         src = SpatialRefinementCompressor(dim, lang_dim, cfg.w, cfg.num_heads, src_guidance,
-                                          cfg.hint_init if src_guidance == "add" else "random") if src_guidance is not False else None
+                                          cfg.hint_init if src_guidance == "add" else "random", cfg.query_norm) if src_guidance is not False else None
         return TokenCompressor(stc, src)
     return build
 

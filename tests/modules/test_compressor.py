@@ -100,6 +100,34 @@ class TestSpatialRefinementCompressor:
             SpatialRefinementCompressor(D, LANG, guidance="concat")
 
 
+class TestQueryNorm:
+    @staticmethod
+    def entropy(weights):
+        return -(weights * weights.clamp_min(1e-12).log()).sum(-1).mean().item()
+
+    def test_normalised_queries_make_the_initial_attention_depend_on_the_tokens(self):
+        x = visual(4) * 3  # distinct tokens: attention can tell them apart
+        torch.manual_seed(0)
+        plain = SemanticTaskCompressor(D, LANG, num_queries=4, num_heads=4)
+        torch.manual_seed(0)
+        normed = SemanticTaskCompressor(D, LANG, num_queries=4, num_heads=4, query_norm=True)
+        lang = torch.randn(4, LANG)
+        uniform = torch.log(torch.tensor(float(x.shape[1]))).item()
+        h_plain, h_normed = self.entropy(plain(x, lang, True)[1]), self.entropy(normed(x, lang, True)[1])
+        # the unnormalised queries' scale (~D^-1/2 per entry) leaves the maps all but uniform; unit-scale
+        # queries move them an order of magnitude further from it (still soft: the projections are small too)
+        assert uniform - h_normed > 10 * (uniform - h_plain), (h_plain, h_normed, uniform)
+
+    def test_off_by_default_and_saved_policies_keep_their_weights(self):
+        for module in (SemanticTaskCompressor(D, LANG), SpatialRefinementCompressor(D, LANG)):
+            assert not any("norm_q" in name for name in module.state_dict())  # an old checkpoint loads unchanged
+        src = SpatialRefinementCompressor(D, LANG, num_heads=4, query_norm=True)
+        assert {"norm_q.weight", "norm_q.bias"} <= set(src.state_dict())
+        for variant in ("stc_src", "no_guidance", "src_only"):
+            cfg = CompressorConfig(variant=variant, query_norm=True)
+            assert isinstance(cfg.spec.build(D, LANG, cfg).src.norm_q, torch.nn.LayerNorm)
+
+
 class TestTokenCompressor:
     def test_concat_counts(self):
         comp = TokenCompressor(SemanticTaskCompressor(D, LANG, 16, 4), SpatialRefinementCompressor(D, LANG, 2, 4))
