@@ -63,6 +63,9 @@ OWNED_KEYS = {"env": "--suite", "env.tasks": "--tasks", "compressor": "the rows 
               "logger.backend": "the benchmark (csv)", "eval.instructions": "the benchmark ([train,heldout])",
               "model.text_encoder.pretrained": "--text-encoder"}
 
+#: the compressor keys a row's name fixes (``--set`` may give the others, e.g. ``compressor.query_norm=true``)
+ROW_COMPRESSOR_KEYS = ("compressor.variant", "compressor.k", "compressor.w")
+
 
 def row_name(variant: str, k: int, w: int) -> str:
     return variant if (k, w) == DEFAULT_KW else f"{variant}-k{k}-w{w}"
@@ -281,7 +284,8 @@ def main(argv=None) -> dict:
     quick_keys = {o.split("=")[0] for o in row_overrides(*parse_row(args.variants[0]), args, args.runs)[1]}
     for override in args.set:  # Hydra's last value of a key wins: a shared key would silently replace the row's
         key = override.split("=")[0].lstrip("+~")
-        owner = OWNED_KEYS.get(key) or ("the rows (their variant)" if key.split(".")[0] == "compressor" else None)
+        # a row's variant, k and w are its own; a compressor setting every variant reads (query_norm) is the budget's
+        owner = OWNED_KEYS.get(key) or ("the rows (their variant)" if key in ROW_COMPRESSOR_KEYS else None)
         if owner or key in quick_keys:
             parser.error(f"--set {override}: {key} is set by {owner or '--steps < 500 (a quick look)'}, not by a shared override")
     rows = list(dict.fromkeys([parse_row(v) for v in args.variants] + (list(SWEEP) if args.sweep else [])))  # each row once

@@ -31,6 +31,9 @@ def test_bad_arguments_before_any_work(benchmark, tmp_path, capsys):
     with pytest.raises(SystemExit):
         benchmark.main(["--set", "train.first_steps_share", "--runs", str(tmp_path / "runs")])
     assert "expected KEY=VALUE overrides of the shared budget" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a compressor setting every row reads is the budget's: past the check (to --table-only's)
+        benchmark.main(["--table-only", "--variants", "stc_src", "--set", "compressor.query_norm=true", "--runs", str(tmp_path / "runs")])
+    assert "--table-only: rows ['stc_src'] of budget" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # re-reading a table never trains a row that did not finish
         benchmark.main(["--table-only", "--variants", "stc_src", "none", "--runs", str(tmp_path / "runs")])
     assert "--table-only: rows ['stc_src', 'none'] of budget" in capsys.readouterr().err
