@@ -60,6 +60,8 @@ train:
                          # from train.recolour_from on, after the recolouring; 0: the demos' own words
   word_dropout: 0.0      # the colour suite: each word of a row's instruction but the colour words dropped with this chance
                          # (crl.data.instructions.WordDropout), from train.recolour_from on, after the synonyms; 0: none
+  instruction_check_at: null  # N: at step N warn if instruction_effect (logged where rows hold several instructions) is
+  instruction_check_min: 0.05 # still below this (the last 5 log rows' mean): the policy ignores the words
   keep_every: null       # N: also keep the policy of every N-th step in <checkpoint_dir>/steps/step-<N>/ (to measure a run along its way)
   replan_interval: null  # null: the task's (TaskSpec.replan_interval): whole chunks (8 of 8 beat 4 of 8 on PickCube), 4 on TwoRobotStackCube
   precision: fp32        # or bf16: autocast (the 7B config on a GPU); weights and optimizer state stay fp32

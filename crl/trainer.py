@@ -73,6 +73,8 @@ class TrainConfig:
     recolour_from: int = 0  # the first step whose batches go through ``augment`` (a curriculum: plain rows before it)
     synonym_share: float = 0.0  # the colour suite: this share of rows with their colour words replaced by training synonyms
     word_dropout: float = 0.0  # the colour suite: each word of a row's instruction but its colour words dropped with this chance
+    instruction_check_at: int | None = None  # N: at step N, warn if the logged instruction_effect is still below the next
+    instruction_check_min: float = 0.05  # (mean of the last 5 log rows): the policy ignores the words (a plateau; session 42)
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "log_every", "eval_every", "checkpoint_every"):
@@ -110,6 +112,9 @@ class TrainConfig:
             if not 0 < self.first_steps_until < self.steps:
                 raise ValueError(f"train.first_steps_until={self.first_steps_until} must be in (0, train.steps={self.steps}) "
                                  "(the first step drawn uniformly; null: the share holds throughout)")
+        if self.instruction_check_at is not None and not 0 < self.instruction_check_at <= self.steps:
+            raise ValueError(f"train.instruction_check_at={self.instruction_check_at} must be in (0, train.steps={self.steps}] "
+                             "(or null: no check)")
         if self.keep_every is not None and self.keep_every <= 0:
             raise ValueError(f"train.keep_every={self.keep_every} must be positive (or null: keep only the last checkpoint)")
 
@@ -527,6 +532,23 @@ class BCTrainer:
         self.step += 1
         return self.dist.mean(loss.item())
 
+    def check_instruction_use(self, bar: tqdm) -> bool | None:
+        """``train.instruction_check_at``: is the policy using the words yet? The mean ``instruction_effect``
+        of the last 5 log rows against ``train.instruction_check_min``; a warning when not, and the
+        verdict logged as ``instruction_check`` (1 passed, 0 not). ``None`` where no row measured one."""
+        effects = [row["instruction_effect"] for row in self.history if "instruction_effect" in row][-5:]
+        if not effects:
+            return None
+        mean = sum(effects) / len(effects)
+        passed = mean >= self.cfg.instruction_check_min
+        self.log({"step": self.step, "instruction_check": float(passed)})
+        if not passed:
+            bar.write(f"[crl.train] warning: at step {self.step} the policy still ignores the instruction (instruction_effect "
+                      f"{mean:.3f} over the last {len(effects)} log rows, below train.instruction_check_min="
+                      f"{self.cfg.instruction_check_min}): this run may be on the plateau where the words are never used; "
+                      "see the README (session 42: seeds that never leave it; compressor.query_norm=true)")
+        return passed
+
     def kept_policy_dir(self, step: int) -> Path:
         """Where ``train.keep_every`` keeps the policy of ``step``: ``<run_dir>/steps/step-<step>/``."""
         return self.run_dir / KEPT_DIR / f"step-{step}"
@@ -604,6 +626,8 @@ class BCTrainer:
                         row["instruction_effect"] = self._instruction_effect
                     self.log(row)
                     self._grad_norms, self._module_grad_norms = [], {}
+                    if self.cfg.instruction_check_at is not None and self.step - self.cfg.log_every < self.cfg.instruction_check_at <= self.step:
+                        self.check_instruction_use(bar)
                     bar.set_postfix(loss=f"{row['loss_bc']:.4f}", **({"instr": f"{row['instruction_effect']:.3f}"}
                                                                      if "instruction_effect" in row else {}))
                     losses, tick = [], time.perf_counter()

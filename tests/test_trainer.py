@@ -66,6 +66,25 @@ class TestBCTrainer:
         trainer.run(save_at_end=False)
         assert all("instruction_effect" not in row for row in trainer.history)  # one-instruction rows log none
 
+    def test_instruction_check_warns_while_the_words_are_ignored(self, smoke_cache, tmp_path, capsys):
+        from tqdm import tqdm
+
+        trainer = make_trainer(smoke_cache, tmp_path, steps=30, log_every=10, instruction_check_at=15)
+        bar = tqdm(disable=True)
+        assert trainer.check_instruction_use(bar) is None  # nothing measured: no verdict
+        trainer.history += [{"step": s, "instruction_effect": 0.01} for s in (10, 20)]
+        assert trainer.check_instruction_use(bar) is False
+        assert "still ignores the instruction (instruction_effect 0.010" in capsys.readouterr().out
+        trainer.history += [{"step": s, "instruction_effect": 0.3} for s in (30, 40, 50)]
+        assert trainer.check_instruction_use(bar) is True  # the last five rows' mean, 0.184
+        assert [row["instruction_check"] for row in trainer.history if "instruction_check" in row] == [0.0, 1.0]
+        calls = []
+        trainer.check_instruction_use = lambda bar: calls.append(trainer.step)
+        trainer.run(save_at_end=False)
+        assert calls == [20]  # the first log row at or past step 15
+        with pytest.raises(ValueError, match="instruction_check_at=31 must be in"):
+            TrainConfig(steps=30, instruction_check_at=31)
+
     def test_each_row_reaches_the_policy_with_its_own_instruction(self, smoke_cache, tmp_path):
         """Rows carry an instruction id; the trainer hands the policy each row's text (the suite's need)."""
         from crl.correction import row_instructions
