@@ -189,7 +189,7 @@ def instruction_effect(policy: CompressorVLAPolicy, batch: TensorDictBase, rows:
     words; ``None`` where no two rows' texts differ or the rows are not the policy's input (token rows).
 
     Example:
-        >>> instruction_effect(policy, batch)  # a colour-suite batch: ~0.003 stuck, ~0.6 following (session 42)
+        >>> instruction_effect(policy, batch)  # colour-suite batches (session 42): 0.01-0.03 on the plateau, 0.17-0.57 following
     """
     if keys.INSTRUCTION_KEY not in batch.keys() or any(key not in batch.keys(True) for key in policy.in_keys):
         return None
@@ -520,7 +520,8 @@ class BCTrainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         params = [p for group in self.optimizer.param_groups for p in group["params"]]
-        self._grad_norms.append(float(torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)))  # before clipping
+        norm = torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)  # the norm before clipping
+        self._grad_norms.append(float(norm.full_tensor() if hasattr(norm, "full_tensor") else norm))  # fsdp: a DTensor
         if (self.step + 1) % self.cfg.log_every == 0:
             if not self.fsdp:  # a shard's norm is not its module's
                 self._module_grad_norms = module_grad_norms(self.policy.model)
@@ -545,8 +546,9 @@ class BCTrainer:
         if not passed:
             bar.write(f"[crl.train] warning: at step {self.step} the policy still ignores the instruction (instruction_effect "
                       f"{mean:.3f} over the last {len(effects)} log rows, below train.instruction_check_min="
-                      f"{self.cfg.instruction_check_min}): this run may be on the plateau where the words are never used; "
-                      "see the README (session 42: seeds that never leave it; compressor.query_norm=true)")
+                      f"{self.cfg.instruction_check_min}): this run may be on the plateau where the words are never used "
+                      "(README, session 42: seeds that never leave it, and compressor.query_norm=true with a larger "
+                      "train.first_steps_share taking two of them off)")
         return passed
 
     def kept_policy_dir(self, step: int) -> Path:
