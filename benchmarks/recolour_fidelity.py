@@ -23,7 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from crl.io import with_extension, write_text_atomic  # noqa: E402
+from crl.io import save_figure, with_extension, write_text_atomic  # noqa: E402
 
 #: a simulator pixel that moved by more than this (of 255) is a cube pixel recolouring should have found
 MISSED_GAP = 20
@@ -93,10 +93,7 @@ def save_figure(rows: list[dict], path: Path) -> None:
             ax.set_xticks([]), ax.set_yticks([])
             ax.set_title(f"{title}" + (f" (seed {row['seed']}, step {row['step']})" if title == "frame" else ""), fontsize=6)
     fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(path)
+    save_figure(fig, path, dpi=120)
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from crl.io import write_text_atomic  # noqa: E402
+from crl.io import save_figure, with_extension, write_text_atomic  # noqa: E402
 
 
 def read_curves(run: Path, metrics: list[str]) -> dict[str, list[tuple[int, float]]]:
@@ -80,18 +80,13 @@ def main(argv: list[str] | None = None) -> dict:
         ax.set_yscale("log")
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    png = args.output.with_suffix(".png")
-    tmp = png.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(png)
+    png = save_figure(fig, with_extension(args.output, ".png"))  # a dotted stem (curves-lr0.5) keeps its dots
     table = io.StringIO()
     writer = csv.writer(table)
     writer.writerow(["run", "metric", "step", "value"])
     writer.writerows([label, m, s, f"{v:.6g}"] for label, by in curves.items() for m, c in by.items() for s, v in c)
-    write_text_atomic(args.output.with_suffix(".csv"), table.getvalue())
-    print(f"wrote {png} and {args.output.with_suffix('.csv')}")
+    table_path = write_text_atomic(with_extension(args.output, ".csv"), table.getvalue())
+    print(f"wrote {png} and {table_path}")
     return curves
 
 

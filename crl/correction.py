@@ -63,6 +63,7 @@ from crl.envs import ManiSkillEnv, get_task
 from crl.envs.tasks import get_suite
 from crl.evaluation import format_rates, policy_env_kwargs
 from crl.experts import ExpertLabels, ExpertMixer
+from crl.io import save_figure
 from crl.modules.policy import instruction_list
 from crl.objectives import ChunkBCLoss
 from crl.trainer import BCTrainer, TrainConfig
@@ -594,8 +595,6 @@ def round_curves(evaluated: list[dict]) -> dict[str, list[float]]:
 
 def plot_rounds(rounds: list[dict], path: Path) -> None:
     """Success (solid) and the subgoal rates (dashed) against round and against wall time, as a PNG."""
-    import os
-
     import matplotlib
 
     matplotlib.use("Agg")
@@ -617,7 +616,4 @@ def plot_rounds(rounds: list[dict], path: Path) -> None:
     by_time.set_xlabel("wall time of the correction phase (min)")
     fig.suptitle("DAgger")
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path)

@@ -8,7 +8,6 @@ started with the same ``checkpoint_dir`` resumes from the last one at the saved 
 from __future__ import annotations
 
 import csv
-import os
 import random
 import shutil
 import tempfile
@@ -30,7 +29,7 @@ from crl.distributed import (CHECKPOINT_FORMATS, PRECISIONS, STRATEGIES, Distrib
                              load_full_state_dicts, load_sharded, save_sharded)
 from crl.envs.tasks import is_suite
 from crl.evaluation import EVAL_SEED_BASE, VALIDATION_SEED_BASE, evaluate, evaluate_suite, format_rates, with_task_success
-from crl.io import recover_directory, replace_directory
+from crl.io import recover_directory, replace_directory, save_figure
 from crl.modules.policy import CompressorVLAPolicy
 from crl.modules.vla import SHARDED_WEIGHTS_DIR, CompressorVLA
 from crl.objectives import ChunkBCLoss
@@ -690,8 +689,5 @@ def plot_history(history: list[dict], path: Path) -> None:
         ax.legend(loc="lower left", fontsize=8)
     ax.set_title("behaviour cloning")
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path)
 

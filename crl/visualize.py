@@ -14,6 +14,7 @@ from tensordict import TensorDict
 
 from crl import keys
 from crl.evaluation import EpisodeRecording
+from crl.io import save_figure
 from crl.modules.policy import CompressorVLAPolicy
 
 __all__ = ["wrap_text", "caption_lines", "video_frames", "write_video", "attention_maps", "attention_figure"]
@@ -158,9 +159,4 @@ def attention_figure(policy: CompressorVLAPolicy, frames: dict[str, torch.Tensor
         ax.set_axis_off()
     fig.suptitle(title, fontsize=8)
     fig.tight_layout()
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure(fig, path, dpi=110)

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from crl.io import staged_directory, with_extension, write_text_atomic
+from crl.io import save_figure, staged_directory, with_extension, write_text_atomic
 
 
 def test_a_results_stem_keeps_its_dots():
@@ -36,3 +36,18 @@ def test_a_staged_directory_replaces_the_old_one_only_when_its_block_completes(t
     with staged_directory(final) as staging:
         (staging / "weights").write_text("new")
     assert (final / "weights").read_text() == "new" and [p.name for p in final.parent.iterdir()] == ["model"]
+
+
+def test_a_saved_figure_replaces_the_old_file_whole_and_is_closed(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = tmp_path / "plots" / "curve.png"
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [1, 0])
+    assert save_figure(fig, path) == path
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert [p.name for p in path.parent.iterdir()] == ["curve.png"]  # no temporary file left beside it
+    assert not plt.fignum_exists(fig.number)

@@ -29,8 +29,9 @@ def test_a_stopped_run_and_a_finished_one_are_drawn_from_their_logs(smoke_cache,
     assert (tmp_path / "a.png").stat().st_size > 0
     # finished: history.csv, cut at --until
     write_history_csv(trainer.history, run / "history.csv")
-    curves = benchmark.main(["--run", f"done={run}", "--until", "4", "--output", str(tmp_path / "b")])
+    curves = benchmark.main(["--run", f"done={run}", "--until", "4", "--output", str(tmp_path / "b-lr0.5")])
     assert [step for step, _ in curves["done"]["loss_bc"]] == [2, 4]
+    assert (tmp_path / "b-lr0.5.png").exists() and (tmp_path / "b-lr0.5.csv").exists()  # a dotted stem keeps its dots
     with pytest.raises(SystemExit):
         benchmark.main(["--run", str(run)])  # no label
     assert "expected LABEL=DIR" in capsys.readouterr().err
