@@ -521,10 +521,11 @@ class BCTrainer:
         params = [p for group in self.optimizer.param_groups for p in group["params"]]
         norm = torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)  # the norm before clipping
         self._grad_norms.append(float(norm.full_tensor() if hasattr(norm, "full_tensor") else norm))  # fsdp: a DTensor
-        if (self.step + 1) % self.cfg.log_every == 0:
-            if not self.fsdp:  # a shard's norm is not its module's
+        if (self.step + 1) % self.cfg.log_every == 0:  # measured for rank 0's log row
+            if self.dist.is_main and not self.fsdp:  # a shard's norm is not its module's
                 self._module_grad_norms = module_grad_norms(self.policy.model)
-            self._instruction_effect = instruction_effect(self.policy, batch)  # every rank: fsdp gathers in forward
+            if self.dist.is_main or self.fsdp:  # under fsdp every rank joins the forward's gathers
+                self._instruction_effect = instruction_effect(self.policy, batch)
         self.optimizer.step()
         self.scheduler.step()
         if self.ema is not None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from crl.modules.compressor import SpatialRefinementCompressor
 from crl.modules.variants import VARIANTS, CompressorVariant, get_variant
 
 __all__ = ["VARIANTS", "CompressorConfig", "VisionConfig", "LLMConfig", "TextEncoderConfig", "PolicyConfig"]
@@ -33,8 +34,8 @@ class CompressorConfig:
 
     def __post_init__(self):
         get_variant(self.variant)  # an unknown name, listing the registered ones
-        if self.hint_init not in ("random", "zero"):
-            raise ValueError(f"compressor.hint_init={self.hint_init!r}; expected 'random' or 'zero'")
+        if self.hint_init not in SpatialRefinementCompressor.HINT_INIT:
+            raise ValueError(f"compressor.hint_init={self.hint_init!r}; expected one of {SpatialRefinementCompressor.HINT_INIT}")
         if self.k < 1:
             raise ValueError(f"compressor.k={self.k} must be >= 1")
         if self.w < 1:
