@@ -49,8 +49,11 @@ train:
                          # train.first_steps steps, where only the instruction says which cube to go to (the colour
                          # suite); 0: every row equally likely
   first_steps: 4         # with frames every 4 steps (data.frame_stride): each demo's first frame
-  first_steps_until: null # N: the first_steps_share oversampling for steps < N only, every row equally likely from N
-                         # (e.g. once the colour words are learnt, the rest of the demos' steps get the batches); null: throughout
+  first_steps_until: null # N: the first_steps_share oversampling for steps < N only, first_steps_after from N
+                         # (e.g. once the colour words are learnt, the rest of the demos' steps get the batches); instruction:
+                         # until the policy uses the words (the mean instruction_effect of the last 5 log rows reaches
+                         # train.instruction_check_min; logged as first_steps_share); null: throughout
+  first_steps_after: 0.0 # the first-steps share from first_steps_until on; 0: every row equally likely
   recolour_share: 0.0    # the colour suite: this share of rows drawn with the four cubes' colours permuted, frames and
                          # instruction words together (crl/data/recolour.py: 24 colourings of each demo's layout); 0: none
   recolour_from: 0       # the first step whose rows are recoloured: the scenes as rendered before it; 0: from the start. Recoloured

@@ -449,7 +449,7 @@ class DAgger:
                                    # > 0: the average is what the rounds evaluate and publish; the iterate collects and trains
                                    "ema_decay": cfg.ema_decay,
                                    # a curriculum is the BC stage's: the rounds recolour from their start, on their own replay's draws
-                                   "recolour_from": 0, "first_steps_until": None})
+                                   "recolour_from": 0, "first_steps_until": None, "first_steps_after": 0.0})
         tokens = replay == "tokens"
         self.trainer = BCTrainer(policy, dataset, train_cfg, run_dir=self.run_dir, task=task, tasks=tasks, seed=cfg.seed, logger=logger,
                                  buffer=self.replay, normalise=False, loss=ChunkBCLoss(policy.decoder) if tokens else None,

@@ -37,6 +37,8 @@ from crl.objectives import ChunkBCLoss
 __all__ = ["TrainConfig", "BCTrainer", "paper_schedule", "parameter_groups", "module_grad_norms", "instruction_effect", "random_shift", "write_history_csv", "plot_history"]
 
 LAST, TRAINER_STATE, KEPT_DIR = "last", "trainer.pt", "steps"
+FIRST_STEPS_UNTIL_WORDS = "instruction"  # train.first_steps_until: end the first-steps share once the words are used
+INSTRUCTION_CHECK_ROWS = 5  # log rows whose instruction_effect the check and that switch average
 SHARDED_OPTIMIZER_DIR = "optimizer.dcp"  # train.checkpoint_format=sharded: the optimizer state as DCP shards
 
 
@@ -67,7 +69,9 @@ class TrainConfig:
     keep_every: int | None = None  # N: also keep the policy of every N-th step in steps/step-<N>/ (None: last/ only)
     first_steps_share: float = 0.0  # > 0: this share of the draws from the rows of each demo's first ``first_steps`` steps
     first_steps: int = 4  # (with frames every 4 steps: each demo's first frame only)
-    first_steps_until: int | None = None  # N: ``first_steps_share`` holds for steps < N, uniform draws from N (None: throughout)
+    first_steps_until: int | str | None = None  # N: ``first_steps_share`` holds for steps < N (None: throughout); "instruction":
+    # until the policy uses the words (the mean instruction_effect of the last 5 log rows reaches instruction_check_min)
+    first_steps_after: float = 0.0  # the first-steps share from first_steps_until on (0: every row equally likely)
     recolour_share: float = 0.0  # the colour suite: this share of rows with the cubes' colours permuted (crl.data.recolour)
     recolour_from: int = 0  # the first step whose batches go through ``augment`` (a curriculum: plain rows before it)
     synonym_share: float = 0.0  # the colour suite: this share of rows with their colour words replaced by training synonyms
@@ -108,9 +112,16 @@ class TrainConfig:
             if not self.first_steps_share:
                 raise ValueError(f"train.first_steps_until={self.first_steps_until} ends an oversampling that "
                                  "train.first_steps_share=0 never starts: set a share, or first_steps_until=null")
-            if not 0 < self.first_steps_until < self.steps:
-                raise ValueError(f"train.first_steps_until={self.first_steps_until} must be in (0, train.steps={self.steps}) "
-                                 "(the first step drawn uniformly; null: the share holds throughout)")
+            if self.first_steps_until != FIRST_STEPS_UNTIL_WORDS and not (
+                    isinstance(self.first_steps_until, int) and 0 < self.first_steps_until < self.steps):
+                raise ValueError(f"train.first_steps_until={self.first_steps_until!r} must be a step in (0, train.steps={self.steps}) "
+                                 f"(the first step drawn with train.first_steps_after), {FIRST_STEPS_UNTIL_WORDS!r} (until the policy "
+                                 "uses the words), or null (the share holds throughout)")
+        if not 0.0 <= self.first_steps_after < 1.0:
+            raise ValueError(f"train.first_steps_after={self.first_steps_after} must be in [0, 1) (0: every row equally likely)")
+        if self.first_steps_after and self.first_steps_until is None:
+            raise ValueError(f"train.first_steps_after={self.first_steps_after} is the share from train.first_steps_until on, "
+                             "which is null (the first share holds throughout): set first_steps_until")
         if self.instruction_check_at is not None and not 0 < self.instruction_check_at <= self.steps:
             raise ValueError(f"train.instruction_check_at={self.instruction_check_at} must be in (0, train.steps={self.steps}] "
                              "(or null: no check)")
@@ -335,6 +346,10 @@ class BCTrainer:
         )
         # the first-steps oversampling ends at cfg.first_steps_until (the demo buffer's only: a given buffer keeps its sampler)
         self._weighted_until = cfg.first_steps_until if buffer is None and cfg.first_steps_share else None
+        if self._weighted_until == FIRST_STEPS_UNTIL_WORDS and len(set(dataset.instructions)) < 2:
+            raise ValueError(f"train.first_steps_until={FIRST_STEPS_UNTIL_WORDS!r} ends the first-steps share once the policy uses "
+                             f"the words, which rows of one instruction ({dataset.instructions[0]!r}) cannot show: give a step, "
+                             "or train on a multi-instruction suite (env=ColorSuite)")
         self.ema = None
         if cfg.ema_decay:
             if self.fsdp:
@@ -351,14 +366,34 @@ class BCTrainer:
         self._instruction_effect: float | None = None  # at the step of a log row (instruction_effect)
         self.generator = torch.Generator().manual_seed(seed)
 
-    def _demo_sampler(self, dataset: DemoDataset):
-        """Uniform over the demo rows, or (``first_steps_share``) the rows of each demo's first steps
-        drawn with that share: where only the instruction says which way to go (the colour suite)."""
-        if not self.cfg.first_steps_share:
+    def _demo_sampler(self, dataset: DemoDataset, share: float | None = None):
+        """Uniform over the demo rows, or (``first_steps_share``, or ``share``) the rows of each demo's first
+        steps drawn with that share: where only the instruction says which way to go (the colour suite)."""
+        share = self.cfg.first_steps_share if share is None else share
+        if not share:
             return RandomSampler()
         if "step" not in dataset.data.keys():
             raise ValueError("train.first_steps_share needs each row's step in its demo (the demo caches' 'step'); these rows have none")
-        return WeightedSampler(first_steps_weights(dataset.data["step"], self.cfg.first_steps, self.cfg.first_steps_share))
+        return WeightedSampler(first_steps_weights(dataset.data["step"], self.cfg.first_steps, share))
+
+    def _end_first_steps_share(self) -> None:
+        """From here on draw with ``train.first_steps_after`` (0: uniformly, TorchRL's ``RandomSampler``)."""
+        self.buffer.set_sampler(self._demo_sampler(self.dataset, share=self.cfg.first_steps_after))
+        self._weighted_until = None
+
+    def recent_instruction_effect(self) -> float | None:
+        """The mean ``instruction_effect`` of the last 5 log rows that measured one (``None``: none did)."""
+        effects = [row["instruction_effect"] for row in self.history if "instruction_effect" in row][-INSTRUCTION_CHECK_ROWS:]
+        return sum(effects) / len(effects) if effects else None
+
+    def _words_in_use(self) -> bool:
+        """``first_steps_until=instruction``: rank 0's verdict for every rank, at a log row: the recent
+        ``instruction_effect`` at ``train.instruction_check_min``; logged as ``first_steps_share`` (the share from here)."""
+        effect = self.recent_instruction_effect() if self.dist.is_main else None
+        verdict = self.dist.mean(float(effect is not None and effect >= self.cfg.instruction_check_min)) > 0
+        if verdict and self.dist.is_main:
+            self.log({"step": self.step, "first_steps_share": self.cfg.first_steps_after})
+        return verdict
 
     # -- checkpoints ------------------------------------------------------------------------------
 
@@ -497,9 +532,11 @@ class BCTrainer:
 
     def train_step(self) -> float:
         """One optimizer step on one global batch; returns its loss (averaged over ranks)."""
-        if self._weighted_until is not None and self.step >= self._weighted_until:  # also right after a resume past it
-            self.buffer.set_sampler(RandomSampler())
-            self._weighted_until = None
+        if self._weighted_until == FIRST_STEPS_UNTIL_WORDS:  # a resume past the switch finds it in the history
+            if any("first_steps_share" in row for row in self.history):
+                self._end_first_steps_share()
+        elif self._weighted_until is not None and self.step >= self._weighted_until:  # also right after a resume past it
+            self._end_first_steps_share()
         batch = self.buffer.sample()
         if keys.INSTRUCTION_ID_KEY in batch.keys():  # each row its own instruction
             texts = self.dataset.instruction_texts(batch.get(keys.INSTRUCTION_ID_KEY))
@@ -537,15 +574,14 @@ class BCTrainer:
         """``train.instruction_check_at``: is the policy using the words yet? The mean ``instruction_effect``
         of the last 5 log rows against ``train.instruction_check_min``; a warning when not, and the
         verdict logged as ``instruction_check`` (1 passed, 0 not). ``None`` where no row measured one."""
-        effects = [row["instruction_effect"] for row in self.history if "instruction_effect" in row][-5:]
-        if not effects:
+        mean = self.recent_instruction_effect()
+        if mean is None:
             return None
-        mean = sum(effects) / len(effects)
         passed = mean >= self.cfg.instruction_check_min
         self.log({"step": self.step, "instruction_check": float(passed)})
         if not passed:
             bar.write(f"[crl.train] warning: at step {self.step} the policy still ignores the instruction (instruction_effect "
-                      f"{mean:.3f} over the last {len(effects)} log rows, below train.instruction_check_min="
+                      f"{mean:.3f} over the last {INSTRUCTION_CHECK_ROWS} log rows, below train.instruction_check_min="
                       f"{self.cfg.instruction_check_min}): this run may be on the plateau where the words are never used "
                       "(README, session 42: seeds that never leave it, and compressor.query_norm=true with a larger "
                       "train.first_steps_share taking two of them off)")
@@ -633,6 +669,12 @@ class BCTrainer:
                     bar.set_postfix(loss=f"{row['loss_bc']:.4f}", **({"instr": f"{row['instruction_effect']:.3f}"}
                                                                      if "instruction_effect" in row else {}))
                     losses, tick = [], time.perf_counter()
+                if self._weighted_until == FIRST_STEPS_UNTIL_WORDS and self.step % self.cfg.log_every == 0 and self._words_in_use():
+                    if main:
+                        bar.write(f"[crl.train] step {self.step}: the policy uses the words (instruction_effect "
+                                  f"{self.recent_instruction_effect():.3f}); first-steps share {self.cfg.first_steps_share} -> "
+                                  f"{self.cfg.first_steps_after} (train.first_steps_after)")
+                    self._end_first_steps_share()
                 evaluates = self.cfg.eval_episodes and (self.step % self.cfg.eval_every == 0 or self.step == self.cfg.steps)
                 policy = self.evaluation_policy() if evaluates and (main or self.fsdp) else None  # fsdp: every rank gathers
                 if main and evaluates:

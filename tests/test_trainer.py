@@ -13,9 +13,13 @@ from crl.modules.factory import load_config_group, policy_from_config
 from crl.trainer import BCTrainer, TrainConfig, instruction_effect, module_grad_norms, paper_schedule, random_shift
 
 
-def make_trainer(cache, run_dir, *, compressor=None, task="PickCube", device="cpu", **cfg):
+def make_trainer(cache, run_dir, *, compressor=None, task="PickCube", device="cpu", instructions=None, **cfg):
+    """A BCTrainer on the smoke demos; ``instructions``: rows given these in turn (a multi-instruction dataset)."""
     torch.manual_seed(0)
     dataset = load_demo_dataset(cache, chunk_size=8, proprio=get_task("PickCube").proprio)
+    if instructions is not None:
+        dataset.instructions = list(instructions)
+        dataset.data[keys.INSTRUCTION_ID_KEY] = torch.arange(dataset.data.shape[0]) % len(instructions)
     policy = policy_from_config(load_config_group("model", "cpu"), {**load_config_group("compressor", "stc_src"), **(compressor or {})},
                                 action_dim=4, proprio_dim=dataset.data[keys.STATE_KEY].shape[-1], proprio=dataset.meta["proprio"])
     defaults = dict(steps=40, batch_size=8, warmup_steps=5, eval_every=10_000, checkpoint_every=10_000, log_every=10)
@@ -147,8 +151,41 @@ class TestBCTrainer:
         assert early[0] > 0.8 and max(early[2:]) < uniform + 0.2 < 0.8, (early, uniform)
         with pytest.raises(ValueError, match="train.first_steps_until=5 ends an oversampling that train.first_steps_share=0 never starts"):
             TrainConfig(steps=10, first_steps_until=5)
-        with pytest.raises(ValueError, match=r"train.first_steps_until=10 must be in \(0, train.steps=10\)"):
+        with pytest.raises(ValueError, match=r"train.first_steps_until=10 must be a step in \(0, train.steps=10\)"):
             TrainConfig(steps=10, first_steps_share=0.5, first_steps_until=10)
+
+    def test_first_steps_share_until_the_words_are_used_then_first_steps_after(self, smoke_cache, tmp_path):
+        """``first_steps_until=instruction``: the share holds until the logged instruction_effect reaches
+        ``instruction_check_min``, then ``first_steps_after``; a resume past the switch draws with the second share."""
+        texts = ["pick up the red cube", "pick up the blue cube"]
+
+        def early_share(trainer, draws=8):
+            return sum(float((trainer.buffer.sample()["step"] < 1).float().mean()) for _ in range(draws)) / draws
+
+        common = dict(batch_size=32, first_steps=1, first_steps_share=0.95, first_steps_until="instruction", first_steps_after=0.5,
+                      steps=10, log_every=5)
+        never = make_trainer(smoke_cache, tmp_path / "never", instructions=texts, instruction_check_min=1e9, **common)
+        never.run(save_at_end=False)
+        assert early_share(never) > 0.85  # the words never count as used: the first share throughout
+        assert all("first_steps_share" not in row for row in never.history)
+        # any measured effect counts as use: the share ends at the first log row (step 5)
+        used = make_trainer(smoke_cache, tmp_path / "used", instructions=texts, instruction_check_min=1e-12, **common)
+        used.run(save_at_end=False)
+        assert [(row["step"], row["first_steps_share"]) for row in used.history if "first_steps_share" in row] == [(5, 0.5)]
+        assert 0.3 < early_share(used) < 0.7
+        used.save_checkpoint()
+        resumed = make_trainer(smoke_cache, tmp_path / "used", instructions=texts, instruction_check_min=1e9, **{**common, "steps": 15})
+        assert resumed.maybe_resume() and early_share(resumed) > 0.85
+        resumed.train_step()  # the switch is in the history it restored, whatever the check would say now
+        assert 0.3 < early_share(resumed) < 0.7
+        with pytest.raises(ValueError, match="first_steps_until='instruction' ends the first-steps share once the policy uses the words"):
+            make_trainer(smoke_cache, tmp_path / "one", **common)  # rows of one instruction
+        with pytest.raises(ValueError, match="first_steps_until='words' must be a step in"):
+            TrainConfig(steps=10, first_steps_share=0.5, first_steps_until="words")
+        with pytest.raises(ValueError, match="first_steps_after=0.5 is the share from train.first_steps_until on, which is null"):
+            TrainConfig(steps=10, first_steps_share=0.9, first_steps_after=0.5)
+        with pytest.raises(ValueError, match=r"first_steps_after=1.0 must be in \[0, 1\)"):
+            TrainConfig(steps=10, first_steps_share=0.9, first_steps_until=5, first_steps_after=1.0)
 
     def test_resume_continues_at_the_saved_step(self, smoke_cache, tmp_path):
         first = make_trainer(smoke_cache, tmp_path)
