@@ -15,7 +15,12 @@ intrinsics and extrinsics. Printed per checkpoint and map:
   the instruction gives every cube the same mass whichever is named);
 - top-1: how often the named cube has the most mass of them (chance 1/4);
 - change: half the L1 distance between the maps of two instructions on the same frame (0: the
-  instruction changes nothing, as for ``no_guidance``; 1: disjoint maps).
+  instruction changes nothing, as for ``no_guidance``; 1: disjoint maps);
+- reliance: does the action decoder read that map's tokens? The mean absolute change of the first
+  chunk (normalised action units, as the trainer's ``instruction_effect``) when that group's tokens
+  (STC's k, or SRC's windows) come from the next scene under the same instruction, the state and
+  the other tokens this scene's; ``all`` swaps every visual token (the whole image's effect). A group
+  the decoder ignores scores ~0 however its map looks.
 
 Writes JSON and, per checkpoint, one PNG of the first scene under its three instructions.
 """
@@ -68,12 +73,41 @@ def mass_near(heat: torch.Tensor, image_size: int, uv: tuple[float, float], radi
     return float(per_pixel[disk].sum())
 
 
+def token_groups(policy: CompressorVLAPolicy) -> dict[str, slice]:
+    """Where each map's tokens sit among one image's compressed tokens: STC's k first, then SRC's windows."""
+    compressor, groups, start = policy.model.compressor, {}, 0
+    if compressor.stc is not None:
+        groups["stc"] = slice(0, compressor.stc.num_queries)
+        start = compressor.stc.num_queries
+    if compressor.src is not None:
+        groups["src"] = slice(start, policy.model.tokens_per_image)
+    return groups
+
+
+def token_reliance(policy: CompressorVLAPolicy, scenes: list[dict]) -> dict[str, float]:
+    """Chunk change when a group's tokens come from the next scene (same instruction); ``scenes``:
+    per scene ``{colour: (tokens (1, T, D), state (1, S), instruction)}``."""
+    groups = {**token_groups(policy), "all": slice(None)}
+    changes: dict[str, list[float]] = {name: [] for name in groups}
+    for i, scene in enumerate(scenes):
+        other = scenes[(i + 1) % len(scenes)]
+        for colour in scene.keys() & other.keys():
+            tokens, state, instruction = scene[colour]
+            own = policy.model.decode(tokens, state, [instruction])
+            for name, where in groups.items():
+                mixed = tokens.clone()
+                mixed[:, where] = other[colour][0][:, where]
+                changes[name].append(float((policy.model.decode(mixed, state, [instruction]) - own).abs().mean()))
+    return {name: sum(v) / len(v) for name, v in changes.items() if v}
+
+
 def measure(policy: CompressorVLAPolicy, scenes: int, which: str, radius: float, figure: Path | None) -> dict:
     camera = policy.config.cameras[0]
     size = policy.config.vision.image_size
     named = color_tasks()
     phrase = {named[t][0]: get_task(t).phrasings(which)[0] for t in PICK_TASKS}  # colour -> its pick instruction
     per_kind: dict[str, dict[str, list[float]]] = {}
+    encoded: list[dict] = []  # per scene, for token_reliance
     for t, task in enumerate(PICK_TASKS):
         env = make_env(task, image_size=size, cameras=[camera], **policy_env_kwargs(policy))
         try:
@@ -83,6 +117,9 @@ def measure(policy: CompressorVLAPolicy, scenes: int, which: str, radius: float,
                 pixels = cube_pixels(env, camera)
                 colours = sorted(pixels)
                 maps = {c: attention_maps(policy, frames, phrase[c]) for c in colours}
+                state = td[keys.STATE_KEY][None] if policy.config.proprio_dim else None
+                encoded.append({c: (policy.model.encode({camera: frames[camera][None]}, [phrase[c]])[0], state, phrase[c])
+                                for c in colours})
                 for kind in maps[colours[0]]:
                     stats = per_kind.setdefault(kind, {"share": [], "top1": [], "change": []})
                     for c in colours:
@@ -98,8 +135,9 @@ def measure(policy: CompressorVLAPolicy, scenes: int, which: str, radius: float,
                                      title=f"{task} seed {EVAL_SEED_BASE + index}: the same frame, one instruction per cube")
         finally:
             env.close()
-    return {kind: {name: sum(v) / len(v) for name, v in stats.items()} | {"pairs": len(stats["share"])}
-            for kind, stats in per_kind.items()}
+    reliance = token_reliance(policy, encoded) if len(encoded) > 1 else {}
+    return {kind: {name: sum(v) / len(v) for name, v in stats.items()} | {"pairs": len(stats["share"]), "reliance": reliance.get(kind)}
+            for kind, stats in per_kind.items()} | {"all": {"reliance": reliance.get("all")}}
 
 
 def main() -> None:
@@ -128,10 +166,12 @@ def main() -> None:
 
     print(f"\n{args.scenes} scenes, {args.instructions} phrasings, mass within {args.radius} px of each cube "
           f"(chance share and top-1: {1 / len(PALETTE):.0%})")
-    print(f"{'checkpoint':<50} {'map':>4} {'share':>6} {'top-1':>6} {'change':>7}")
+    print(f"{'checkpoint':<50} {'map':>4} {'share':>6} {'top-1':>6} {'change':>7} {'reliance':>9}")
     for row in rows:
         for kind, r in row["maps"].items():
-            print(f"{row['checkpoint'][-50:]:<50} {kind:>4} {r['share']:6.0%} {r['top1']:6.0%} {r['change']:7.3f}")
+            cells = f"{r['share']:6.0%} {r['top1']:6.0%} {r['change']:7.3f}" if "share" in r else f"{'':>6} {'':>6} {'':>7}"
+            reliance = f"{r['reliance']:9.3f}" if r.get("reliance") is not None else f"{'-':>9}"
+            print(f"{row['checkpoint'][-50:]:<50} {kind:>4} {cells} {reliance}")
     write_text_atomic(args.output, json.dumps({"scenes": args.scenes, "instructions": args.instructions,
                                                "radius_px": args.radius, "rows": rows}, indent=2))
     print(f"wrote {args.output}")

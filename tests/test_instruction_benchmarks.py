@@ -65,6 +65,27 @@ class TestAttentionMass:
             assert rgb.argmax() == torch.tensor(PALETTE[colour][:3]).argmax(), (colour, rgb.tolist())
 
 
+class TestTokenReliance:
+    def test_a_group_identical_across_scenes_scores_zero_and_one_that_differs_does_not(self, attention):
+        """Swapping in the next scene's tokens of one group changes the chunk only where that group's tokens differ."""
+        from crl.modules.factory import load_config_group, policy_from_config
+
+        torch.manual_seed(0)
+        policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=4,
+                                    proprio_dim=3).eval()
+        groups = attention.token_groups(policy)
+        k, total = policy.config.compressor.k, policy.model.tokens_per_image
+        assert groups == {"stc": slice(0, k), "src": slice(k, total)}
+        width = policy.model.action_queries.shape[-1]
+        stc = torch.randn(1, k, width)  # the same STC tokens in both scenes, SRC's differ
+        scenes = [{"red": (torch.cat([stc, torch.randn(1, total - k, width)], 1), torch.randn(1, 3), "pick up the red cube")}
+                  for _ in range(2)]
+        with torch.no_grad():
+            reliance = attention.token_reliance(policy, scenes)
+        assert reliance["stc"] == pytest.approx(0.0, abs=1e-6)
+        assert reliance["src"] > 1e-3 and reliance["all"] > 1e-3, reliance
+
+
 class TestPointing:
     def test_a_motion_towards_a_cube_names_that_cube_and_the_opposite_motion_does_not(self, following):
         tcp = torch.tensor([0.0, 0.0])
