@@ -173,6 +173,36 @@ def compose_bc(*overrides, name="bc", hydra_config=False):
         return compose(name, overrides=list(overrides), return_hydra_config=hydra_config)
 
 
+class TestColorpickExperiment:
+    def test_is_the_measured_recipe(self, tmp_path):
+        """``+experiment=colorpick`` trains what session 43's ablation command measured (README, "Language that
+        generalises"): the same env, data, model, compressor and train settings but those that only keep or check."""
+        import argparse
+
+        from crl.pipeline import check_config
+        from tests.conftest import load_benchmark
+
+        ablation = load_benchmark("ablation")
+        args = argparse.Namespace(suite="ColorSuite", tasks=["PickRedCube", "PickGreenCube", "PickBlueCube", "PickYellowCube"],
+                                  demos=2400, steps=6000, episodes=25, train_eval_episodes=0, seed=0, data=tmp_path / "data",
+                                  text_encoder="all-mpnet-base-v2")
+        own, quick = ablation.row_overrides("stc_src", 16, 4, args, tmp_path / "row")
+        measured = compose_bc(*own, "train.first_steps_share=0.5", "train.recolour_share=1.0", "train.recolour_from=2000",
+                              "model.vision.image_size=128", "train.random_shift=8", "train.word_dropout=0.3", "train.keep_every=500",
+                              "compressor.query_norm=true", "train.first_steps_share=0.9", *quick)
+        recipe = compose_bc("+experiment=colorpick")
+        for section in ("model", "compressor"):
+            assert recipe[section] == measured[section], section
+        assert recipe.env.tasks == measured.env.tasks and recipe.data.num_demos == measured.data.num_demos
+        assert recipe.eval.episodes == measured.eval.episodes and list(recipe.eval.instructions) == ["train", "heldout"]
+        keeps_or_checks = {"keep_every", "instruction_check_at"}
+        assert {k: v for k, v in recipe.train.items() if k not in keeps_or_checks} == \
+            {k: v for k, v in measured.train.items() if k not in keeps_or_checks}
+        # the rest of the config is valid (here without MPNet's wheels, which CI's set-up does not install)
+        check_config(compose_bc("+experiment=colorpick", "model.text_encoder.pretrained=null", f"checkpoint_dir={tmp_path / 'run'}",
+                                f"data.dir={tmp_path / 'data'}"))
+
+
 class TestCheckConfig:
     """``check_config``, which scripts/bc.py runs before any demo is planned (the subprocess cases above
     show that it does): each bad value is refused with the key, the value and what was expected."""
