@@ -34,7 +34,7 @@ from crl.modules.policy import CompressorVLAPolicy
 from crl.modules.vla import SHARDED_WEIGHTS_DIR, CompressorVLA
 from crl.objectives import ChunkBCLoss
 
-__all__ = ["TrainConfig", "BCTrainer", "paper_schedule", "parameter_groups", "module_grad_norms", "instruction_effect", "random_shift", "write_history_csv", "plot_history"]
+__all__ = ["TrainConfig", "BCTrainer", "paper_schedule", "parameter_groups", "module_grad_norms", "instruction_effect", "state_effects", "random_shift", "write_history_csv", "plot_history"]
 
 LAST, TRAINER_STATE, KEPT_DIR = "last", "trainer.pt", "steps"
 FIRST_STEPS_UNTIL_WORDS = "instruction"  # train.first_steps_until: end the first-steps share once the words are used
@@ -223,6 +223,43 @@ def instruction_effect(policy: CompressorVLAPolicy, batch: TensorDictBase, rows:
     return float(change[differ.to(change.device)].mean())
 
 
+def state_effects(policy: CompressorVLAPolicy, batch: TensorDictBase, columns: dict[str, Sequence[int]],
+                  rows: int = 16) -> dict[str, float]:
+    """Does the chunk read each proprio entry? Per entry of ``columns`` (a name -> its columns of the
+    state, the dataset's ``meta["state_columns"]``): the mean absolute change of the normalised chunk
+    when each of the first ``rows`` rows gets the next row's value of that entry, as
+    :func:`instruction_effect` does for the words (rows whose values differ; nothing where none do,
+    or where the policy reads no state or the rows are not its input).
+
+    Example:
+        >>> state_effects(policy, batch, {"qpos": range(9), "goal_pos": range(16, 19)})
+        {'qpos': 0.41, 'goal_pos': 0.006}  # the colour suite's seed 0, session 43: it never reads the goal (grasps, never carries)
+    """
+    if keys.STATE_KEY not in policy.in_keys or any(key not in batch.keys(True) for key in policy.in_keys):
+        return {}
+    sample = batch[: min(rows, batch.shape[0])].select(*policy.in_keys).copy()
+    state = sample.get(keys.STATE_KEY)
+    was_training = policy.training
+    policy.eval()
+    effects = {}
+    try:
+        own = policy(sample.copy()).get(keys.ACTION_CHUNK_NORMALIZED_KEY)
+        for name, cols in columns.items():
+            cols = torch.as_tensor(list(cols), device=state.device)
+            theirs = state.clone()
+            theirs[:, cols] = state.roll(-1, 0)[:, cols]
+            differ = (theirs[:, cols] != state[:, cols]).any(-1)
+            if not differ.any():
+                continue
+            swapped = sample.copy()
+            swapped.set(keys.STATE_KEY, theirs)
+            change = (own - policy(swapped).get(keys.ACTION_CHUNK_NORMALIZED_KEY)).abs().flatten(1).mean(1)
+            effects[name] = float(change[differ].mean())
+    finally:
+        policy.train(was_training)
+    return effects
+
+
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
     """Pad by replicating edges, then crop back at a random offset per image. (B, 3, H, W) uint8."""
     if pad <= 0:
@@ -364,6 +401,7 @@ class BCTrainer:
         self._grad_norms: list[float] = []  # each step's global norm before clipping, since the last log row
         self._module_grad_norms: dict[str, float] = {}  # per module, at the step of a log row
         self._instruction_effect: float | None = None  # at the step of a log row (instruction_effect)
+        self._state_effects: dict[str, float] = {}  # likewise, per proprio entry (state_effects)
         self.generator = torch.Generator().manual_seed(seed)
 
     def _demo_sampler(self, dataset: DemoDataset, share: float | None = None):
@@ -563,6 +601,7 @@ class BCTrainer:
                 self._module_grad_norms = module_grad_norms(self.policy.model)
             if self.dist.is_main or self.fsdp:  # under fsdp every rank joins the forward's gathers
                 self._instruction_effect = instruction_effect(self.policy, batch)
+                self._state_effects = state_effects(self.policy, batch, self.dataset.meta.get("state_columns") or {})
         self.optimizer.step()
         self.scheduler.step()
         if self.ema is not None:
@@ -662,8 +701,9 @@ class BCTrainer:
                            **{f"grad_norm.{name}": value for name, value in self._module_grad_norms.items()}}
                     if self._instruction_effect is not None:
                         row["instruction_effect"] = self._instruction_effect
+                    row.update({f"state_effect.{name}": value for name, value in self._state_effects.items()})
                     self.log(row)
-                    self._grad_norms, self._module_grad_norms = [], {}
+                    self._grad_norms, self._module_grad_norms, self._state_effects = [], {}, {}
                     if self.cfg.instruction_check_at is not None and self.step - self.cfg.log_every < self.cfg.instruction_check_at <= self.step:
                         self.check_instruction_use(bar)
                     bar.set_postfix(loss=f"{row['loss_bc']:.4f}", **({"instr": f"{row['instruction_effect']:.3f}"}
@@ -705,7 +745,7 @@ def write_history_csv(history: list[dict], path: Path) -> None:
 
 def plot_history(history: list[dict], path: Path) -> None:
     """The training curve: loss and evaluation success against steps, as a PNG (and the
-    instruction effect, where the rows have several instructions)."""
+    instruction effect, where the rows have several instructions, and each proprio entry's effect)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -721,14 +761,18 @@ def plot_history(history: list[dict], path: Path) -> None:
     effect = [(r["step"], r["instruction_effect"]) for r in history if "instruction_effect" in r]
     if effect:
         ax.plot(*zip(*effect), label="instruction effect (chunk change, std units)", color="tab:orange")
+    entries = sorted({k.removeprefix("state_effect.") for r in history for k in r if k.startswith("state_effect.")})
+    for entry in entries:  # each proprio entry's effect (state_effects), dashed
+        ax.plot(*zip(*[(r["step"], r[f"state_effect.{entry}"]) for r in history if f"state_effect.{entry}" in r]),
+                "--", linewidth=1, label=f"{entry} effect")
     evals = [(r["step"], r["eval_success"]) for r in history if "eval_success" in r]
     if evals:
         ax2 = ax.twinx()
         ax2.plot(*zip(*evals), "o-", label="closed-loop success", color="tab:green")
         ax2.set_ylabel("success rate")
         ax2.set_ylim(-0.02, 1.02)
-    if effect:
-        ax.set_ylabel("loss; instruction effect")
+    if effect or entries:
+        ax.set_ylabel("loss; input effects")
         ax.legend(loc="lower left", fontsize=8)
     ax.set_title("behaviour cloning")
     fig.tight_layout()

@@ -70,6 +70,29 @@ class TestBCTrainer:
         trainer.run(save_at_end=False)
         assert all("instruction_effect" not in row for row in trainer.history)  # one-instruction rows log none
 
+    def test_state_effects_is_the_chunk_change_under_another_rows_proprio_entry(self, smoke_cache, tmp_path):
+        """Per proprio entry (the dataset's ``state_columns``), the chunk change when rows swap that entry's values."""
+        from crl.trainer import state_effects
+
+        trainer = make_trainer(smoke_cache, tmp_path, steps=4, log_every=2)
+        columns = trainer.dataset.meta["state_columns"]
+        width = trainer.dataset.data[keys.STATE_KEY].shape[-1]
+        assert list(columns) == ["qpos", "is_grasped", "tcp_pose", "goal_pos"]  # PickCube's proprio, in the state's order
+        assert sorted(c for cols in columns.values() for c in cols) == list(range(width))
+        assert [len(columns[n]) for n in ("qpos", "is_grasped", "tcp_pose", "goal_pos")] == [9, 1, 7, 3]
+        batch = trainer.buffer.sample()
+        batch.set_non_tensor(keys.INSTRUCTION_KEY, trainer.dataset.instruction)
+        state = batch.get(keys.STATE_KEY).clone()
+        state[:, columns["tcp_pose"]] = state[0, columns["tcp_pose"]]  # one value in every row: nothing to swap
+        batch.set(keys.STATE_KEY, state)
+        effects = state_effects(trainer.policy, batch, columns)
+        assert "tcp_pose" not in effects and effects["qpos"] > 0 and effects["goal_pos"] > 0, effects  # a random policy reads all
+        assert trainer.policy.training
+        assert state_effects(trainer.policy, batch.exclude(keys.STATE_KEY), columns) == {}  # not the policy's input
+        trainer.run(save_at_end=False)
+        rows = [row for row in trainer.history if "loss_bc" in row]
+        assert all({"state_effect.qpos", "state_effect.goal_pos"} <= set(row) for row in rows), rows
+
     def test_instruction_check_warns_while_the_words_are_ignored(self, smoke_cache, tmp_path, capsys):
         from tqdm import tqdm
 

@@ -468,8 +468,14 @@ def load_demo_dataset(cache: str | os.PathLike, chunk_size: int, proprio: Sequen
     all_actions = torch.cat([episodes[keys.ACTION_KEY][i, : int(n)] for i, n in enumerate(episodes["length"])])
     state = data[keys.STATE_KEY]
     stats = {**statistics("state", state), **statistics("action", all_actions)}
-    if kept is not None:  # the entry names the rows hold, for the policy config
-        meta = {**meta, "proprio": list(dict.fromkeys(path[-1] for path in kept))}
+    if kept is not None:  # the entry names the rows hold, for the policy config, and each name's columns of the state
+        names = list(dict.fromkeys(path[-1] for path in kept))
+        sizes = {tuple(entry["path"].split("/")): entry["size"] for entry in meta["state_layout"]}
+        state_columns, offset = {name: [] for name in names}, 0
+        for path in kept:  # a name of two arms (qpos of panda-0 and panda-1) owns both arms' columns
+            state_columns[path[-1]] += range(offset, offset + sizes[path])
+            offset += sizes[path]
+        meta = {**meta, "proprio": names, "state_columns": state_columns}
     meta = {**meta, "task": meta["spec"]["task"]}
     return DemoDataset(data=data, instruction=meta["instruction"], stats=stats, seeds=meta["seeds"], meta=meta)
 
