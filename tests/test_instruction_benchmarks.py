@@ -86,6 +86,28 @@ class TestTokenReliance:
         assert reliance["src"] > 1e-3 and reliance["all"] > 1e-3, reliance
 
 
+class TestInputEffects:
+    def test_rows_of_the_step_range_with_the_state_columns(self, smoke_cache):
+        """benchmarks/input_effects.py reads the demo rows of a step range, with each proprio entry's columns, and
+        measures every entry on them; a range without two rows is refused naming it."""
+        from crl import keys
+        from crl.modules.factory import load_config_group, policy_from_config
+        from crl.trainer import state_effects
+
+        effects = load_benchmark("input_effects")
+        torch.manual_seed(0)
+        policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=4,
+                                    proprio_dim=20, proprio=["qpos", "is_grasped", "tcp_pose", "goal_pos"]).eval()
+        batch, columns = effects.demo_rows(smoke_cache, policy, (8, 40), rows=6, demos=4)
+        assert batch.shape[0] == 6 and bool(((batch["step"] >= 8) & (batch["step"] < 40)).all())
+        assert batch.get(keys.STATE_KEY).shape[-1] == 20 and list(columns) == ["qpos", "is_grasped", "tcp_pose", "goal_pos"]
+        with torch.no_grad():
+            measured = state_effects(policy, batch, columns, rows=6)
+        assert {"qpos", "tcp_pose", "goal_pos"} <= set(measured) and all(v > 0 for v in measured.values())
+        with pytest.raises(ValueError, match="--steps 5000 6000: 0 rows of"):
+            effects.demo_rows(smoke_cache, policy, (5000, 6000), rows=6, demos=4)
+
+
 class TestPointing:
     def test_a_motion_towards_a_cube_names_that_cube_and_the_opposite_motion_does_not(self, following):
         tcp = torch.tensor([0.0, 0.0])
