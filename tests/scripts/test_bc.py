@@ -189,7 +189,8 @@ class TestColorpickExperiment:
         own, quick = ablation.row_overrides("stc_src", 16, 4, args, tmp_path / "row")
         measured = compose_bc(*own, "train.first_steps_share=0.5", "train.recolour_share=1.0", "train.recolour_from=2000",
                               "model.vision.image_size=128", "train.random_shift=8", "train.word_dropout=0.3", "train.keep_every=500",
-                              "compressor.query_norm=true", "train.first_steps_share=0.9", *quick)
+                              "compressor.query_norm=true", "train.first_steps_share=0.9", "train.first_steps_until=instruction",
+                              "train.first_steps_after=0.5", "train.instruction_check_at=2000", *quick)
         recipe = compose_bc("+experiment=colorpick")
         for section in ("model", "compressor"):
             assert recipe[section] == measured[section], section
