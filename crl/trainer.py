@@ -223,6 +223,7 @@ def instruction_effect(policy: CompressorVLAPolicy, batch: TensorDictBase, rows:
     return float(change[differ.to(change.device)].mean())
 
 
+@torch.no_grad()
 def state_effects(policy: CompressorVLAPolicy, batch: TensorDictBase, columns: dict[str, Sequence[int]],
                   rows: int = 16) -> dict[str, float]:
     """Does the chunk read each proprio entry? Per entry of ``columns`` (a name -> its columns of the

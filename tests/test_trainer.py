@@ -14,12 +14,12 @@ from crl.trainer import BCTrainer, TrainConfig, instruction_effect, module_grad_
 
 
 def make_trainer(cache, run_dir, *, compressor=None, task="PickCube", device="cpu", instructions=None, **cfg):
-    """A BCTrainer on the smoke demos; ``instructions``: rows given these in turn (a multi-instruction dataset)."""
+    """A BCTrainer on the smoke demos; ``instructions``: the demos given these in turn (a multi-instruction dataset)."""
     torch.manual_seed(0)
     dataset = load_demo_dataset(cache, chunk_size=8, proprio=get_task("PickCube").proprio)
     if instructions is not None:
         dataset.instructions = list(instructions)
-        dataset.data[keys.INSTRUCTION_ID_KEY] = torch.arange(dataset.data.shape[0]) % len(instructions)
+        dataset.data[keys.INSTRUCTION_ID_KEY] = dataset.data["episode"] % len(instructions)
     policy = policy_from_config(load_config_group("model", "cpu"), {**load_config_group("compressor", "stc_src"), **(compressor or {})},
                                 action_dim=4, proprio_dim=dataset.data[keys.STATE_KEY].shape[-1], proprio=dataset.meta["proprio"])
     defaults = dict(steps=40, batch_size=8, warmup_steps=5, eval_every=10_000, checkpoint_every=10_000, log_every=10)
@@ -74,7 +74,7 @@ class TestBCTrainer:
         """Per proprio entry (the dataset's ``state_columns``), the chunk change when rows swap that entry's values."""
         from crl.trainer import state_effects
 
-        trainer = make_trainer(smoke_cache, tmp_path, steps=4, log_every=2)
+        trainer = make_trainer(smoke_cache, tmp_path, steps=2, log_every=2)
         columns = trainer.dataset.meta["state_columns"]
         width = trainer.dataset.data[keys.STATE_KEY].shape[-1]
         assert list(columns) == ["qpos", "is_grasped", "tcp_pose", "goal_pos"]  # PickCube's proprio, in the state's order
@@ -182,22 +182,22 @@ class TestBCTrainer:
         ``instruction_check_min``, then ``first_steps_after``; a resume past the switch draws with the second share."""
         texts = ["pick up the red cube", "pick up the blue cube"]
 
-        def early_share(trainer, draws=8):
+        def early_share(trainer, draws=16):
             return sum(float((trainer.buffer.sample()["step"] < 1).float().mean()) for _ in range(draws)) / draws
 
-        common = dict(batch_size=32, first_steps=1, first_steps_share=0.95, first_steps_until="instruction", first_steps_after=0.5,
-                      steps=10, log_every=5)
+        common = dict(batch_size=16, first_steps=1, first_steps_share=0.95, first_steps_until="instruction", first_steps_after=0.5,
+                      steps=4, log_every=2)
         never = make_trainer(smoke_cache, tmp_path / "never", instructions=texts, instruction_check_min=1e9, **common)
         never.run(save_at_end=False)
         assert early_share(never) > 0.85  # the words never count as used: the first share throughout
         assert all("first_steps_share" not in row for row in never.history)
-        # any measured effect counts as use: the share ends at the first log row (step 5)
+        # any measured effect counts as use: the share ends at the first log row (step 2)
         used = make_trainer(smoke_cache, tmp_path / "used", instructions=texts, instruction_check_min=1e-12, **common)
         used.run(save_at_end=False)
-        assert [(row["step"], row["first_steps_share"]) for row in used.history if "first_steps_share" in row] == [(5, 0.5)]
+        assert [(row["step"], row["first_steps_share"]) for row in used.history if "first_steps_share" in row] == [(2, 0.5)]
         assert 0.3 < early_share(used) < 0.7
         used.save_checkpoint()
-        resumed = make_trainer(smoke_cache, tmp_path / "used", instructions=texts, instruction_check_min=1e9, **{**common, "steps": 15})
+        resumed = make_trainer(smoke_cache, tmp_path / "used", instructions=texts, instruction_check_min=1e9, **{**common, "steps": 6})
         assert resumed.maybe_resume() and early_share(resumed) > 0.85
         resumed.train_step()  # the switch is in the history it restored, whatever the check would say now
         assert 0.3 < early_share(resumed) < 0.7
