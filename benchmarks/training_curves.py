@@ -71,10 +71,11 @@ def main(argv: list[str] | None = None) -> dict:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(args.metric), figsize=(5 * len(args.metric), 3.6), squeeze=False)
+    colours = {label: f"C{i}" for i, label in enumerate(curves)}  # one colour per run in every panel, logged there or not
     for ax, metric in zip(axes[0], args.metric):
         for label, by in curves.items():
             if by[metric]:
-                ax.plot(*zip(*by[metric]), label=label)
+                ax.plot(*zip(*by[metric]), label=label, color=colours[label])
         ax.set_title(metric)
         ax.set_xlabel("step")
         ax.set_yscale("log")
