@@ -427,12 +427,9 @@ class BCTrainer:
 
     def _words_in_use(self) -> bool:
         """``first_steps_until=instruction``: rank 0's verdict for every rank, at a log row: the recent
-        ``instruction_effect`` at ``train.instruction_check_min``; logged as ``first_steps_share`` (the share from here)."""
+        ``instruction_effect`` at ``train.instruction_check_min``."""
         effect = self.recent_instruction_effect() if self.dist.is_main else None
-        verdict = self.dist.mean(float(effect is not None and effect >= self.cfg.instruction_check_min)) > 0
-        if verdict and self.dist.is_main:
-            self.log({"step": self.step, "first_steps_share": self.cfg.first_steps_after})
-        return verdict
+        return self.dist.mean(float(effect is not None and effect >= self.cfg.instruction_check_min)) > 0
 
     # -- checkpoints ------------------------------------------------------------------------------
 
@@ -561,6 +558,8 @@ class BCTrainer:
             self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step, self.history = state["step"], state["history"]
+        if self._weighted_until == FIRST_STEPS_UNTIL_WORDS and any("first_steps_share" in row for row in self.history):
+            self._end_first_steps_share()  # the run had switched (first_steps_until=instruction) before this checkpoint
         torch.set_rng_state(state["rng"]["torch"])
         random.setstate(state["rng"]["python"])
         self.generator.set_state(state["rng"]["sampler"])
@@ -571,10 +570,7 @@ class BCTrainer:
 
     def train_step(self) -> float:
         """One optimizer step on one global batch; returns its loss (averaged over ranks)."""
-        if self._weighted_until == FIRST_STEPS_UNTIL_WORDS:  # a resume past the switch finds it in the history
-            if any("first_steps_share" in row for row in self.history):
-                self._end_first_steps_share()
-        elif self._weighted_until is not None and self.step >= self._weighted_until:  # also right after a resume past it
+        if isinstance(self._weighted_until, int) and self.step >= self._weighted_until:  # also right after a resume past it
             self._end_first_steps_share()
         batch = self.buffer.sample()
         if keys.INSTRUCTION_ID_KEY in batch.keys():  # each row its own instruction
@@ -711,7 +707,8 @@ class BCTrainer:
                                                                      if "instruction_effect" in row else {}))
                     losses, tick = [], time.perf_counter()
                 if self._weighted_until == FIRST_STEPS_UNTIL_WORDS and self.step % self.cfg.log_every == 0 and self._words_in_use():
-                    if main:
+                    if main:  # the switch in the history, for the curves and a resume (maybe_resume)
+                        self.log({"step": self.step, "first_steps_share": self.cfg.first_steps_after})
                         bar.write(f"[crl.train] step {self.step}: the policy uses the words (instruction_effect "
                                   f"{self.recent_instruction_effect():.3f}); first-steps share {self.cfg.first_steps_share} -> "
                                   f"{self.cfg.first_steps_after} (train.first_steps_after)")

@@ -198,8 +198,10 @@ class TestBCTrainer:
         assert 0.3 < early_share(used) < 0.7
         used.save_checkpoint()
         resumed = make_trainer(smoke_cache, tmp_path / "used", instructions=texts, instruction_check_min=1e9, **{**common, "steps": 6})
-        assert resumed.maybe_resume() and early_share(resumed) > 0.85
-        resumed.train_step()  # the switch is in the history it restored, whatever the check would say now
+        assert early_share(resumed) > 0.85  # built with the first share
+        assert resumed.maybe_resume()  # the switch is in the history it restored, whatever the check would say now
+        assert 0.3 < early_share(resumed) < 0.7
+        resumed.train_step()
         assert 0.3 < early_share(resumed) < 0.7
         with pytest.raises(ValueError, match="first_steps_until='instruction' ends the first-steps share once the policy uses the words"):
             make_trainer(smoke_cache, tmp_path / "one", **common)  # rows of one instruction

@@ -448,7 +448,7 @@ def load_demo_dataset(cache: str | os.PathLike, chunk_size: int, proprio: Sequen
         episodes, frames = episodes[:num_demos], frames[frames["episode"] < num_demos]
         meta = {**meta, "seeds": meta["seeds"][:num_demos], "num_frames": frames.shape[0],
                 "num_steps": int(episodes["length"].sum())}
-    kept, columns = _state_columns(meta, proprio, cache)
+    kept, columns, state_columns = _state_columns(meta, proprio, cache)
     chunker = ActionChunkTransform(chunk_size)
     chunks, pads = [], []
     for i in range(episodes.shape[0]):
@@ -469,25 +469,21 @@ def load_demo_dataset(cache: str | os.PathLike, chunk_size: int, proprio: Sequen
     state = data[keys.STATE_KEY]
     stats = {**statistics("state", state), **statistics("action", all_actions)}
     if kept is not None:  # the entry names the rows hold, for the policy config, and each name's columns of the state
-        names = list(dict.fromkeys(path[-1] for path in kept))
-        sizes = {tuple(entry["path"].split("/")): entry["size"] for entry in meta["state_layout"]}
-        state_columns, offset = {name: [] for name in names}, 0
-        for path in kept:  # a name of two arms (qpos of panda-0 and panda-1) owns both arms' columns
-            state_columns[path[-1]] += range(offset, offset + sizes[path])
-            offset += sizes[path]
-        meta = {**meta, "proprio": names, "state_columns": state_columns}
+        meta = {**meta, "proprio": list(state_columns), "state_columns": state_columns}
     meta = {**meta, "task": meta["spec"]["task"]}
     return DemoDataset(data=data, instruction=meta["instruction"], stats=stats, seeds=meta["seeds"], meta=meta)
 
 
-def _state_columns(meta: dict, proprio: Sequence[str] | None, cache: Path) -> tuple[list | None, list[int] | None]:
+def _state_columns(meta: dict, proprio: Sequence[str] | None, cache: Path) -> tuple[list | None, list[int] | None, dict | None]:
     """The cached state entries the ``proprio`` names select (``None`` for a cache without a
-    layout) and their column indices (``None``: all columns)."""
+    layout), their column indices in the cached state (``None``: all columns), and each selected
+    name's columns in the state the rows keep (a name of two arms, e.g. qpos of panda-0 and panda-1,
+    owns both arms' columns)."""
     if "state_layout" not in meta:
         if proprio is not None:
             raise ValueError(f"the demo cache {cache} predates per-entry proprio selection (no state_layout in its "
                              f"{META_FILE}); delete it and the next run rebuilds it")
-        return None, None
+        return None, None, None
     from crl.envs.maniskill import select_state_entries
 
     layout = [tuple(entry["path"].split("/")) for entry in meta["state_layout"]]
@@ -495,7 +491,11 @@ def _state_columns(meta: dict, proprio: Sequence[str] | None, cache: Path) -> tu
     for path, entry in zip(layout, meta["state_layout"]):
         columns_of[path], offset = range(offset, offset + entry["size"]), offset + entry["size"]
     kept = select_state_entries(layout, proprio)
-    return kept, (None if proprio is None else [i for path in kept for i in columns_of[path]])
+    selected = [i for path in kept for i in columns_of[path]]
+    state_columns: dict[str, list[int]] = {}
+    for position, name in enumerate(path[-1] for path in kept for _ in columns_of[path]):  # each kept column's entry
+        state_columns.setdefault(name, []).append(position)
+    return kept, (None if proprio is None else selected), state_columns
 
 
 def _plan_and_convert(task, spec: DemoDatasetSpec, work: Path, num_procs: int, timings: dict, attempts: int = 3):
