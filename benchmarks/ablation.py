@@ -10,6 +10,7 @@
         --steps 3000 --episodes 10 --set train.first_steps_share=0.5 --variants stc_src no_guidance   # the pick tasks
     python benchmarks/ablation.py --tasks PickRedCube --demos 600 --episodes 100 --variants stc_src none --sweep  # one task
     python benchmarks/ablation.py --variants stc_src-k16-w4 none --set model.vision.image_size=128   # one sweep row by its name
+    python benchmarks/ablation.py --variants stc_src src_only --seed 0 1 2    # each row over three training seeds
 
 Each row is ``scripts/bc.py env=ColorSuite compressor=<variant> [compressor.k=K compressor.w=W]`` with the same
 ``data.num_demos``, ``train.steps``, ``eval.episodes`` (per task) and ``--set`` overrides, in ``<runs>/budget-<hash>/<row>`` (the hash
@@ -28,6 +29,11 @@ the pick instruction names, chance 25%; cached in the row's run as ``instruction
 pick tasks). Writes ``<out>.json`` and ``<out>.md`` (atomically) after every row; rows that earlier invocations of
 the same budget wrote there stay (a table split over invocations with ``--variants`` ends whole), and an ``--out``
 of another budget is refused before any training.
+
+``--seed`` with several seeds trains every row under each (seed by seed: one seed's whole table first), each seed its
+own budget (its runs, and its table in ``<out>-seed<N>.{json,md}``, as ``--seed N --out <out>-seed<N>`` writes), and
+writes the rows' means over the seeds to ``<out>.{json,md}``, each seed's training and held-out success beside the mean.
+``<out>.png`` draws the table: each row's success on training phrasings and held-out paraphrases, a dot per seed.
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ import json
 import re
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -45,7 +52,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from crl.envs.tasks import SUITES  # noqa: E402
-from crl.io import with_extension, write_text_atomic  # noqa: E402
+from crl.io import save_figure, with_extension, write_text_atomic  # noqa: E402
 from crl.modules.factory import load_config_group, policy_config  # noqa: E402
 from crl.modules.flops import count_macs  # noqa: E402
 
@@ -198,19 +205,83 @@ def summarise(variant: str, k: int, w: int, results: dict, follow_scenes: int = 
 
 def markdown(rows: list[dict], budget: str) -> str:
     tasks = list(rows[0]["success"]) if rows else []
-    head = ["row", *tasks, "mean", "held-out", "drop", "follows (top-1)", "grasped: named / another", "tokens", "CPU GMACs", "paper TMACs", "latency ms"]
+    seeded = any(r.get("per_seed") for r in rows)
+    head = ["row", *(["seeds"] if seeded else []), *tasks, "mean", "held-out", "drop", "follows (top-1)", "grasped: named / another", "tokens", "CPU GMACs", "paper TMACs", "latency ms"]
     lines = [f"Budget: {budget}.", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     pct = lambda v: "-" if v is None else f"{100 * v:.0f}%"  # noqa: E731
     for r in rows:
         grasped = r.get("grasped") or {}  # rows summarised before the column: "-"
         grasp_cell = "-" if grasped.get("named") is None else f"{pct(grasped['named'])} / {pct(grasped.get('other'))}"
-        cells = [r["row"], *(pct(r["success"].get(t)) for t in tasks), pct(r["mean_success"]), pct(r["heldout_success"]),
+        each = lambda key: "" if not r.get("per_seed") else " (" + " / ".join(pct(s[key]) for s in r["per_seed"].values()) + ")"  # noqa: E731
+        seeds = [", ".join(map(str, r.get("seeds") or []))] if seeded else []
+        cells = [r["row"], *seeds, *(pct(r["success"].get(t)) for t in tasks), pct(r["mean_success"]) + each("mean_success"),
+                 pct(r["heldout_success"]) + each("heldout_success"),
                  "-" if r["heldout_drop"] is None else f"{100 * r['heldout_drop']:+.0f}", pct(r.get("instruction_top1")),
                  grasp_cell,
                  str(r["visual_tokens"]),
                  f"{r['cpu_gmacs_per_chunk']:.3f}", f"{r['paper_tmacs_per_chunk']:.2f}", f"{r['latency_ms_per_chunk']:.1f}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+#: a row's figures that differ between training seeds: :func:`mean_over_seeds` averages them
+SEED_AVERAGED = ("mean_success", "heldout_success", "heldout_drop", "instruction_top1", "latency_ms_per_chunk")
+
+
+def mean_over_seeds(per_seed: dict[int, list[dict]]) -> list[dict]:
+    """Each row's mean over the seeds whose table holds it (``seeds`` names them): success per task and the
+    :data:`SEED_AVERAGED` figures, the grasp rates and the wall time of each stage; what the row's config fixes (tokens, MACs) from its first seed;
+    ``per_seed`` keeps each seed's training and held-out success. A figure missing in one seed's row (None) is left
+    out of that mean, and the mean is None where every seed's is."""
+    def mean(values):
+        values = [v for v in values if v is not None]
+        return sum(values) / len(values) if values else None
+
+    names = sorted({r["row"] for rows in per_seed.values() for r in rows}, key=row_order)
+    merged = []
+    for name in names:
+        found = {seed: next(r for r in rows if r["row"] == name) for seed, rows in per_seed.items() if any(r["row"] == name for r in rows)}
+        rows = list(found.values())
+        grasped = [r.get("grasped") or {} for r in rows]
+        merged.append({
+            **rows[0],
+            "success": {task: mean(r["success"].get(task) for r in rows) for task in rows[0]["success"]},
+            **{key: mean(r.get(key) for r in rows) for key in SEED_AVERAGED},
+            "grasped": {side: mean(g.get(side) for g in grasped) for side in ("named", "other")},
+            "wall_s": {stage: mean(r["wall_s"].get(stage) for r in rows) for stage in rows[0]["wall_s"]},
+            "seed": None, "seeds": list(found), "run": [r["run"] for r in rows],
+            "per_seed": {str(seed): {"mean_success": r["mean_success"], "heldout_success": r["heldout_success"]} for seed, r in found.items()},
+        })
+    return merged
+
+
+def plot_rows(rows: list[dict], title: str, path: Path) -> Path:
+    """``path`` (PNG): per row, success on the training phrasings and on the held-out paraphrases (bars: the mean
+    over seeds), each seed a dot; the row's visual tokens under its name. The budget in full is the table's."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.4 * len(rows) + 1.5), 3.6))
+    width = 0.38
+    for i, row in enumerate(rows):
+        per_seed = row.get("per_seed") or {str(row.get("seed")): row}
+        for offset, key, colour, label in ((-width / 2, "mean_success", "tab:blue", "training phrasings"),
+                                           (width / 2, "heldout_success", "tab:orange", "held-out paraphrases")):
+            if row.get(key) is None:
+                continue
+            ax.bar(i + offset, 100 * row[key], width, color=colour, alpha=0.75, label=label if i == 0 else None)
+            dots = [100 * s[key] for s in per_seed.values() if s.get(key) is not None]
+            if len(dots) > 1:
+                ax.plot([i + offset] * len(dots), dots, "o", color="black", markersize=3, label="a seed" if i == 0 and key == "mean_success" else None)
+    ax.set_xticks(range(len(rows)), [f"{r['row']}\n{r['visual_tokens']} tokens" for r in rows], fontsize=8)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title(textwrap.fill(title, 75), fontsize=8)
+    fig.tight_layout()
+    return save_figure(fig, path)
 
 
 def row_order(name: str) -> tuple[int, str]:
@@ -249,7 +320,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--steps", type=int, default=6000, help="training steps, the same for every row")
     parser.add_argument("--episodes", type=int, default=50, help="final evaluation episodes per task and phrasing set")
     parser.add_argument("--train-eval-episodes", type=int, default=0, help="in-training evaluation episodes per task (0: none)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, nargs="+", default=[0],
+                        help="training seeds: each its own budget and runs; with several, <out> holds each row's mean over them")
     parser.add_argument("--follow-scenes", type=int, default=40,
                         help="scenes of benchmarks/instruction_following.py per row (0: skip the column)")
     parser.add_argument("--text-encoder", default=None,
@@ -281,7 +353,7 @@ def main(argv=None) -> dict:
     malformed = [o for o in args.set if "=" not in o]
     if malformed:
         parser.error(f"--set {malformed}: expected KEY=VALUE overrides of the shared budget")
-    quick_keys = {o.split("=")[0] for o in row_overrides(*parse_row(args.variants[0]), args, args.runs)[1]}
+    quick_keys = {o.split("=")[0] for o in row_overrides(*parse_row(args.variants[0]), args, args.runs)[1]}  # no seed read
     for override in args.set:  # Hydra's last value of a key wins: a shared key would silently replace the row's
         key = override.split("=")[0].lstrip("+~")
         # a row's variant, k and w are its own; a compressor setting every variant reads (query_norm) is the budget's
@@ -289,31 +361,79 @@ def main(argv=None) -> dict:
         if owner or key in quick_keys:
             parser.error(f"--set {override}: {key} is set by {owner or '--steps < 500 (a quick look)'}, not by a shared override")
     rows = list(dict.fromkeys([parse_row(v) for v in args.variants] + (list(SWEEP) if args.sweep else [])))  # each row once
-    budget = (f"{args.demos} demos over {'the suite' if not args.tasks else ', '.join(args.tasks)}, {args.steps} steps "
-              f"(batch 64), {args.episodes} held-out episodes per task and phrasing set, seed {args.seed}"
-              + (f", instructions embedded by {args.text_encoder}" if args.text_encoder else "")
-              + (f", {' '.join(args.set)}" if args.set else ""))
-    key = budget_key(args)
-    try:  # before any training: the rows of other invocations of this budget stay in the table
-        earlier = earlier_rows(with_extension(args.out, ".json"), budget, key)
+    seeds = list(dict.fromkeys(args.seed))
+    if len(seeds) == 1:
+        stems = {seeds[0]: Path(args.out)}
+    else:  # each seed's table beside the mean: <out>-seed<N>
+        base = with_extension(args.out, "")
+        stems = {seed: base.with_name(f"{base.name}-seed{seed}") for seed in seeds}
+    # every seed's table checked before any training: another budget's file, a row --table-only cannot read
+    plans = {seed: seed_plan(rows, argparse.Namespace(**{**vars(args), "seed": seed}), stem, parser) for seed, stem in stems.items()}
+    if len(seeds) == 1:
+        return seed_table(plans[seeds[0]], rows)
+    budget, key = budget_text(args, "seeds " + ", ".join(map(str, seeds))), "+".join(plan["key"] for plan in plans.values())
+    try:  # the mean's file too: rebuilt from the seeds' tables, but never over another budget's
+        earlier_rows(with_extension(args.out, ".json"), budget, key)
+    except ValueError as error:
+        parser.error(str(error))
+    tables = {seed: seed_table(plan, rows) for seed, plan in plans.items()}  # one seed's whole table, then the next
+    out = {"budget": budget, "budget_key": key, "suite": args.suite, "seeds": seeds,
+           "tables": {str(seed): str(with_extension(stem, ".json")) for seed, stem in stems.items()},
+           "rows": mean_over_seeds({seed: t["rows"] for seed, t in tables.items()})}
+    write_outputs(out, args.out, args)
+    print(markdown(out["rows"], budget))
+    print(f"wrote {with_extension(args.out, '.json')}, {with_extension(args.out, '.md')} and {with_extension(args.out, '.png')}")
+    return out
+
+
+def budget_text(args, seeds: str) -> str:
+    """What every row of a table shares, in words (the table's first line)."""
+    return (f"{args.demos} demos over {'the suite' if not args.tasks else ', '.join(args.tasks)}, {args.steps} steps "
+            f"(batch 64), {args.episodes} held-out episodes per task and phrasing set, {seeds}"
+            + (f", instructions embedded by {args.text_encoder}" if args.text_encoder else "")
+            + (f", {' '.join(args.set)}" if args.set else ""))
+
+
+def write_outputs(out: dict, stem: Path, args) -> None:
+    """``<stem>.json``, ``<stem>.md`` and the figure ``<stem>.png``, each atomically."""
+    Path(stem).parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(with_extension(stem, ".json"), json.dumps(out, indent=2))
+    write_text_atomic(with_extension(stem, ".md"), markdown(out["rows"], out["budget"]))
+    seeds = out.get("seeds") or [args.seed]
+    title = (f"{'seed' if len(seeds) == 1 else 'mean over seeds'} {', '.join(map(str, seeds))}: {args.demos} demos, "
+             f"{args.steps} steps, {args.episodes} episodes per task and phrasing set")
+    plot_rows(out["rows"], title, with_extension(stem, ".png"))
+
+
+def seed_plan(rows: list[tuple[str, int, int]], args, stem: Path, parser) -> dict:
+    """One training seed's (``args.seed``) budget, its runs and the rows an earlier invocation of it wrote to
+    ``<stem>.json``; a parser error (before any work) for another budget's file or a row ``--table-only`` cannot read."""
+    budget, key = budget_text(args, f"seed {args.seed}"), budget_key(args)
+    try:  # the rows of other invocations of this budget stay in the table
+        earlier = earlier_rows(with_extension(stem, ".json"), budget, key)
     except ValueError as error:
         parser.error(str(error))
     budget_dir = args.runs / f"budget-{key}"
     unfinished = [row_name(*row) for row in rows if not (budget_dir / row_name(*row) / "results.json").is_file()] if args.table_only else []
     if unfinished:
-        parser.error(f"--table-only: rows {unfinished} of budget {key} have no results.json under {budget_dir} "
+        parser.error(f"--table-only: rows {unfinished} of budget {key} (seed {args.seed}) have no results.json under {budget_dir} "
                      "(not trained here, or interrupted); drop --table-only to train them, or leave them out of --variants")
-    out = {"budget": budget, "budget_key": key, "suite": args.suite, "rows": []}
+    return {"args": args, "stem": stem, "budget": budget, "key": key, "earlier": earlier, "budget_dir": budget_dir}
+
+
+def seed_table(plan: dict, rows: list[tuple[str, int, int]]) -> dict:
+    """A :func:`seed_plan`'s table: each row trained, resumed or read, the table written after each row to
+    ``<stem>.{json,md,png}`` with the earlier rows."""
+    args, stem, budget = plan["args"], plan["stem"], plan["budget"]
+    out = {"budget": budget, "budget_key": plan["key"], "suite": args.suite, "rows": []}
     measured = []
     for variant, k, w in rows:
-        results = train_row(variant, k, w, args, budget_dir / row_name(variant, k, w))
+        results = train_row(variant, k, w, args, plan["budget_dir"] / row_name(variant, k, w))
         measured.append(summarise(variant, k, w, results, args.follow_scenes))
-        out["rows"] = merge_rows(earlier, measured)
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(with_extension(args.out, ".json"), json.dumps(out, indent=2))
-        write_text_atomic(with_extension(args.out, ".md"), markdown(out["rows"], budget))
+        out["rows"] = merge_rows(plan["earlier"], measured)
+        write_outputs(out, stem, args)
     print(markdown(out["rows"], budget))
-    print(f"wrote {with_extension(args.out, '.json')} and {with_extension(args.out, '.md')}")
+    print(f"wrote {with_extension(stem, '.json')}, {with_extension(stem, '.md')} and {with_extension(stem, '.png')}")
     return out
 
 

@@ -131,3 +131,61 @@ def test_a_row_is_named_as_its_run_directory_and_table_row(benchmark, tmp_path, 
             benchmark.main(["--variants", bad, "--runs", str(tmp_path / "runs")])
         assert f"--variants ['{bad}']: " in (err := capsys.readouterr().err) and message in err
     assert not (tmp_path / "runs").exists()
+
+
+def _row(name, mean, heldout, red, top1=None, wall=100.0):
+    return {"row": name, "success": {"PickRedCube": red}, "mean_success": mean, "heldout_success": heldout,
+            "heldout_drop": mean - heldout, "instruction_top1": top1, "grasped": {"named": mean, "other": 0.0},
+            "visual_tokens": 32 if name != "none" else 64, "cpu_gmacs_per_chunk": 0.05, "paper_tmacs_per_chunk": 0.94,
+            "latency_ms_per_chunk": 7.0, "seed": None, "run": f"runs/{name}", "wall_s": {"data": 1.0, "train": wall, "eval": 10.0}}
+
+
+def test_rows_over_seeds_are_their_means_with_each_seed_beside(benchmark, tmp_path):
+    """``--seed 0 1 2``: a row's figures are its seeds' means (a seed without a figure left out of it), each seed's
+    success kept beside; a row one seed lacks is the mean of those that have it, and says which."""
+    per_seed = {0: [_row("stc_src", 0.85, 0.67, 0.9, top1=0.96, wall=1800.0), _row("none", 0.2, 0.1, 0.3)],
+                1: [_row("stc_src", 0.88, 0.76, 0.8, wall=3000.0)],
+                2: [_row("stc_src", 0.90, 0.77, 0.7, top1=0.98, wall=1500.0)]}
+    rows = {r["row"]: r for r in benchmark.mean_over_seeds(per_seed)}
+    assert list(rows) == ["stc_src", "none"]  # the table's order
+    stc = rows["stc_src"]
+    assert stc["mean_success"] == pytest.approx(0.8767, abs=1e-4) and stc["heldout_success"] == pytest.approx(0.7333, abs=1e-4)
+    assert stc["heldout_drop"] == pytest.approx(stc["mean_success"] - stc["heldout_success"])
+    assert stc["success"]["PickRedCube"] == pytest.approx(0.8) and stc["instruction_top1"] == pytest.approx(0.97)
+    assert stc["wall_s"]["train"] == pytest.approx(2100.0) and stc["grasped"]["named"] == pytest.approx(stc["mean_success"])
+    assert stc["seeds"] == [0, 1, 2] and stc["per_seed"]["1"] == {"mean_success": 0.88, "heldout_success": 0.76}
+    assert stc["visual_tokens"] == 32 and len(stc["run"]) == 3
+    assert rows["none"]["seeds"] == [0] and rows["none"]["mean_success"] == 0.2
+    table = benchmark.markdown(list(rows.values()), "a budget")
+    assert "| row | seeds | PickRedCube |" in table
+    assert "| stc_src | 0, 1, 2 | 80% | 88% (85% / 88% / 90%) | 73% (67% / 76% / 77%) | +14 |" in table
+    assert "| none | 0 | 30% | 20% (20%) | 10% (10%) |" in table
+    png = benchmark.plot_rows(list(rows.values()), "mean over seeds 0, 1, 2", tmp_path / "table.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "| row | PickRedCube |" in benchmark.markdown(per_seed[0], "a budget")  # one seed's table: no seeds column
+
+
+def test_several_seeds_check_every_seeds_table_before_any_work(benchmark, tmp_path, capsys):
+    """Each seed is its own budget: a row of a later seed that --table-only cannot read, or another budget's file at
+    the mean's --out, is refused before the first seed trains or reads anything."""
+    argv = ["--variants", "stc_src", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "ablation")]
+    seed1 = tmp_path / "runs" / f"budget-{benchmark.budget_key(_args(seed=1))}" / "stc_src"
+    seed1.mkdir(parents=True)
+    (seed1 / "results.json").write_text("{}")  # seed 1 finished, seed 0 not: seed 0 named
+    with pytest.raises(SystemExit):
+        benchmark.main([*argv, "--seed", "1", "0", "--table-only"])
+    assert "--table-only: rows ['stc_src'] of budget" in (err := capsys.readouterr().err) and "(seed 0)" in err
+    (tmp_path / "ablation.json").write_text(json.dumps({"budget": "another", "budget_key": "0000abcd", "rows": []}))
+    with pytest.raises(SystemExit):
+        benchmark.main([*argv, "--seed", "0", "1", "--steps", "4"])
+    assert f"--out {tmp_path / 'ablation.json'} holds the rows of another budget ('another')" in capsys.readouterr().err
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == [seed1.parent.name]  # nothing trained
+    assert not (tmp_path / "ablation-seed0.json").exists()
+
+
+def _args(**change):
+    from argparse import Namespace
+
+    budget = dict(suite="ColorSuite", tasks=None, demos=900, steps=6000, episodes=50, train_eval_episodes=0, seed=0,
+                  text_encoder=None, set=[])
+    return Namespace(**{**budget, **change})
