@@ -229,18 +229,18 @@ SEED_AVERAGED = ("mean_success", "heldout_success", "heldout_drop", "instruction
 
 
 def mean_over_seeds(per_seed: dict[int, list[dict]]) -> list[dict]:
-    """Each row's mean over the seeds whose table holds it (``seeds`` names them): success per task and the
-    :data:`SEED_AVERAGED` figures, the grasp rates and the wall time of each stage; what the row's config fixes (tokens, MACs) from its first seed;
-    ``per_seed`` keeps each seed's training and held-out success. A figure missing in one seed's row (None) is left
-    out of that mean, and the mean is None where every seed's is."""
+    """Each row's mean over the seeds whose table holds it (``seeds`` names them): success per task, the
+    :data:`SEED_AVERAGED` figures, the grasp rates and each stage's wall time; what the row's config fixes (tokens,
+    MACs) from its first seed; ``per_seed`` keeps each seed's training and held-out success. A figure missing in one
+    seed's row (None) is left out of that mean, and the mean is None where every seed's is."""
     def mean(values):
         values = [v for v in values if v is not None]
         return sum(values) / len(values) if values else None
 
-    names = sorted({r["row"] for rows in per_seed.values() for r in rows}, key=row_order)
+    by_name = {seed: {r["row"]: r for r in rows} for seed, rows in per_seed.items()}
     merged = []
-    for name in names:
-        found = {seed: next(r for r in rows if r["row"] == name) for seed, rows in per_seed.items() if any(r["row"] == name for r in rows)}
+    for name in sorted({name for table in by_name.values() for name in table}, key=row_order):
+        found = {seed: table[name] for seed, table in by_name.items() if name in table}
         rows = list(found.values())
         grasped = [r.get("grasped") or {} for r in rows]
         merged.append({
@@ -353,7 +353,7 @@ def main(argv=None) -> dict:
     malformed = [o for o in args.set if "=" not in o]
     if malformed:
         parser.error(f"--set {malformed}: expected KEY=VALUE overrides of the shared budget")
-    quick_keys = {o.split("=")[0] for o in row_overrides(*parse_row(args.variants[0]), args, args.runs)[1]}  # no seed read
+    quick_keys = {o.split("=")[0] for o in row_overrides(*parse_row(args.variants[0]), args, args.runs)[1]}
     for override in args.set:  # Hydra's last value of a key wins: a shared key would silently replace the row's
         key = override.split("=")[0].lstrip("+~")
         # a row's variant, k and w are its own; a compressor setting every variant reads (query_norm) is the budget's

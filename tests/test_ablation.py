@@ -40,7 +40,7 @@ def test_bad_arguments_before_any_work(benchmark, tmp_path, capsys):
     assert not (tmp_path / "runs").exists()
 
 
-@pytest.mark.slow  # ~5 minutes: one task's demos, two variants trained 4 steps and evaluated on 2 phrasing sets
+@pytest.mark.slow  # ~6 minutes: one task's demos, two variants trained 4 steps and evaluated on 2 phrasing sets, one on a second seed
 def test_two_rows_then_resume_reads_them(benchmark, tmp_path, capsys):
     argv = ["--variants", "stc_src", "none", "--tasks", "PickBlueCube", "--demos", "1", "--steps", "4", "--episodes", "2",
             "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"), "--out", str(tmp_path / "ablation")]
@@ -60,6 +60,15 @@ def test_two_rows_then_resume_reads_them(benchmark, tmp_path, capsys):
     assert json.loads((tmp_path / "ablation.json").read_text())["rows"] == json.loads(json.dumps(out["rows"]))
     budgets = list((tmp_path / "runs").iterdir())
     assert len(budgets) == 1 and sorted(p.name for p in budgets[0].iterdir()) == ["none", "stc_src"]
+    # a second seed: seed 0's row read back, seed 1's trained in its own budget; the mean table holds both
+    seeds = benchmark.main([*argv[:1], "stc_src", *argv[3:-1], str(tmp_path / "seeds"), "--seed", "0", "1"])
+    assert len(list((tmp_path / "runs").iterdir())) == 2
+    one, two = (json.loads((tmp_path / f"seeds-seed{seed}.json").read_text())["rows"][0] for seed in (0, 1))
+    assert one == json.loads(json.dumps(rows["stc_src"]))
+    (row,) = seeds["rows"]
+    assert row["seeds"] == [0, 1] and row["per_seed"]["1"]["mean_success"] == two["mean_success"]
+    assert row["mean_success"] == pytest.approx((one["mean_success"] + two["mean_success"]) / 2)
+    assert (tmp_path / "seeds.png").is_file() and "| stc_src | 0, 1 |" in (tmp_path / "seeds.md").read_text()
 
 
 def test_every_key_a_row_sets_is_refused_in_set(benchmark, tmp_path):
