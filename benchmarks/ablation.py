@@ -98,6 +98,15 @@ def budget_key(args) -> str:
     return hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:8]
 
 
+def compressor_keys(variant: str) -> set[str] | None:
+    """The keys of ``configs/compressor/<variant>.yaml``, the ones ``compressor.<key>=...`` may override; None for a
+    variant registered without a config (bc.py says so itself)."""
+    try:
+        return set(load_config_group("compressor", variant))
+    except ValueError:
+        return None
+
+
 def row_overrides(variant: str, k: int, w: int, args, run: Path) -> tuple[list[str], list[str]]:
     """A row's own bc.py overrides (keys in :data:`OWNED_KEYS`), and those of a quick look (``--steps`` < 500:
     warm up and checkpoint within the budget), which follow ``--set``."""
@@ -361,6 +370,12 @@ def main(argv=None) -> dict:
         if owner or key in quick_keys:
             parser.error(f"--set {override}: {key} is set by {owner or '--steps < 500 (a quick look)'}, not by a shared override")
     rows = list(dict.fromkeys([parse_row(v) for v in args.variants] + (list(SWEEP) if args.sweep else [])))  # each row once
+    for override in (o for o in args.set if o.startswith("compressor.")):  # ("+compressor.x" adds a key: Hydra takes it)
+        key = override.split("=")[0].split(".", 1)[1]
+        lacking = [row_name(*row) for row in rows if key not in (compressor_keys(row[0]) or {key})]
+        if lacking:  # Hydra refuses a key a config lacks: the row would fail when its turn came, perhaps hours in
+            parser.error(f"--set {override}: the rows {lacking} have no compressor.{key} (configs/compressor/<variant>.yaml); "
+                         "give it to their configs, or leave those rows out of --variants")
     seeds = list(dict.fromkeys(args.seed))
     if len(seeds) == 1:
         stems = {seeds[0]: Path(args.out)}

@@ -198,3 +198,18 @@ def _args(**change):
     budget = dict(suite="ColorSuite", tasks=None, demos=900, steps=6000, episodes=50, train_eval_episodes=0, seed=0,
                   text_encoder=None, set=[])
     return Namespace(**{**budget, **change})
+
+
+def test_a_compressor_key_every_row_must_take_is_checked_before_any_work(benchmark, tmp_path, capsys):
+    """``--set compressor.<key>=...`` reaches every row's config: a row whose YAML lacks the key is refused at once,
+    not when Hydra refuses it at that row's turn (session 44: ``none`` had no query_norm and failed after the rows
+    before it). Every variant takes query_norm, the key the measured recipe sets."""
+    runs = str(tmp_path / "runs")
+    with pytest.raises(SystemExit):
+        benchmark.main(["--variants", "stc_src", "stc_only", "--set", "compressor.hint_init=zero", "--runs", runs])
+    assert "--set compressor.hint_init=zero: the rows ['stc_only'] have no compressor.hint_init" in capsys.readouterr().err
+    for variant in benchmark.VARIANTS:
+        assert "query_norm" in benchmark.compressor_keys(variant), variant
+    with pytest.raises(SystemExit):  # past the check: to --table-only's refusal of rows never trained
+        benchmark.main(["--table-only", "--variants", *benchmark.VARIANTS, "--set", "compressor.query_norm=true", "--runs", runs])
+    assert "--table-only: rows" in capsys.readouterr().err and not (tmp_path / "runs").exists()
