@@ -266,7 +266,7 @@ def mean_over_seeds(per_seed: dict[int, list[dict]]) -> list[dict]:
 
 def plot_rows(rows: list[dict], title: str, path: Path) -> Path:
     """``path`` (PNG): per row, success on the training phrasings and on the held-out paraphrases (bars: the mean
-    over seeds), each seed a dot; the row's visual tokens under its name. The budget in full is the table's."""
+    over seeds), each seed a dot; the row's visual tokens (and seeds) under its name. The budget in full is the table's."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -284,7 +284,11 @@ def plot_rows(rows: list[dict], title: str, path: Path) -> Path:
             dots = [100 * s[key] for s in per_seed.values() if s.get(key) is not None]
             if len(dots) > 1:
                 ax.plot([i + offset] * len(dots), dots, "o", color="black", markersize=3, label="a seed" if i == 0 and key == "mean_success" else None)
-    ax.set_xticks(range(len(rows)), [f"{r['row']}\n{r['visual_tokens']} tokens" for r in rows], fontsize=8)
+    def label(r):
+        seeds = r.get("seeds")  # a mean's row: which seeds it averages (a row may lack some)
+        return f"{r['row']}\n{r['visual_tokens']} tokens" + (f"\nseed{'s' * (len(seeds) > 1)} {', '.join(map(str, seeds))}" if seeds else "")
+
+    ax.set_xticks(range(len(rows)), [label(r) for r in rows], fontsize=8)
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 100)
     ax.legend(fontsize=7, loc="lower right")
