@@ -31,7 +31,7 @@ from crl.data.dataset import META_FILE, DemoDatasetSpec, build_demo_dataset, loa
 from crl.envs import get_task  # noqa: E402
 from crl.io import write_text_atomic  # noqa: E402
 from crl.modules.factory import CONFIG_DIR, load_config_group, policy_from_config  # noqa: E402
-from crl.trainer import BCTrainer, TrainConfig  # noqa: E402
+from crl.training import TrainConfig, behaviour_cloning_trainer  # noqa: E402
 
 
 def main() -> None:
@@ -68,8 +68,8 @@ def main() -> None:
                                         action_dim=dataset.data[keys.ACTION_CHUNK_KEY].shape[-1],
                                         proprio_dim=dataset.data[keys.STATE_KEY].shape[-1],
                                         proprio=dataset.meta.get("proprio"))
-            trainer = BCTrainer(policy, dataset, TrainConfig(steps=args.steps + 5, batch_size=bc.optim.batch_size),
-                                run_dir=Path(root) / variant, task=args.task)
+            trainer = behaviour_cloning_trainer(policy, dataset, TrainConfig(steps=args.steps + 5, batch_size=bc.optim.batch_size),
+                                                run_dir=Path(root) / variant, task=args.task)
             for _ in range(5):
                 trainer.train_step()
             start = time.perf_counter()

@@ -1,7 +1,7 @@
 """Data-parallel training throughput: samples/s of crl's trainer in 1 and N torchrun processes.
 
 Each configuration is a real ``torchrun --standalone --nproc_per_node=N`` job running
-:class:`crl.trainer.BCTrainer` (DDP over gloo on CPU, NCCL on GPUs) on the CPU model with the same
+the training loop (:func:`crl.training.behaviour_cloning_trainer`; DDP over gloo on CPU, NCCL on GPUs) on the CPU model with the same
 global batch; rows are synthetic (random 64 px frames, state and chunks: the step's cost does not
 depend on their content). One process gets every core (``torch`` threads = cores), N processes
 share them (cores / N threads each), so the ratio says what DDP buys on this machine, not on N
@@ -34,7 +34,7 @@ def worker(args) -> None:
     from crl.data.dataset import DemoDataset
     from crl.distributed import Distributed
     from crl.modules.factory import load_config_group, policy_from_config
-    from crl.trainer import BCTrainer, TrainConfig
+    from crl.training import TrainConfig, behaviour_cloning_trainer
 
     dist = Distributed.from_environment(args.device)
     torch.manual_seed(0)
@@ -51,7 +51,7 @@ def worker(args) -> None:
                                 action_dim=action, proprio_dim=proprio)
     cfg = TrainConfig(steps=10**6, batch_size=args.batch_size, eval_episodes=0, checkpoint_every=10**6, log_every=10**6)
     with tempfile.TemporaryDirectory() as run_dir:
-        trainer = BCTrainer(policy, dataset, cfg, run_dir=run_dir, task="PickCube", device=args.device, dist=dist)
+        trainer = behaviour_cloning_trainer(policy, dataset, cfg, run_dir=run_dir, task="PickCube", device=args.device, dist=dist)
         for _ in range(3):  # warm-up: allocator, DDP buckets
             trainer.train_step()
         dist.barrier()

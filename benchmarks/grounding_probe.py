@@ -44,8 +44,8 @@ from crl.data.dataset import DemoDataset  # noqa: E402
 from crl.io import write_text_atomic  # noqa: E402
 from crl.modules import CompressorVLAPolicy  # noqa: E402
 from crl.modules.factory import policy_from_config  # noqa: E402
-from crl.pipeline import batch_augment, check_config, load_demos, resolve_policy_dir, train_config  # noqa: E402
-from crl.trainer import BCTrainer  # noqa: E402
+from crl.pipeline import batch_augment, check_config, curriculum_config, load_demos, resolve_policy_dir, train_config  # noqa: E402
+from crl.training import KeepPolicy, behaviour_cloning_trainer  # noqa: E402
 from instruction_following import PICK_TASKS, measure_policy  # noqa: E402
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -131,14 +131,14 @@ def main() -> None:
                                     camera_views=spec.camera_views, proprio=rows.meta.get("proprio"))
         with tempfile.TemporaryDirectory(prefix="grounding-probe-") as run_dir:
             train_cfg = dataclasses.replace(train_config(cfg), checkpoint_every=args.steps + 1, keep_every=args.measure_every)
-            trainer = BCTrainer(policy, rows, train_cfg, run_dir=run_dir, task=cfg.env.id, tasks=PICK_TASKS, seed=cfg.seed,
-                                augment=batch_augment(cfg))
+            trainer = behaviour_cloning_trainer(policy, rows, train_cfg, run_dir=run_dir, task=cfg.env.id, tasks=PICK_TASKS,
+                                                seed=cfg.seed, curriculum=curriculum_config(cfg), augment=batch_augment(cfg))
             tick = time.perf_counter()
-            trainer.run(save_at_end=False)
+            trainer.run()
             train_s = time.perf_counter() - tick
             policy = trainer.evaluation_policy()  # the moving average where --set train.ema_decay gives one, as the kept steps
             kept = range(args.measure_every, args.steps, args.measure_every) if args.measure_every else []
-            curve = [{"step": step, **measure_scenes(CompressorVLAPolicy.from_pretrained(trainer.kept_policy_dir(step)).eval(), args.scenes)}
+            curve = [{"step": step, **measure_scenes(CompressorVLAPolicy.from_pretrained(KeepPolicy.directory(trainer.run_dir, step)).eval(), args.scenes)}
                      for step in kept]
         loss_curve = [[r["step"], r["loss_bc"]] for r in trainer.history if "loss_bc" in r]  # every train.log_every steps
         losses = [loss for _, loss in loss_curve]

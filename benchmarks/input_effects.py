@@ -8,7 +8,7 @@ For each checkpoint (a run directory, a kept ``steps/step-N`` policy or a policy
 of the cache's demos between ``--steps`` (e.g. after the grasp, where the goal decides the motion)
 are given, one entry at a time, another row's value of that proprio entry (qpos, tcp_pose,
 goal_pos, ...), and the mean absolute change of the normalised action chunk is printed
-(:func:`crl.trainer.state_effects`, the measure training logs as ``state_effect.<entry>``). ~0: the
+(:func:`crl.training.state_effects`, the measure training logs as ``state_effect.<entry>``). ~0: the
 policy ignores the entry. Session 43: a colour-suite seed that grasps the named cube and never
 carries it to the goal reads goal_pos at 0.006, two that carry it at 0.49 and 0.56.
 """
@@ -29,7 +29,7 @@ from crl.data.dataset import load_demo_dataset  # noqa: E402
 from crl.io import write_text_atomic  # noqa: E402
 from crl.modules import CompressorVLAPolicy  # noqa: E402
 from crl.pipeline import resolve_policy_dir  # noqa: E402
-from crl.trainer import state_effects  # noqa: E402
+from crl.training import state_effects  # noqa: E402
 
 
 def demo_rows(cache: Path, policy: CompressorVLAPolicy, steps: tuple[int, int], rows: int, demos: int, seed: int = 0):

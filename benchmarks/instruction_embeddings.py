@@ -95,7 +95,7 @@ def readout_probe(model: CompressorVLA, names: list[str], steps: int = 2000, lr:
     unseen colour word: the held-out synonym (``COLOR_SYNONYMS``) and each training-only one
     (``COLOR_TRAIN_SYNONYMS``, never trained on here). ``names``: colour-suite tasks naming one colour each
     (the pick tasks). ``synonyms``: the fit also sees every training phrasing with each training-only synonym
-    (what ``train.synonym_share`` adds), and is then scored on the held-out words only. Chance 1 / len(names)."""
+    (what ``curriculum.synonym_share`` adds), and is then scored on the held-out words only. Chance 1 / len(names)."""
     encoder, tasks = model.text_encoder, [get_task(name) for name in names]
     colours = [color_tasks()[name][0] for name in names]
     train = [(i, text) for i, t in enumerate(tasks) for text in t.phrasings("train")]

@@ -1,4 +1,4 @@
-"""How exact is recolouring (``train.recolour_share``)? A recoloured frame against the simulator's own.
+"""How exact is recolouring (``curriculum.recolour_share``)? A recoloured frame against the simulator's own.
 
     python benchmarks/recolour_fidelity.py                       # 8 held-out scenes, at reset and along the expert's episode
     python benchmarks/recolour_fidelity.py --scenes 20 --steps 0 10 20 30

@@ -10,8 +10,8 @@ One round:
 2. those states, with the expert's chunks as targets, join a replay buffer beside the demos
    (:class:`DemoAndCorrectionReplay`: uniform over both; the corrections evict their oldest rows
    at capacity, the demos stay);
-3. the policy trains ``steps_per_round`` steps (:class:`~crl.trainer.BCTrainer`, same loss and
-   checkpoints as behaviour cloning), then is evaluated on held-out seeds. With ``ema_decay > 0``
+3. the policy trains ``steps_per_round`` steps (the training loop, :class:`~crl.training.Trainer`, with
+   behaviour cloning's loss and checkpoints), then is evaluated on held-out seeds. With ``ema_decay > 0``
    the trainer also keeps a moving average of the weights: the rounds evaluate and publish the
    average, while the iterate trains and collects the next round.
 
@@ -43,7 +43,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Sequence
@@ -66,7 +66,7 @@ from crl.experts import ExpertLabels, ExpertMixer
 from crl.io import save_figure
 from crl.modules.policy import instruction_list
 from crl.objectives import ChunkBCLoss
-from crl.trainer import BCTrainer, TrainConfig
+from crl.training import Callback, Collection, DemoRows, Diagnostics, TrainConfig, Trainer
 
 __all__ = ["CorrectionConfig", "DemoAndCorrectionReplay", "correction_rows", "row_instructions", "collection_phrasings", "encode_rows", "make_correction_env",
            "correction_env_factory", "make_correction_collector", "DAgger",
@@ -406,7 +406,7 @@ class DAgger:
             the next, follow each env's own sequence: the collectors live for the whole run).
         replay: ``"images"`` or ``"tokens"`` (see the module docstring).
         augment: applied to every sampled batch, demo and correction rows alike (see
-            :class:`~crl.trainer.BCTrainer`); rows of tokens pass through it unchanged.
+            :class:`~crl.training.DemoRows`); rows of tokens pass through it unchanged.
         dist: this process's place in a ``torchrun`` job (see the module docstring).
 
     Example:
@@ -442,22 +442,21 @@ class DAgger:
         self.replay = DemoAndCorrectionReplay(demos, cfg.capacity, train_cfg.batch_size, seed=cfg.seed, storage=storage,
                                               correction_share=cfg.correction_share)
         self.bytes_per_row = row_bytes(demos.select(*self.replay.keys)[:1])
-        steps = cfg.rounds * cfg.steps_per_round
-        train_cfg = TrainConfig(**{**asdict(train_cfg), "steps": steps, "lr": cfg.lr, "warmup_steps": cfg.warmup_steps, "decay_at": 1.0,
-                                   "eval_every": steps + 1, "eval_episodes": 0,
-                                   "checkpoint_every": steps + 1,  # evaluation and checkpoints: per round, here
-                                   # > 0: the average is what the rounds evaluate and publish; the iterate collects and trains
-                                   "ema_decay": cfg.ema_decay,
-                                   # a curriculum is the BC stage's: the rounds recolour from their start, on their own replay's draws
-                                   "recolour_from": 0, "first_steps_until": None, "first_steps_after": 0.0})
         tokens = replay == "tokens"
-        self.trainer = BCTrainer(policy, dataset, train_cfg, run_dir=self.run_dir, task=task, tasks=tasks, seed=cfg.seed, logger=logger,
-                                 buffer=self.replay, normalise=False, loss=ChunkBCLoss(policy.decoder) if tokens else None,
-                                 frozen=policy.encoder if tokens else None, augment=augment, device=device, dist=self.dist)
-        self.trainer.checkpoint_extras = self._save_round
         self.round = 0
         self.rounds: list[dict] = []
         self.started = time.perf_counter()  # wall time counts across resumes: see maybe_resume
+        self._collectors, self._iterators, self._mixer = [], [], None
+        self._round_info: dict = {}
+        # the normalisation statistics are the BC policy's; a curriculum is the BC stage's (the rounds
+        # rewrite rows from their start, on their own replay's draws)
+        self.trainer = Trainer(
+            policy, correction_train_config(train_cfg, cfg), sampler=self.replay, run_dir=self.run_dir,
+            losses=ChunkBCLoss(policy.decoder) if tokens else None, frozen=policy.encoder if tokens else None,
+            prepare=DemoRows(dataset.instructions, policy.config.cameras, shift=train_cfg.random_shift, augment=augment),
+            collect=_RoundCollection(self), callbacks=[Diagnostics(dataset.meta.get("state_columns")), _RoundEnd(self)],
+            identity={"task": task, "tasks": list(tasks) if tasks is not None else None}, seed=cfg.seed, logger=logger,
+            device=device, dist=self.dist, desc="correction")
 
     # -- checkpoints: the trainer's, plus the buffer and the round -------------------------------
 
@@ -488,58 +487,66 @@ class DAgger:
     # -- the rounds --------------------------------------------------------------------------------
 
     def run(self) -> list[dict]:
+        """The remaining rounds: the loop collects before each round's updates (:class:`_RoundCollection`)
+        and evaluates and checkpoints after them (:class:`_RoundEnd`)."""
         if self.round == 0 and not self.rounds and self.cfg.eval_episodes:  # the starting point, for the curve
             self._record(-1, collected=0, expert_share=0.0, collect_s=0.0, train_s=0.0)
         if self.round >= self.cfg.rounds:
             return self.rounds
         rank, world = self.dist.rank, self.dist.world_size
         # this round's beta from the start: the workers of a multi-process collector get the actor as it is now
-        mixer = ExpertMixer(self.cfg.beta_at(self.round), seed=self.cfg.seed + self.round + 1000 * rank)
-        actor = ExpertMixer.chunked_actor(self.policy, mixer, self.trainer.cfg.replan_interval)
+        self._mixer = ExpertMixer(self.cfg.beta_at(self.round), seed=self.cfg.seed + self.round + 1000 * rank)
+        actor = ExpertMixer.chunked_actor(self.policy, self._mixer, self.trainer.cfg.replan_interval)
         # correction seeds: from 0 up, far below the evaluation's; each rank starts its own sequence; a suite's
         # tasks the same one
         shares = self.cfg.task_shares(world, len(self.tasks))
         # frames_per_round=0: no collector, every round trains on the demos alone (the same steps, rate and
         # evaluations as a correction run: what continued training does without correction data)
-        collectors = [make_correction_collector(name, self.policy, actor, self.env_kwargs, frames_per_batch=share,
-                                                total_frames=share * (self.cfg.rounds - self.round),
-                                                collectors=self.cfg.collectors, backend=self.cfg.collector,
-                                                launcher=self.cfg.launcher, slurm=self.cfg.slurm,
-                                                seed=self.cfg.seed + 1000 * self.round + rank, instructions=self.phrasings[name])
-                      for name, share in zip(self.tasks, shares)] if self.cfg.frames_per_round else []
+        self._collectors = [make_correction_collector(name, self.policy, actor, self.env_kwargs, frames_per_batch=share,
+                                                      total_frames=share * (self.cfg.rounds - self.round),
+                                                      collectors=self.cfg.collectors, backend=self.cfg.collector,
+                                                      launcher=self.cfg.launcher, slurm=self.cfg.slurm,
+                                                      seed=self.cfg.seed + 1000 * self.round + rank, instructions=self.phrasings[name])
+                            for name, share in zip(self.tasks, shares)] if self.cfg.frames_per_round else []
         try:
-            iterators = [iter(collector) for collector in collectors]
-            while self.round < self.cfg.rounds:
-                mixer.beta = self.cfg.beta_at(self.round)
-                self.policy.eval()
-                start = time.perf_counter()
-                collected, expert_share = 0, 0.0
-                if collectors:
-                    if self.cfg.collectors > 1 or self.cfg.collector == "distributed":  # the workers' copies: this round's weights and beta
-                        for collector in collectors:
-                            collector.update_policy_weights_()
-                    batches = [next(iterator) for iterator in iterators]  # each task's share, in turn
-                    rows = torch.cat([correction_rows(batch, self.policy.config.cameras, self.instructions) for batch in batches])
-                    if self.mode == "tokens":
-                        rows = encode_rows(self.policy, rows, self.instructions)
-                    rows = self.dist.gather(rows)  # every rank's share, in rank order, on every rank
-                    self.replay.extend(rows)
-                    collected = rows.shape[0]
-                    acted = torch.cat([batch.get(keys.EXPERT_ACTED_KEY).reshape(-1).float() for batch in batches])
-                    expert_share = self.dist.mean(float(acted.mean()))
-                collect_s = time.perf_counter() - start
-                self.round += 1
-                start = time.perf_counter()
-                self.trainer.cfg.steps = self.round * self.cfg.steps_per_round
-                self.trainer.run(save_at_end=False)
-                self._record(self.round - 1, collected=collected, expert_share=expert_share, collect_s=collect_s,
-                             train_s=time.perf_counter() - start)
-                if self.dist.is_main:  # the round, atomically: policy, optimizer, RNG, buffer, records
-                    self.trainer.save_checkpoint()
+            self._iterators = [iter(collector) for collector in self._collectors]
+            self.trainer.run()
         finally:
-            for collector in collectors:
+            for collector in self._collectors:
                 collector.shutdown()
+            self._collectors, self._iterators = [], []
         return self.rounds
+
+    def _collect(self) -> None:
+        """A round's collection: every task's share through its collector, labelled, into the buffer."""
+        self._mixer.beta = self.cfg.beta_at(self.round)
+        self.policy.eval()
+        start = time.perf_counter()
+        collected, expert_share = 0, 0.0
+        if self._collectors:
+            if self.cfg.collectors > 1 or self.cfg.collector == "distributed":  # the workers' copies: this round's weights and beta
+                for collector in self._collectors:
+                    collector.update_policy_weights_()
+            batches = [next(iterator) for iterator in self._iterators]  # each task's share, in turn
+            rows = torch.cat([correction_rows(batch, self.policy.config.cameras, self.instructions) for batch in batches])
+            if self.mode == "tokens":
+                rows = encode_rows(self.policy, rows, self.instructions)
+            rows = self.dist.gather(rows)  # every rank's share, in rank order, on every rank
+            self.replay.extend(rows)
+            collected = rows.shape[0]
+            acted = torch.cat([batch.get(keys.EXPERT_ACTED_KEY).reshape(-1).float() for batch in batches])
+            expert_share = self.dist.mean(float(acted.mean()))
+        self._round_info = dict(collected=collected, expert_share=expert_share, collect_s=time.perf_counter() - start,
+                                train_start=time.perf_counter())
+        self.round += 1
+
+    def _end_round(self) -> None:
+        """After a round's updates: evaluate and record it, then checkpoint (policy, optimizer, RNG, buffer, records)."""
+        info = dict(self._round_info)
+        train_s = time.perf_counter() - info.pop("train_start")
+        self._record(self.round - 1, **info, train_s=train_s)
+        if self.dist.is_main:
+            self.trainer.save_checkpoint()
 
     def _record(self, round_: int, **info) -> None:
         start = time.perf_counter()
@@ -566,9 +573,41 @@ class DAgger:
                    f"collect {info['collect_s']:.0f} s, train {info['train_s']:.0f} s")
 
 
+def correction_train_config(train_cfg: TrainConfig, cfg: CorrectionConfig) -> TrainConfig:
+    """The correction phase's optimisation: ``train_cfg`` (batch, weight decay, clipping, augmentation,
+    precision) with the rounds' length and their own schedule, ``cfg.lr`` after ``cfg.warmup_steps``
+    and constant, and the rounds' moving average."""
+    return replace(train_cfg, steps=cfg.rounds * cfg.steps_per_round, lr=cfg.lr, warmup_steps=cfg.warmup_steps, decay_at=1.0,
+                   ema_decay=cfg.ema_decay)
+
+
+class _RoundCollection(Collection):
+    """The loop's collection step: before the first update of each round."""
+
+    def __init__(self, dagger: DAgger):
+        self.dagger, self.every = dagger, dagger.cfg.steps_per_round
+
+    def __call__(self, trainer: Trainer) -> None:
+        self.dagger._collect()
+
+
+class _RoundEnd(Callback):
+    """After the last update of each round: its record and checkpoint (the buffer and round saved beside)."""
+
+    def __init__(self, dagger: DAgger):
+        self.dagger = dagger
+
+    def after_update(self, trainer: Trainer) -> None:
+        if trainer.step % self.dagger.cfg.steps_per_round == 0:
+            self.dagger._end_round()
+
+    def extras(self):
+        return [self.dagger._save_round]
+
+
 def write_rounds_csv(rounds: list[dict], path: Path) -> None:
     """One row per round (subgoal rates as columns)."""
-    from crl.trainer import write_history_csv
+    from crl.training import write_history_csv
 
     flat = [{**{k: v for k, v in r.items() if k != "subgoal_rates"},
              **{f"eval_{k}": v for k, v in r.get("subgoal_rates", {}).items()}} for r in rounds]

@@ -3,7 +3,7 @@
 Nothing here is a launcher: ``torchrun --nproc_per_node=N scripts/bc.py ...`` starts the processes
 and sets ``RANK`` / ``WORLD_SIZE`` / ``LOCAL_RANK`` / ``MASTER_ADDR`` / ``MASTER_PORT``;
 :meth:`Distributed.from_environment` joins the process group they describe (gloo on CPU, NCCL on
-CUDA) and :class:`~crl.trainer.BCTrainer` wraps its loss in ``DistributedDataParallel``.
+CUDA) and the training loop (:class:`~crl.training.Trainer`) wraps its losses in ``DistributedDataParallel``.
 
 How a global batch is split: every rank draws the same global batch (the sampler's generator is
 seeded alike on every rank) and trains on its own contiguous slice of it (:meth:`Distributed.shard`),

@@ -17,10 +17,10 @@ from tqdm import tqdm
 
 from crl import keys
 from crl.envs import make_env
-from crl.envs.tasks import get_suite, get_task
+from crl.envs.tasks import SUITES, get_suite, get_task
 from crl.modules.policy import CompressorVLAPolicy, make_closed_loop_actor, with_init_tracker
 
-__all__ = ["evaluate", "evaluate_suite", "with_task_success", "EpisodeRecording", "policy_env_kwargs", "subgoal_rates", "format_rates", "EVAL_SEED_BASE",
+__all__ = ["evaluate", "evaluate_suite", "validation", "with_task_success", "EpisodeRecording", "policy_env_kwargs", "subgoal_rates", "format_rates", "EVAL_SEED_BASE",
            "VALIDATION_SEED_BASE"]
 
 #: the final (test) evaluation's seeds start here; demos use seeds from 0 up
@@ -237,6 +237,31 @@ def _evaluate_in_processes(policy, task, seeds, num_envs, *, record, **kwargs) -
         "flags_per_episode": flags,
         "recordings": [r for part in parts for r in part["recordings"]],
     }
+
+
+def validation(task: str, tasks: Sequence[str] | None = None, *, replan_interval: int | None = None, exclude_seeds: Sequence[int] = (),
+               env_kwargs: dict | None = None, num_envs: int = 1, split_over_tasks: bool = False):
+    """The in-training (validation) evaluation of a run on ``task`` (a suite: its ``tasks``, or all):
+    ``fn(policy, episodes, seed) -> result``, episodes ending at their first success. A task:
+    :func:`evaluate`; a suite: :func:`evaluate_suite` with each task's success as its subgoals
+    (:func:`with_task_success`), ``episodes`` per task, or with ``split_over_tasks`` at least ``episodes``
+    over them all, the same number per task (20 over 6 tasks: 4 each).
+
+    Example:
+        >>> fn = validation("PickCube", replan_interval=None, exclude_seeds=dataset.seeds)
+        >>> fn(policy, 10, VALIDATION_SEED_BASE)["success_rate"]
+    """
+    common = dict(replan_interval=replan_interval, stop_on_success=True, exclude_seeds=exclude_seeds, env_kwargs=env_kwargs,
+                  num_envs=num_envs)
+    names = get_suite(task, tasks) if task in SUITES else (task,)
+
+    def run(policy: CompressorVLAPolicy, episodes: int, seed: int) -> dict:
+        if task in SUITES:
+            per_task = -(-episodes // len(names)) if split_over_tasks else episodes
+            return with_task_success(evaluate_suite(policy, names, episodes=per_task, seed=seed, **common))
+        return evaluate(policy, task, episodes=episodes, seed=seed, **common)
+
+    return run
 
 
 def with_task_success(result: dict) -> dict:

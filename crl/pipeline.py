@@ -25,14 +25,14 @@ from crl.data.demos import expert_seed_limit
 from crl.distributed import Distributed, resolve_device
 from crl.envs import get_task
 from crl.envs.tasks import INSTRUCTION_SETS, get_suite, is_suite
-from crl.evaluation import SUCCESS_REPORTED, evaluate, evaluate_suite, format_rates
+from crl.evaluation import SUCCESS_REPORTED, evaluate, evaluate_suite, format_rates, validation
 from crl.io import write_text_atomic
 from crl.loggers import make_logger
 from crl.modules import CompressorVLAPolicy
 from crl.modules.factory import policy_from_config
-from crl.trainer import BCTrainer, TrainConfig, plot_history, write_history_csv
+from crl.training import CurriculumConfig, TrainConfig, behaviour_cloning_trainer, plot_history, write_history_csv
 
-__all__ = ["check_config", "check_run_directory", "CheckRunDirectory", "train_config", "demo_spec", "demo_specs", "suite_tasks", "eval_instruction_sets", "load_demos", "eval_env_kwargs", "final_evaluation",
+__all__ = ["check_config", "check_run_directory", "CheckRunDirectory", "train_config", "curriculum_config", "demo_spec", "demo_specs", "suite_tasks", "eval_instruction_sets", "load_demos", "eval_env_kwargs", "final_evaluation",
            "instruction_set_results", "print_results", "behaviour_cloning", "resolve_policy_dir"]
 
 
@@ -95,7 +95,7 @@ def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
     if cfg.env.num_envs != 1:
         raise ValueError(f"env.num_envs={cfg.env.num_envs}: scripts/{script} trains in one process and does not read it; "
                          f"set eval.num_envs=N for N evaluation processes")
-    train_config(cfg)  # steps, batch, rates
+    curriculum_config(cfg, train_config(cfg).steps)  # steps, batch, rates; the curriculum's shares and steps
     batch_augment(cfg)  # recolouring only where the tasks are the colour suite's
     specs = demo_specs(cfg)  # source, counts, demo_path, cameras and views (every task of a suite alike)
     spec = specs[0]
@@ -170,17 +170,24 @@ def train_config(cfg: DictConfig) -> TrainConfig:
                        batch_size=cfg.optim.batch_size, grad_clip=cfg.optim.grad_clip, backbone_lr=cfg.optim.get("backbone_lr"))
 
 
+def curriculum_config(cfg: DictConfig, steps: int | None = None) -> CurriculumConfig:
+    """``curriculum.*`` (``configs/curriculum/``) as a :class:`CurriculumConfig`, checked against a run of
+    ``steps`` steps where given."""
+    curriculum = CurriculumConfig(**OmegaConf.to_container(cfg.curriculum))
+    return curriculum.check(steps) if steps is not None else curriculum
+
+
 def batch_augment(cfg: DictConfig):
-    """What the trainer applies to each sampled batch: ``train.recolour_share > 0``: the colour
+    """What the trainer applies to each sampled batch: ``curriculum.recolour_share > 0``: the colour
     suite's cube colours permuted in that share of rows (:class:`~crl.data.recolour.CubeRecolour`);
-    ``train.synonym_share > 0``: the colour words of that share of rows replaced by training synonyms
-    (:class:`~crl.data.instructions.InstructionSynonyms`, after the recolouring); ``train.word_dropout > 0``:
+    ``curriculum.synonym_share > 0``: the colour words of that share of rows replaced by training synonyms
+    (:class:`~crl.data.instructions.InstructionSynonyms`, after the recolouring); ``curriculum.word_dropout > 0``:
     every other word of each row's instruction dropped with that chance (:class:`~crl.data.instructions.WordDropout`,
     last); several: in that order in a :class:`~crl.data.instructions.Chain`; ``None`` otherwise. Refused
     for a task that is not one of the colour suite's, and for a training synonym that a held-out phrasing
     of the tasks uses."""
-    train = train_config(cfg)  # the shares validated there, with the other train.* values
-    if not train.recolour_share and not train.synonym_share and not train.word_dropout:
+    train = curriculum_config(cfg)  # the shares validated there
+    if not train.augments:
         return None
     from crl.data.instructions import Chain, InstructionSynonyms, WordDropout
     from crl.data.recolour import CubeRecolour
@@ -188,17 +195,17 @@ def batch_augment(cfg: DictConfig):
 
     tasks = suite_tasks(cfg)
     others = [task for task in tasks if task not in color_tasks()]
-    for name, share, does in (("recolour_share", train.recolour_share, "permutes the colour suite's cube colours"),
-                              ("synonym_share", train.synonym_share, "rewrites the colour suite's colour words"),
-                              ("word_dropout", train.word_dropout, "keeps only the colour suite's colour words for sure")):
+    for name, share, does in (("recolour_share", curriculum.recolour_share, "permutes the colour suite's cube colours"),
+                              ("synonym_share", curriculum.synonym_share, "rewrites the colour suite's colour words"),
+                              ("word_dropout", curriculum.word_dropout, "keeps only the colour suite's colour words for sure")):
         if share and others:
-            raise ValueError(f"train.{name}={share} {does}, but env={cfg.env.id} trains "
-                             f"{others}, which are not colour-suite tasks ({list(color_tasks())}); set train.{name}=0")
+            raise ValueError(f"curriculum.{name}={share} {does}, but env={cfg.env.id} trains "
+                             f"{others}, which are not colour-suite tasks ({list(color_tasks())}); set curriculum.{name}=0")
     augments = []
-    if train.recolour_share:
-        augments.append(CubeRecolour(COLOR_RGBA, train.recolour_share))
-    if train.synonym_share:
-        synonyms = InstructionSynonyms(COLOR_TRAIN_SYNONYMS, train.synonym_share)
+    if curriculum.recolour_share:
+        augments.append(CubeRecolour(COLOR_RGBA, curriculum.recolour_share))
+    if curriculum.synonym_share:
+        synonyms = InstructionSynonyms(COLOR_TRAIN_SYNONYMS, curriculum.synonym_share)
         for task in tasks:
             for text in get_task(task).heldout_instructions:
                 seen = sorted(synonyms.words & set(re.findall(r"\w+", text)))
@@ -206,8 +213,8 @@ def batch_augment(cfg: DictConfig):
                     raise ValueError(f"training synonym(s) {seen} appear in {task}'s held-out phrasing {text!r}: "
                                      "COLOR_TRAIN_SYNONYMS must be disjoint from every held-out word")
         augments.append(synonyms)
-    if train.word_dropout:  # the palette words and their synonyms say which cube: never dropped
-        augments.append(WordDropout(train.word_dropout, keep={*COLORS, *(w for ws in COLOR_TRAIN_SYNONYMS.values() for w in ws)}))
+    if curriculum.word_dropout:  # the palette words and their synonyms say which cube: never dropped
+        augments.append(WordDropout(curriculum.word_dropout, keep={*COLORS, *(w for ws in COLOR_TRAIN_SYNONYMS.values() for w in ws)}))
     return augments[0] if len(augments) == 1 else Chain(*augments)
 
 
@@ -359,8 +366,11 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path, dist: Distributed | None =
     )
     logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project) if dist.is_main else None
     env_kwargs = eval_env_kwargs(spec)
-    trainer = BCTrainer(policy, dataset, train_cfg, run_dir=run_dir, task=cfg.env.id, tasks=suite_tasks(cfg), seed=cfg.seed, logger=logger,
-                        env_kwargs=env_kwargs, eval_processes=cfg.eval.num_envs, augment=batch_augment(cfg), device=device, dist=dist)
+    evaluate = validation(cfg.env.id, suite_tasks(cfg), replan_interval=train_cfg.replan_interval, exclude_seeds=dataset.seeds,
+                          env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
+    trainer = behaviour_cloning_trainer(policy, dataset, train_cfg, run_dir=run_dir, task=cfg.env.id, tasks=suite_tasks(cfg),
+                                        seed=cfg.seed, logger=logger, evaluate=evaluate, curriculum=curriculum_config(cfg),
+                                        augment=batch_augment(cfg), device=device, dist=dist)
     if dist.enabled:
         print(f"[crl.train] rank {dist.rank} of {dist.world_size} on {device}: global batch {train_cfg.batch_size} "
               f"({train_cfg.batch_size // dist.world_size} per process), lr {train_cfg.lr} (not scaled: the global batch "

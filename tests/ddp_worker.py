@@ -14,7 +14,7 @@ from crl.data.dataset import load_demo_dataset
 from crl.distributed import Distributed, full_state_dicts
 from crl.envs import get_task
 from crl.modules.factory import load_config_group, policy_from_config
-from crl.trainer import BCTrainer, TrainConfig
+from crl.training import TrainConfig, behaviour_cloning_trainer
 
 
 def main(cache: str, out: str, steps: int, batch_size: int, strategy: str = "ddp") -> None:
@@ -30,8 +30,8 @@ def main(cache: str, out: str, steps: int, batch_size: int, strategy: str = "ddp
     cfg = TrainConfig(steps=steps, batch_size=batch_size, warmup_steps=2, random_shift=4, lr=1e-3, eval_episodes=0,
                       checkpoint_every=10_000, log_every=10_000, strategy=strategy)
     with tempfile.TemporaryDirectory() as run_dir:
-        trainer = BCTrainer(policy, dataset, cfg, run_dir=run_dir, task="PickCube", dist=dist)
-        losses = [trainer.train_step() for _ in range(steps)]
+        trainer = behaviour_cloning_trainer(policy, dataset, cfg, run_dir=run_dir, task="PickCube", dist=dist)
+        losses = [trainer.train_step()["loss_bc"] for _ in range(steps)]
         # the full weights (gathered from the shards under fsdp), in parameter order
         full = full_state_dicts(policy.model, trainer.optimizer)[0] if trainer.fsdp else None
     if dist.is_main:

@@ -29,7 +29,7 @@ def test_bad_arguments_before_any_work(benchmark, tmp_path, capsys):
         benchmark.main(["--steps", "10", "--set", "train.warmup_steps=5", "--runs", str(tmp_path / "runs")])
     assert "is set by --steps < 500 (a quick look)" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        benchmark.main(["--set", "train.first_steps_share", "--runs", str(tmp_path / "runs")])
+        benchmark.main(["--set", "curriculum.first_steps_share", "--runs", str(tmp_path / "runs")])
     assert "expected KEY=VALUE overrides of the shared budget" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # a compressor setting every row reads is the budget's: past the check (to --table-only's)
         benchmark.main(["--table-only", "--variants", "stc_src", "--set", "compressor.query_norm=true", "--runs", str(tmp_path / "runs")])
@@ -95,9 +95,9 @@ def test_another_budget_never_reuses_rows(benchmark):
     before = {k: v for k, v in budget.items() if k not in ("text_encoder", "set")}
     assert benchmark.budget_key(Namespace(**budget)) == hashlib.sha1(json.dumps(before, sort_keys=True).encode()).hexdigest()[:8]
     for change in (dict(steps=5), dict(demos=2), dict(tasks=["PickBlueCube"]), dict(seed=1), dict(text_encoder="all-minilm-l6-v2"),
-                   dict(set=["train.first_steps_share=0.5"])):
+                   dict(set=["curriculum.first_steps_share=0.5"])):
         assert benchmark.budget_key(Namespace(**{**budget, **change})) != benchmark.budget_key(Namespace(**budget)), change
-    two = ["train.first_steps_share=0.5", "optim.lr=1e-4"]  # the same overrides in another order: the same budget
+    two = ["curriculum.first_steps_share=0.5", "optim.lr=1e-4"]  # the same overrides in another order: the same budget
     assert benchmark.budget_key(Namespace(**{**budget, "set": two})) == benchmark.budget_key(Namespace(**{**budget, "set": two[::-1]}))
 
 

@@ -24,7 +24,7 @@ from crl.envs.tasks import get_suite
 from crl.experts import ExpertMixer
 from crl.modules import CompressorVLA
 from crl.modules.factory import load_config_group, policy_from_config
-from crl.trainer import TrainConfig
+from crl.training import TrainConfig
 from tests.test_distributed import torchrun
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -16,7 +16,7 @@ from crl import keys
 from crl.distributed import Distributed, resolve_device
 from crl.modules.factory import load_config_group, policy_from_config
 from crl.modules.vla import CompressorVLA
-from crl.trainer import parameter_groups
+from crl.training import parameter_groups
 from tests.test_trainer import make_trainer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -102,7 +102,7 @@ class TestParameterGroups:
 
 
     def test_sharded_checkpoints_need_fsdp_under_torchrun(self, smoke_cache, tmp_path):
-        from crl.trainer import TrainConfig
+        from crl.training import TrainConfig
 
         with pytest.raises(ValueError, match=r"train.checkpoint_format='dcp'; expected one of \['full', 'sharded'\]"):
             TrainConfig(checkpoint_format="dcp")

@@ -92,7 +92,7 @@ class TestInputEffects:
         measures every entry on them; a range without two rows is refused naming it."""
         from crl import keys
         from crl.modules.factory import load_config_group, policy_from_config
-        from crl.trainer import state_effects
+        from crl.training import state_effects
 
         effects = load_benchmark("input_effects")
         torch.manual_seed(0)

@@ -153,18 +153,18 @@ class TestBCTrainer:
         assert not seen[0].get((*keys.IMAGE_KEY, "base_camera")).any()  # zeros, shifted: still zeros
 
     def test_augment_runs_from_recolour_from(self, smoke_cache, tmp_path):
-        """``train.recolour_from``: the steps before it train on the rows as they are (a curriculum)."""
+        """``curriculum.recolour_from``: the steps before it train on the rows as they are (a curriculum)."""
         trainer = make_trainer(smoke_cache, tmp_path, batch_size=8, recolour_from=2)
         calls = []
         trainer.augment = lambda batch, generator: (calls.append(trainer.step), batch)[1]
         for _ in range(4):
             trainer.train_step()
         assert calls == [2, 3]
-        with pytest.raises(ValueError, match=r"train.recolour_from=10 must be in \[0, train.steps=10\)"):
+        with pytest.raises(ValueError, match=r"curriculum.recolour_from=10 must be in \[0, train.steps=10\)"):
             TrainConfig(steps=10, recolour_from=10)
 
     def test_first_steps_share_ends_at_first_steps_until(self, smoke_cache, tmp_path):
-        """``train.first_steps_until``: the demos' first rows oversampled before it, every row equally likely from it."""
+        """``curriculum.first_steps_until``: the demos' first rows oversampled before it, every row equally likely from it."""
         trainer = make_trainer(smoke_cache, tmp_path, batch_size=64, first_steps_share=0.95, first_steps=1, first_steps_until=2)
         early = []
         for _ in range(4):
@@ -172,9 +172,9 @@ class TestBCTrainer:
             early.append(float((trainer.buffer.sample()["step"] < 1).float().mean()))
         uniform = float((trainer.dataset.data["step"] < 1).float().mean())
         assert early[0] > 0.8 and max(early[2:]) < uniform + 0.2 < 0.8, (early, uniform)
-        with pytest.raises(ValueError, match="train.first_steps_until=5 ends an oversampling that train.first_steps_share=0 never starts"):
+        with pytest.raises(ValueError, match="curriculum.first_steps_until=5 ends an oversampling that curriculum.first_steps_share=0 never starts"):
             TrainConfig(steps=10, first_steps_until=5)
-        with pytest.raises(ValueError, match=r"train.first_steps_until=10 must be a step in \(0, train.steps=10\)"):
+        with pytest.raises(ValueError, match=r"curriculum.first_steps_until=10 must be a step in \(0, train.steps=10\)"):
             TrainConfig(steps=10, first_steps_share=0.5, first_steps_until=10)
 
     def test_first_steps_share_until_the_words_are_used_then_first_steps_after(self, smoke_cache, tmp_path):
@@ -207,7 +207,7 @@ class TestBCTrainer:
             make_trainer(smoke_cache, tmp_path / "one", **common)  # rows of one instruction
         with pytest.raises(ValueError, match="first_steps_until='words' must be a step in"):
             TrainConfig(steps=10, first_steps_share=0.5, first_steps_until="words")
-        with pytest.raises(ValueError, match="first_steps_after=0.5 is the share from train.first_steps_until on, which is null"):
+        with pytest.raises(ValueError, match="first_steps_after=0.5 is the share from curriculum.first_steps_until on, which is null"):
             TrainConfig(steps=10, first_steps_share=0.9, first_steps_after=0.5)
         with pytest.raises(ValueError, match=r"first_steps_after=1.0 must be in \[0, 1\)"):
             TrainConfig(steps=10, first_steps_share=0.9, first_steps_until=5, first_steps_after=1.0)

@@ -5,7 +5,7 @@ import csv
 import pytest
 
 from crl.loggers import make_logger
-from crl.trainer import write_history_csv
+from crl.training import write_history_csv
 from tests.conftest import load_benchmark
 from tests.test_trainer import make_trainer
 

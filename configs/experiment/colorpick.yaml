@@ -25,6 +25,8 @@ compressor:
 train:
   steps: 6000
   random_shift: 8
+  eval_episodes: 0         # no in-training evaluation, as in the measured runs (the final one below)
+curriculum:
   first_steps_share: 0.9
   first_steps_until: instruction  # the five-row mean instruction_effect at instruction_check_min (0.05): then
   first_steps_after: 0.5          # this share (session 43: the switch came at step 1,250-1,450)
@@ -32,7 +34,6 @@ train:
   recolour_from: 2000
   word_dropout: 0.3
   instruction_check_at: 2000  # a warning if the policy still ignores the words by then (the plateau)
-  eval_episodes: 0         # no in-training evaluation, as in the measured runs (the final one below)
 eval:
   episodes: 25             # per task and phrasing set: 100 episodes per set
   instructions: [train, heldout]

@@ -10,7 +10,7 @@ changed: crimson, emerald, azure, golden). :class:`InstructionSynonyms` trains o
 colour (``crl.envs.tasks.COLOR_TRAIN_SYNONYMS``, disjoint from the held-out ones), so the policy learns
 what the colour words share rather than four tokens. :class:`WordDropout` drops the other words, so the
 policy cannot key on a training phrasing's exact words (session 40: a static-embedding policy trained
-with ``train.word_dropout=0.3`` followed every phrasing that keeps the palette word as well as the
+with ``curriculum.word_dropout=0.3`` followed every phrasing that keeps the palette word as well as the
 training one, 96% first-chunk top-1, against 54-97% without).
 """
 

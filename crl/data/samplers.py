@@ -57,11 +57,11 @@ def first_steps_weights(steps: torch.Tensor, first: int, share: float) -> torch.
     """Row weights under which the rows of each demo's first ``first`` steps (``steps < first``)
     make up ``share`` of the draws in expectation, the other rows sharing the rest uniformly."""
     if not 0.0 < share < 1.0:
-        raise ValueError(f"train.first_steps_share={share} must be in (0, 1) (0 turns it off)")
+        raise ValueError(f"curriculum.first_steps_share={share} must be in (0, 1) (0 turns it off)")
     early = steps < first
     n_early, n_rest = int(early.sum()), int((~early).sum())
     if n_early == 0 or n_rest == 0:
-        raise ValueError(f"train.first_steps={first}: {n_early} of {len(steps)} rows fall in the first steps; "
+        raise ValueError(f"curriculum.first_steps={first}: {n_early} of {len(steps)} rows fall in the first steps; "
                          "oversampling needs rows both inside and outside them")
     weights = torch.ones(len(steps), dtype=torch.float64)
     weights[early] = share * n_rest / ((1.0 - share) * n_early)

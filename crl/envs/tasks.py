@@ -345,7 +345,7 @@ COLOR_TASK_VERSION = "v2"
 STACK_PAIRS = (("red", "yellow"), ("blue", "green"))
 #: held-out colour words: never in a training phrasing
 COLOR_SYNONYMS = {"red": "crimson", "green": "emerald", "blue": "azure", "yellow": "golden"}
-#: training-only colour words (``train.synonym_share``, :class:`crl.data.instructions.InstructionSynonyms`):
+#: training-only colour words (``curriculum.synonym_share``, :class:`crl.data.instructions.InstructionSynonyms`):
 #: disjoint from the held-out ones above and from every word of a held-out phrasing
 COLOR_TRAIN_SYNONYMS = {"red": ("scarlet", "ruby", "cherry"), "green": ("lime", "jade", "mint"),
                         "blue": ("navy", "cobalt", "sapphire"), "yellow": ("amber", "lemon", "canary")}

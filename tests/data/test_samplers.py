@@ -40,5 +40,5 @@ class TestFirstStepsWeights:
         assert float(first_steps_weights(steps, 5, 0.25)[steps < 5].sum() / first_steps_weights(steps, 5, 0.25).sum()) == pytest.approx(0.25)
         with pytest.raises(ValueError, match=r"first_steps_share=1.0 must be in \(0, 1\)"):
             first_steps_weights(steps, 4, 1.0)
-        with pytest.raises(ValueError, match="train.first_steps=100: 10 of 10 rows fall in the first steps"):
+        with pytest.raises(ValueError, match="curriculum.first_steps=100: 10 of 10 rows fall in the first steps"):
             first_steps_weights(steps, 100, 0.5)

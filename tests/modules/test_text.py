@@ -15,7 +15,7 @@ from crl.modules.flops import count_macs
 from crl.modules.language import masked_mean
 from crl.modules.text import (MPNET_PARTS, WORDLLAMA_FILES, PretrainedTextEncoder, StaticEmbeddingModel, build_text_model,
                               check_text_encoder, join_split_model, resolve_text_encoder, save_static_embedding)
-from crl.trainer import parameter_groups
+from crl.training import parameter_groups
 
 from .test_policy import batch
 

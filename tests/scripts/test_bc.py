@@ -187,10 +187,10 @@ class TestColorpickExperiment:
                                   demos=2400, steps=6000, episodes=25, train_eval_episodes=0, seed=0, data=tmp_path / "data",
                                   text_encoder="all-mpnet-base-v2")
         own, quick = ablation.row_overrides("stc_src", 16, 4, args, tmp_path / "row")
-        measured = compose_bc(*own, "train.first_steps_share=0.5", "train.recolour_share=1.0", "train.recolour_from=2000",
-                              "model.vision.image_size=128", "train.random_shift=8", "train.word_dropout=0.3", "train.keep_every=500",
-                              "compressor.query_norm=true", "train.first_steps_share=0.9", "train.first_steps_until=instruction",
-                              "train.first_steps_after=0.5", "train.instruction_check_at=2000", *quick)
+        measured = compose_bc(*own, "curriculum.first_steps_share=0.5", "curriculum.recolour_share=1.0", "curriculum.recolour_from=2000",
+                              "model.vision.image_size=128", "train.random_shift=8", "curriculum.word_dropout=0.3", "train.keep_every=500",
+                              "compressor.query_norm=true", "curriculum.first_steps_share=0.9", "curriculum.first_steps_until=instruction",
+                              "curriculum.first_steps_after=0.5", "curriculum.instruction_check_at=2000", *quick)
         recipe = compose_bc("+experiment=colorpick")
         for section in ("model", "compressor"):
             assert recipe[section] == measured[section], section
@@ -242,11 +242,11 @@ class TestCheckConfig:
             (["eval.instructions=[train,test]"], "eval.instructions=['train', 'test']; expected some of ['train', 'heldout']"),
             (["eval.instructions=heldout"], "PickCube-v1 has no held-out instructions"),
             (["env=ColorSuite", "env.tasks=[]"], "env.tasks=[]: expected some of ColorSuite's tasks"),
-            (["train.recolour_share=0.5"], "train.recolour_share=0.5 permutes the colour suite's cube colours, but env=PickCube "
+            (["curriculum.recolour_share=0.5"], "curriculum.recolour_share=0.5 permutes the colour suite's cube colours, but env=PickCube "
                                           "trains ['PickCube'], which are not colour-suite tasks"),
-            (["env=ColorSuite", "train.recolour_share=1.5"], "train.recolour_share=1.5 must be in [0, 1]"),
-            (["env=ColorSuite", "train.recolour_share=1", "train.steps=100", "train.recolour_from=100"],
-             "train.recolour_from=100 must be in [0, train.steps=100)"),
+            (["env=ColorSuite", "curriculum.recolour_share=1.5"], "curriculum.recolour_share=1.5 must be in [0, 1]"),
+            (["env=ColorSuite", "curriculum.recolour_share=1", "train.steps=100", "curriculum.recolour_from=100"],
+             "curriculum.recolour_from=100 must be in [0, train.steps=100)"),
         ],
     )
     def test_bad_suite_settings(self, overrides, message, tmp_path):
@@ -262,9 +262,9 @@ class TestCheckConfig:
         from crl.pipeline import batch_augment
 
         assert batch_augment(compose_bc("env=ColorSuite")) is None and batch_augment(compose_bc("env=PickCube")) is None
-        recolour = batch_augment(compose_bc("env=ColorSuite", "env.tasks=[PickRedCube,PickBlueCube]", "train.recolour_share=0.5"))
+        recolour = batch_augment(compose_bc("env=ColorSuite", "env.tasks=[PickRedCube,PickBlueCube]", "curriculum.recolour_share=0.5"))
         assert isinstance(recolour, CubeRecolour) and recolour.share == 0.5
-        assert batch_augment(compose_bc("env=PickBlueCube", "train.recolour_share=1", name="correct")) is not None
+        assert batch_augment(compose_bc("env=PickBlueCube", "curriculum.recolour_share=1", name="correct")) is not None
 
     def test_synonyms_are_chained_after_the_recolouring_and_never_a_held_out_word(self, monkeypatch):
         from crl.data.instructions import Chain, InstructionSynonyms
@@ -272,17 +272,17 @@ class TestCheckConfig:
         from crl.envs import tasks
         from crl.pipeline import batch_augment
 
-        alone = batch_augment(compose_bc("env=ColorSuite", "train.synonym_share=0.5"))
+        alone = batch_augment(compose_bc("env=ColorSuite", "curriculum.synonym_share=0.5"))
         assert isinstance(alone, InstructionSynonyms) and alone.share == 0.5
-        both = batch_augment(compose_bc("env=ColorSuite", "train.recolour_share=1", "train.synonym_share=0.5"))
+        both = batch_augment(compose_bc("env=ColorSuite", "curriculum.recolour_share=1", "curriculum.synonym_share=0.5"))
         assert isinstance(both, Chain) and [type(a) for a in both.augments] == [CubeRecolour, InstructionSynonyms]
-        with pytest.raises(ValueError, match=r"train.synonym_share=0.5 rewrites the colour suite's colour words, but env=PickCube"):
-            batch_augment(compose_bc("env=PickCube", "train.synonym_share=0.5"))
-        with pytest.raises(ValueError, match=r"train.synonym_share=2.0 must be in \[0, 1\]"):
-            batch_augment(compose_bc("env=ColorSuite", "train.synonym_share=2.0"))
+        with pytest.raises(ValueError, match=r"curriculum.synonym_share=0.5 rewrites the colour suite's colour words, but env=PickCube"):
+            batch_augment(compose_bc("env=PickCube", "curriculum.synonym_share=0.5"))
+        with pytest.raises(ValueError, match=r"curriculum.synonym_share=2.0 must be in \[0, 1\]"):
+            batch_augment(compose_bc("env=ColorSuite", "curriculum.synonym_share=2.0"))
         monkeypatch.setattr(tasks, "COLOR_TRAIN_SYNONYMS", {**tasks.COLOR_TRAIN_SYNONYMS, "red": ("scarlet", "crimson")})
         with pytest.raises(ValueError, match=r"training synonym\(s\) \['crimson'\] appear in PickRedCube's held-out phrasing"):
-            batch_augment(compose_bc("env=ColorSuite", "env.tasks=[PickRedCube]", "train.synonym_share=0.5"))
+            batch_augment(compose_bc("env=ColorSuite", "env.tasks=[PickRedCube]", "curriculum.synonym_share=0.5"))
 
     def test_word_dropout_comes_last_and_keeps_every_colour_word(self):
         from crl.data.instructions import Chain, InstructionSynonyms, WordDropout
@@ -290,15 +290,15 @@ class TestCheckConfig:
         from crl.envs.tasks import COLOR_TRAIN_SYNONYMS, COLORS
         from crl.pipeline import batch_augment
 
-        chain = batch_augment(compose_bc("env=ColorSuite", "train.recolour_share=1", "train.synonym_share=0.5", "train.word_dropout=0.3"))
+        chain = batch_augment(compose_bc("env=ColorSuite", "curriculum.recolour_share=1", "curriculum.synonym_share=0.5", "curriculum.word_dropout=0.3"))
         assert [type(a) for a in chain.augments] == [CubeRecolour, InstructionSynonyms, WordDropout]
         dropout = chain.augments[-1]
         assert dropout.p == 0.3 and dropout.keep == {*COLORS, *(w for ws in COLOR_TRAIN_SYNONYMS.values() for w in ws)}
-        assert isinstance(batch_augment(compose_bc("env=ColorSuite", "train.word_dropout=0.3")), WordDropout)
-        with pytest.raises(ValueError, match=r"train.word_dropout=0.3 keeps only the colour suite's colour words for sure, but env=PickCube"):
-            batch_augment(compose_bc("env=PickCube", "train.word_dropout=0.3"))
-        with pytest.raises(ValueError, match=r"train.word_dropout=-0.1 must be in \[0, 1\]"):
-            batch_augment(compose_bc("env=ColorSuite", "train.word_dropout=-0.1"))
+        assert isinstance(batch_augment(compose_bc("env=ColorSuite", "curriculum.word_dropout=0.3")), WordDropout)
+        with pytest.raises(ValueError, match=r"curriculum.word_dropout=0.3 keeps only the colour suite's colour words for sure, but env=PickCube"):
+            batch_augment(compose_bc("env=PickCube", "curriculum.word_dropout=0.3"))
+        with pytest.raises(ValueError, match=r"curriculum.word_dropout=-0.1 must be in \[0, 1\]"):
+            batch_augment(compose_bc("env=ColorSuite", "curriculum.word_dropout=-0.1"))
 
     def test_train_steps_default_to_the_tasks_recipe(self):
         from crl.envs import get_task
