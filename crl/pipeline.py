@@ -2,7 +2,8 @@
 
 - :func:`load_demos`: the demo cache the config names (built if missing) and its training rows (for a
   suite, ``env=ColorSuite``, every task's cache and their rows together, each row with its instruction);
-- :func:`behaviour_cloning`: demos -> policy -> checkpoints -> held-out evaluation -> ``results.json``.
+- :func:`behaviour_cloning`: demos -> policy -> checkpoints -> held-out evaluation -> ``results.json``;
+- :func:`correct`: the BC stage (where ``init`` is unset), then DAgger rounds -> held-out evaluation -> ``results.json``.
 """
 
 from __future__ import annotations
@@ -30,10 +31,11 @@ from crl.io import write_text_atomic
 from crl.loggers import make_logger
 from crl.modules import CompressorVLAPolicy
 from crl.modules.factory import policy_from_config
+from crl.run_spec import RunSpec
 from crl.training import CurriculumConfig, TrainConfig, behaviour_cloning_trainer, plot_history, write_history_csv
 
 __all__ = ["check_config", "check_run_directory", "CheckRunDirectory", "train_config", "curriculum_config", "demo_spec", "demo_specs", "suite_tasks", "eval_instruction_sets", "load_demos", "eval_env_kwargs", "final_evaluation",
-           "instruction_set_results", "print_results", "behaviour_cloning", "resolve_policy_dir"]
+           "instruction_set_results", "print_results", "behaviour_cloning", "correct", "resolve_policy_dir"]
 
 
 def resolve_policy_dir(path: str | Path) -> Path:
@@ -143,29 +145,16 @@ def check_seed_blocks(cfg: DictConfig, specs: Sequence[DemoDatasetSpec]) -> None
                          "(the defaults: 2000000 and 1000000)")
 
 
-def task_replan_interval(tasks, value: int | None = None, chunk_size: int | None = None) -> int | None:
-    """``value`` where given; else the tasks' ``TaskSpec.replan_interval`` where they all share one
-    shorter than ``chunk_size`` (a policy of shorter chunks than the recipe's runs them whole), or
-    ``None`` (whole chunks)."""
-    if value is not None:
-        return value
-    found = {get_task(name).replan_interval for name in ([tasks] if isinstance(tasks, str) else tasks)}
-    interval = found.pop() if len(found) == 1 else None
-    return None if interval is not None and chunk_size is not None and interval >= chunk_size else interval
-
-
 def train_config(cfg: DictConfig) -> TrainConfig:
-    """``train.*`` and ``optim.*`` as a :class:`TrainConfig`; ``train.steps: null`` takes the task's
-    (``TaskSpec.train_steps``; a suite's longest), ``train.replan_interval: null`` the task's
-    (``TaskSpec.replan_interval``, see :func:`task_replan_interval`)."""
+    """``train.*`` and ``optim.*`` as a :class:`TrainConfig`; ``train.steps: null`` and ``train.replan_interval:
+    null`` take the run's (:class:`~crl.run_spec.RunSpec`: the task's, a suite's longest training)."""
     train = OmegaConf.to_container(cfg.train)
-    if train["steps"] is None:
-        train["steps"] = max(get_task(name).train_steps for name in suite_tasks(cfg))
     chunk = cfg.model.chunk_size
     if train.get("replan_interval") is not None and not 1 <= train["replan_interval"] <= chunk:
         raise ValueError(f"train.replan_interval={train['replan_interval']} must be in [1, model.chunk_size={chunk}] "
                          "(steps of each chunk executed before re-planning), or null (the task's)")
-    train["replan_interval"] = task_replan_interval(suite_tasks(cfg), train.get("replan_interval"), chunk)
+    run = RunSpec.from_config(cfg)
+    train["steps"], train["replan_interval"] = run.train_steps, run.replan_interval
     return TrainConfig(**train, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay,
                        batch_size=cfg.optim.batch_size, grad_clip=cfg.optim.grad_clip, backbone_lr=cfg.optim.get("backbone_lr"))
 
@@ -186,8 +175,8 @@ def batch_augment(cfg: DictConfig):
     last); several: in that order in a :class:`~crl.data.instructions.Chain`; ``None`` otherwise. Refused
     for a task that is not one of the colour suite's, and for a training synonym that a held-out phrasing
     of the tasks uses."""
-    train = curriculum_config(cfg)  # the shares validated there
-    if not train.augments:
+    curriculum = curriculum_config(cfg)  # the shares validated there
+    if not curriculum.augments:
         return None
     from crl.data.instructions import Chain, InstructionSynonyms, WordDropout
     from crl.data.recolour import CubeRecolour
@@ -291,10 +280,10 @@ def load_demos(cfg: DictConfig, dist: Distributed | None = None) -> tuple[DemoDa
         dist.barrier()
         if cache is None:  # the other ranks, once rank 0's cache exists: found, not built
             cache = build_demo_dataset(spec, root, num_procs=cfg.data.num_procs)
-        task = get_task(spec.task)
-        proprio = list(cfg.env.proprio) if cfg.env.get("proprio") is not None else task.proprio
-        dataset = load_demo_dataset(cache, chunk_size=cfg.model.chunk_size, proprio=proprio, num_demos=spec.num_demos)
-        parts.append((dataset, task.instructions))
+        proprio = RunSpec.resolve(spec.task, env=OmegaConf.to_container(cfg.env, resolve=True)).proprio
+        dataset = load_demo_dataset(cache, chunk_size=cfg.model.chunk_size, proprio=list(proprio) if proprio is not None else None,
+                                    num_demos=spec.num_demos)
+        parts.append((dataset, get_task(spec.task).instructions))
     if len(parts) == 1 and len(parts[0][1]) == 1:  # one task, one phrasing: its rows as they are
         return specs[0], parts[0][0]
     return specs[0], combine_datasets(parts)
@@ -313,13 +302,13 @@ def final_evaluation(policy, cfg: DictConfig, dataset: DemoDataset, env_kwargs: 
     set of ``eval.instructions``, ``eval.episodes`` per task, and the results by set (the first set's is
     returned first: its rates are the tasks' means, its ``subgoal_rates`` the success of each task, or
     for one task under several phrasings that task's subgoals)."""
-    common = dict(episodes=cfg.eval.episodes, seed=cfg.eval.seed,
-                  replan_interval=task_replan_interval(suite_tasks(cfg), cfg.train.replan_interval, policy.config.chunk_size),
+    run = RunSpec.from_config(cfg, chunk_size=policy.config.chunk_size)
+    common = dict(episodes=cfg.eval.episodes, seed=cfg.eval.seed, replan_interval=run.replan_interval,
                   exclude_seeds=dataset.seeds, stop_on_success=not cfg.eval.full_episodes, env_kwargs=env_kwargs,
                   num_envs=cfg.eval.num_envs)
     sets = eval_instruction_sets(cfg)
-    if is_suite(cfg.env.id) or sets != ["train"] or len(get_task(suite_tasks(cfg)[0]).instructions) > 1:
-        by_set = {which: evaluate_suite(policy, suite_tasks(cfg), instructions=which, **common) for which in sets}
+    if run.per_phrasing or sets != ["train"]:
+        by_set = {which: evaluate_suite(policy, run.tasks, instructions=which, **common) for which in sets}
         return by_set[sets[0]], by_set
     return evaluate(policy, cfg.env.id, **common), None
 
@@ -404,6 +393,86 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path, dist: Distributed | None =
         "checkpoint": str(trainer.last_checkpoint / "policy"), "config": OmegaConf.to_container(cfg, resolve=True),
     }
     if suite:  # success per task, per phrasing, for each phrasing set (success_rate: the first set's average)
+        results["instruction_sets"] = instruction_set_results(by_set)
+    write_text_atomic(run_dir / "results.json", json.dumps(results, indent=2))
+    logger.close()
+    return results
+
+
+def correct(cfg: DictConfig, run_dir: Path, correct_cfg, train_cfg: TrainConfig, dist: Distributed | None = None,
+            started: float | None = None) -> dict | None:
+    """``configs/correct.yaml``'s job: the BC stage where ``init`` is unset (in ``bc_dir``), then DAgger rounds
+    in ``run_dir`` (resuming after the last completed round) -> held-out success. Writes ``results.json``,
+    ``rounds.csv`` and ``correction_curve.png``; returns the results (``None`` on the ranks other than 0)."""
+    from dataclasses import replace
+
+    from crl.correction import DAgger, plot_rounds, write_rounds_csv
+
+    started = time.perf_counter() if started is None else started
+    dist = dist or Distributed()
+    tasks, suite = suite_tasks(cfg), is_suite(cfg.env.id)
+    task = get_task(tasks[0])
+    if cfg.init:
+        init = resolve_policy_dir(hydra.utils.to_absolute_path(cfg.init))
+    else:
+        print(f"[crl.correct] no init=: behaviour cloning first, in {cfg.bc_dir}", flush=True)
+        bc_dir = Path(hydra.utils.to_absolute_path(cfg.bc_dir))
+        behaviour_cloning(cfg, bc_dir, dist)
+        dist.barrier()  # the other ranks wait for rank 0's final evaluation of the BC stage
+        init = resolve_policy_dir(bc_dir)
+    bc_done = time.perf_counter()
+    policy = CompressorVLAPolicy.from_pretrained(init)
+    vision = policy.config.vision
+    if vision.image_size != cfg.env.image_size:  # before the demos of the wrong size are loaded (or rendered)
+        raise ValueError(f"init={init} is a policy for {vision.image_size} px frames; env.image_size={cfg.env.image_size} "
+                         f"(it follows model.vision.image_size): add model.vision.image_size={vision.image_size} "
+                         f"model.vision.patch_size={vision.patch_size}")
+    spec, dataset = load_demos(cfg, dist)
+    torch.manual_seed(cfg.seed)  # every rank's sampler (the buffers draw from torch's generator): the same global batches
+    action_dim, proprio_dim = dataset.data[keys.ACTION_CHUNK_KEY].shape[-1], dataset.data[keys.STATE_KEY].shape[-1]
+    if (policy.config.action_dim, policy.config.proprio_dim) != (action_dim, proprio_dim) or list(policy.config.cameras) != list(spec.cameras):
+        raise ValueError(f"init={init} is a policy for {policy.config.action_dim}-D actions, {policy.config.proprio_dim}-D state "
+                         f"and cameras {list(policy.config.cameras)}; {cfg.env.id} has {action_dim}-D actions, "
+                         f"{proprio_dim}-D state and cameras {list(spec.cameras)}: was it trained on another task?")
+    if cfg.buffer.capacity <= len(dataset.data):
+        raise ValueError(f"buffer.capacity={cfg.buffer.capacity} must exceed the {len(dataset.data)} demo rows it keeps")
+    correct_cfg = replace(correct_cfg, capacity=cfg.buffer.capacity - len(dataset.data))
+
+    env_kwargs = eval_env_kwargs(spec)
+
+    # each round's, on the validation seeds; a suite: the episodes split over its tasks, over its phrasings in turn
+    validate = validation(cfg.env.id, tasks, replan_interval=RunSpec.from_config(cfg, chunk_size=policy.config.chunk_size).replan_interval,
+                          exclude_seeds=dataset.seeds, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs, split_over_tasks=True)
+
+    logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project) if dist.is_main else None
+    dagger = DAgger(policy, dataset, correct_cfg, train_cfg, run_dir=run_dir, task=cfg.env.id, tasks=tasks if suite else None,
+                    evaluate=lambda p, episodes: validate(p, episodes, cfg.train.eval_seed),
+                    logger=logger, env_kwargs=env_kwargs, replay=cfg.replay, augment=batch_augment(cfg),
+                    device=resolve_device(cfg.device, local_rank=dist.local_rank), dist=dist)
+    dagger.maybe_resume()
+    rounds = dagger.run()
+    correct_done = time.perf_counter()
+    if not dist.is_main:  # it collected its shares and trained; rank 0 evaluates and reports
+        return None
+    write_rounds_csv(rounds, run_dir / "rounds.csv")
+    plot_rounds(rounds, run_dir / "correction_curve.png")
+
+    # the policy, or its moving average (correct.ema_decay)
+    final, by_set = final_evaluation(dagger.trainer.evaluation_policy(), cfg, dataset, env_kwargs)
+    results = {
+        "task": cfg.env.id, "instruction": task.instruction if by_set is None else dataset.instructions,
+        "compressor": cfg.compressor.variant, "init": str(init),
+        "replay": cfg.replay, "processes": dist.world_size, "success_rate": final["success_rate"], "success": SUCCESS_REPORTED,
+        "success_at_end": final["success_at_end"] if cfg.eval.full_episodes else None, "episodes": final["episodes"],
+        "subgoal_rates": final["subgoal_rates"], "mean_episode_length": final["mean_episode_length"],
+        "eval_seeds": [final["seeds"][0], final["seeds"][-1]], "rounds": rounds,
+        "correction_rows": len(dagger.replay.corrections), "demo_rows": len(dagger.replay.demos),
+        "bytes_per_row": dagger.bytes_per_row,
+        "wall_s": {"bc": bc_done - started, "correct": correct_done - bc_done, "eval": time.perf_counter() - correct_done,
+                   "total": time.perf_counter() - started},
+        "checkpoint": str(dagger.trainer.last_checkpoint / "policy"), "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+    if by_set is not None:  # success per task, per phrasing, for each phrasing set (success_rate: the first set's average)
         results["instruction_sets"] = instruction_set_results(by_set)
     write_text_atomic(run_dir / "results.json", json.dumps(results, indent=2))
     logger.close()

@@ -28,7 +28,8 @@ from crl.evaluation import SUCCESS_REPORTED, evaluate, evaluate_suite, format_ra
 from crl.modules import CompressorVLAPolicy
 from crl.modules.flops import count_macs
 from crl.modules.vla import CONFIG_FILE
-from crl.pipeline import resolve_policy_dir, task_replan_interval
+from crl.pipeline import resolve_policy_dir
+from crl.run_spec import RunSpec
 from crl.visualize import attention_figure, write_video
 
 
@@ -66,7 +67,8 @@ def main(cfg: DictConfig) -> None:
         env.close()
         raise ValueError(f"checkpoint {checkpoint} predicts {policy.config.action_dim}-D actions; "
                          f"env {tasks[0]} takes {env.action_spec.shape[-1]}-D actions")
-    replan = task_replan_interval(tasks, cfg.replan_interval, policy.config.chunk_size)  # null: the task's (TaskSpec.replan_interval)
+    replan = RunSpec.resolve(cfg.env.id, tasks=cfg.env.get("tasks"), replan_interval=cfg.replan_interval,
+                             chunk_size=policy.config.chunk_size).replan_interval  # null: the task's (TaskSpec.replan_interval)
     common = dict(episodes=cfg.episodes, seed=cfg.seed, replan_interval=replan,
                   stop_on_success=not cfg.full_episodes, record=max(cfg.videos, 1))
     if cfg.env.get("instruction") is not None and (is_suite(cfg.env.id) or cfg.instructions != "train"):

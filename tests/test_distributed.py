@@ -17,7 +17,7 @@ from crl.distributed import Distributed, resolve_device
 from crl.modules.factory import load_config_group, policy_from_config
 from crl.modules.vla import CompressorVLA
 from crl.training import parameter_groups
-from tests.test_trainer import make_trainer
+from tests.training.test_loop import make_trainer
 
 ROOT = Path(__file__).resolve().parents[1]
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine"))]
@@ -49,7 +49,7 @@ class TestDevice:
         runs an env observation (on the CPU) there and returns a finite action."""
         trainer = make_trainer(smoke_cache, tmp_path, device=device)
         before = [p.detach().clone() for p in trainer.policy.parameters()]
-        loss = trainer.train_step()
+        loss = trainer.train_step()["loss_bc"]
         assert torch.isfinite(torch.tensor(loss))
         assert all(p.device.type == device for p in trainer.policy.parameters())
         assert any(not torch.equal(a, b) for a, b in zip(before, trainer.policy.parameters()))
@@ -61,7 +61,7 @@ class TestDevice:
 
     def test_bf16_autocast_trains_fp32_weights(self, smoke_cache, tmp_path):
         trainer = make_trainer(smoke_cache, tmp_path, precision="bf16")
-        losses = [trainer.train_step() for _ in range(3)]
+        losses = [trainer.train_step()["loss_bc"] for _ in range(3)]
         assert all(torch.isfinite(torch.tensor(losses)))
         assert all(p.dtype == torch.float32 for p in trainer.policy.parameters())
         assert all(s["exp_avg"].dtype == torch.float32 for s in trainer.optimizer.state.values())
@@ -106,7 +106,7 @@ class TestParameterGroups:
 
         with pytest.raises(ValueError, match=r"train.checkpoint_format='dcp'; expected one of \['full', 'sharded'\]"):
             TrainConfig(checkpoint_format="dcp")
-        with pytest.raises(ValueError, match=r"needs train.strategy=fsdp under torchrun with 2 or more processes \(here: strategy=fsdp, 1"):
+        with pytest.raises(ValueError, match=r"needs train.strategy=fsdp under torchrun with 2 or more processes \(here: 1 process\(es\) without fsdp"):
             make_trainer(smoke_cache, tmp_path, strategy="fsdp", checkpoint_format="sharded")
 
 

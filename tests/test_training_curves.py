@@ -7,7 +7,7 @@ import pytest
 from crl.loggers import make_logger
 from crl.training import write_history_csv
 from tests.conftest import load_benchmark
-from tests.test_trainer import make_trainer
+from tests.training.test_loop import make_trainer
 
 
 def test_a_stopped_run_and_a_finished_one_are_drawn_from_their_logs(smoke_cache, tmp_path, capsys):
@@ -16,7 +16,7 @@ def test_a_stopped_run_and_a_finished_one_are_drawn_from_their_logs(smoke_cache,
     logger = make_logger("csv", run, exp_name="run")
     trainer = make_trainer(smoke_cache, run, steps=6, log_every=2)
     trainer.logger = logger
-    trainer.run(save_at_end=False)
+    trainer.run()
     logger.close()
     # stopped before history.csv: the CSV logger's files, as written during training
     curves = benchmark.main([

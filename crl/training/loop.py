@@ -304,8 +304,10 @@ class Trainer:
                            "grad_norm": sum(self._grad_norms) / len(self._grad_norms), **self.row}
                     self.log(row)
                     self._grad_norms, self.row = [], {}
-                    bar.set_postfix({name.removeprefix("loss_"): f"{v:.4f}" for name, v in row.items() if name.startswith("loss_")}
-                                    | ({"instr": f"{row['instruction_effect']:.3f}"} if "instruction_effect" in row else {}))
+                    losses = {name: v for name, v in row.items() if name.startswith("loss_")}
+                    shown = {"loss": f"{sum(losses.values()):.4f}"} if len(losses) == 1 else \
+                        {name.removeprefix("loss_"): f"{v:.4f}" for name, v in losses.items()}
+                    bar.set_postfix(shown | ({"instr": f"{row['instruction_effect']:.3f}"} if "instruction_effect" in row else {}))
                     self._window = {}
                     self.restart_clock()
                 for callback in self.callbacks:

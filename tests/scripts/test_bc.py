@@ -313,14 +313,15 @@ class TestCheckConfig:
         assert train_config(compose_bc("env=StackCube", name="correct")).steps == 10000  # correct.py's BC stage alike
 
     def test_replanning_defaults_to_the_tasks_recipe(self):
-        from crl.pipeline import task_replan_interval, train_config
+        from crl.pipeline import train_config
+        from crl.run_spec import replan_interval_of
 
         assert train_config(compose_bc("env=PickCube")).replan_interval is None  # whole chunks
         assert train_config(compose_bc("env=TwoRobotStackCube")).replan_interval == 4
         assert train_config(compose_bc("env=TwoRobotStackCube", name="correct")).replan_interval == 4  # its collector too
         assert train_config(compose_bc("env=TwoRobotStackCube", "train.replan_interval=8")).replan_interval == 8
-        assert task_replan_interval(["TwoRobotStackCube", "PickCube"]) is None  # tasks that differ: whole chunks
-        assert task_replan_interval("TwoRobotStackCube") == 4
+        assert replan_interval_of(["TwoRobotStackCube", "PickCube"]) is None  # tasks that differ: whole chunks
+        assert replan_interval_of(["TwoRobotStackCube"]) == 4
         assert train_config(compose_bc("env=TwoRobotStackCube", "model.chunk_size=4")).replan_interval is None  # whole chunks
         with pytest.raises(ValueError, match=re.escape("train.replan_interval=9 must be in [1, model.chunk_size=8]")):
             train_config(compose_bc("env=PickCube", "train.replan_interval=9"))

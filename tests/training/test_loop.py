@@ -1,4 +1,5 @@
-"""The BC loop on a real (tiny) motion-planned dataset: the loss falls, checkpoints resume exactly."""
+"""The training loop, as behaviour cloning composes it, on a real (tiny) expert dataset: the loss falls,
+the callbacks fire where they should, checkpoints resume exactly."""
 
 from pathlib import Path
 
@@ -10,11 +11,16 @@ from crl.data.dataset import load_demo_dataset
 from crl.envs import get_task
 from crl.modules import CompressorVLAPolicy
 from crl.modules.factory import load_config_group, policy_from_config
-from crl.trainer import BCTrainer, TrainConfig, instruction_effect, module_grad_norms, paper_schedule, random_shift
+from crl.checkpoint import TRAINER_STATE
+from crl.training import (Callback, Collection, CurriculumConfig, InstructionCheck, KeepPolicy, TrainConfig,
+                          behaviour_cloning_trainer, instruction_effect, module_grad_norms, paper_schedule, random_shift)
+
+CURRICULUM = set(CurriculumConfig.__dataclass_fields__)
 
 
 def make_trainer(cache, run_dir, *, compressor=None, task="PickCube", device="cpu", instructions=None, **cfg):
-    """A BCTrainer on the smoke demos; ``instructions``: the demos given these in turn (a multi-instruction dataset)."""
+    """A behaviour-cloning loop on the smoke demos (no in-training evaluation); ``instructions``: the demos given these
+    in turn (a multi-instruction dataset); curriculum.* fields go to its CurriculumConfig, the rest to TrainConfig."""
     torch.manual_seed(0)
     dataset = load_demo_dataset(cache, chunk_size=8, proprio=get_task("PickCube").proprio)
     if instructions is not None:
@@ -23,19 +29,28 @@ def make_trainer(cache, run_dir, *, compressor=None, task="PickCube", device="cp
     policy = policy_from_config(load_config_group("model", "cpu"), {**load_config_group("compressor", "stc_src"), **(compressor or {})},
                                 action_dim=4, proprio_dim=dataset.data[keys.STATE_KEY].shape[-1], proprio=dataset.meta["proprio"])
     defaults = dict(steps=40, batch_size=8, warmup_steps=5, eval_every=10_000, checkpoint_every=10_000, log_every=10)
-    return BCTrainer(policy, dataset, TrainConfig(**{**defaults, **cfg}), run_dir=run_dir, task=task, device=device)
+    curriculum = CurriculumConfig(**{k: v for k, v in cfg.items() if k in CURRICULUM})
+    train = TrainConfig(**{**defaults, **{k: v for k, v in cfg.items() if k not in CURRICULUM}})
+    trainer = behaviour_cloning_trainer(policy, dataset, train, run_dir=run_dir, task=task, device=device, curriculum=curriculum)
+    trainer.dataset = dataset  # for the tests' convenience: the rows it trains on
+    return trainer
 
 
-class TestBCTrainer:
+def loss_of(trainer) -> float:
+    """One update; its ``loss_bc``."""
+    return trainer.train_step()["loss_bc"]
+
+
+class TestBehaviourCloningLoop:
     @pytest.mark.slow  # 37 s (test_overfits_a_fixed_batch keeps learning in the fast tier)
     def test_loss_falls_on_a_small_dataset(self, smoke_cache, tmp_path):
         trainer = make_trainer(smoke_cache, tmp_path, batch_size=32, random_shift=0, lr=1e-3, steps=150)
-        losses = [trainer.train_step() for _ in range(120)]
+        losses = [loss_of(trainer) for _ in range(120)]
         assert sum(losses[-10:]) / 10 < 0.6 * sum(losses[:10]) / 10, losses[::5]
 
     def test_log_rows_carry_the_gradient_norm_before_clipping_and_per_module(self, smoke_cache, tmp_path):
         trainer = make_trainer(smoke_cache, tmp_path, steps=4, log_every=2, grad_clip=1e-4)
-        trainer.run(save_at_end=False)
+        trainer.run()
         rows = [row for row in trainer.history if "loss_bc" in row]
         assert [row["step"] for row in rows] == [2, 4]
         for row in rows:
@@ -44,10 +59,10 @@ class TestBCTrainer:
             assert {"compressor.stc", "compressor.src", "language_model", "vision_tower", "action_head"} <= set(modules)
             assert all(value > 0 for value in modules.values()), modules
         # one backward: the modules' norms make up the global one, every trainable parameter counted once
-        batch = trainer.buffer.sample()
+        batch = trainer.sampler.sample()
         batch.set_non_tensor(keys.INSTRUCTION_KEY, trainer.dataset.instruction)
         trainer.optimizer.zero_grad()
-        trainer.loss(batch)["loss_bc"].backward()
+        trainer.losses[0](batch)["loss_bc"].backward()
         params = [p for group in trainer.optimizer.param_groups for p in group["params"]]
         total = float(torch.nn.utils.clip_grad_norm_(params, float("inf")))
         parts = module_grad_norms(trainer.policy.model)
@@ -57,7 +72,7 @@ class TestBCTrainer:
         from tensordict import NonTensorStack
 
         trainer = make_trainer(smoke_cache, tmp_path)
-        batch = trainer.buffer.sample()
+        batch = trainer.sampler.sample()
         batch.set_non_tensor(keys.INSTRUCTION_KEY, trainer.dataset.instruction)
         assert instruction_effect(trainer.policy, batch) is None  # one instruction: nothing to compare
         texts = ["pick up the red cube", "pick up the blue cube"] * (batch.shape[0] // 2)
@@ -67,12 +82,12 @@ class TestBCTrainer:
         assert trainer.policy.training  # the measure leaves the mode it found
         # a batch without frames (visual-token rows) is not the policy's input: no measure
         assert instruction_effect(trainer.policy, batch.exclude(*trainer.policy.in_keys[:1])) is None
-        trainer.run(save_at_end=False)
+        trainer.run()
         assert all("instruction_effect" not in row for row in trainer.history)  # one-instruction rows log none
 
     def test_state_effects_is_the_chunk_change_under_another_rows_proprio_entry(self, smoke_cache, tmp_path):
         """Per proprio entry (the dataset's ``state_columns``), the chunk change when rows swap that entry's values."""
-        from crl.trainer import state_effects
+        from crl.training import state_effects
 
         trainer = make_trainer(smoke_cache, tmp_path, steps=2, log_every=2)
         columns = trainer.dataset.meta["state_columns"]
@@ -80,7 +95,7 @@ class TestBCTrainer:
         assert list(columns) == ["qpos", "is_grasped", "tcp_pose", "goal_pos"]  # PickCube's proprio, in the state's order
         assert sorted(c for cols in columns.values() for c in cols) == list(range(width))
         assert [len(columns[n]) for n in ("qpos", "is_grasped", "tcp_pose", "goal_pos")] == [9, 1, 7, 3]
-        batch = trainer.buffer.sample()
+        batch = trainer.sampler.sample()
         batch.set_non_tensor(keys.INSTRUCTION_KEY, trainer.dataset.instruction)
         state = batch.get(keys.STATE_KEY).clone()
         state[:, columns["tcp_pose"]] = state[0, columns["tcp_pose"]]  # one value in every row: nothing to swap
@@ -89,28 +104,26 @@ class TestBCTrainer:
         assert "tcp_pose" not in effects and effects["qpos"] > 0 and effects["goal_pos"] > 0, effects  # a random policy reads all
         assert trainer.policy.training
         assert state_effects(trainer.policy, batch.exclude(keys.STATE_KEY), columns) == {}  # not the policy's input
-        trainer.run(save_at_end=False)
+        trainer.run()
         rows = [row for row in trainer.history if "loss_bc" in row]
         assert all({"state_effect.qpos", "state_effect.goal_pos"} <= set(row) for row in rows), rows
 
     def test_instruction_check_warns_while_the_words_are_ignored(self, smoke_cache, tmp_path, capsys):
-        from tqdm import tqdm
-
         trainer = make_trainer(smoke_cache, tmp_path, steps=30, log_every=10, instruction_check_at=15)
-        bar = tqdm(disable=True)
-        assert trainer.check_instruction_use(bar) is None  # nothing measured: no verdict
+        check = next(c for c in trainer.callbacks if isinstance(c, InstructionCheck))
+        assert check.check(trainer) is None  # nothing measured: no verdict
         trainer.history += [{"step": s, "instruction_effect": 0.01} for s in (10, 20)]
-        assert trainer.check_instruction_use(bar) is False
+        assert check.check(trainer) is False
         assert "still ignores the instruction (instruction_effect 0.010" in capsys.readouterr().out
         trainer.history += [{"step": s, "instruction_effect": 0.3} for s in (30, 40, 50)]
-        assert trainer.check_instruction_use(bar) is True  # the last five rows' mean, 0.184
+        assert check.check(trainer) is True  # the last five rows' mean, 0.184
         assert [row["instruction_check"] for row in trainer.history if "instruction_check" in row] == [0.0, 1.0]
         calls = []
-        trainer.check_instruction_use = lambda bar: calls.append(trainer.step)
-        trainer.run(save_at_end=False)
+        check.check = lambda trainer: calls.append(trainer.step)
+        trainer.run()
         assert calls == [20]  # the first log row at or past step 15
         with pytest.raises(ValueError, match="instruction_check_at=31 must be in"):
-            TrainConfig(steps=30, instruction_check_at=31)
+            CurriculumConfig(instruction_check_at=31).check(30)
 
     def test_each_row_reaches_the_policy_with_its_own_instruction(self, smoke_cache, tmp_path):
         """Rows carry an instruction id; the trainer hands the policy each row's text (the suite's need)."""
@@ -122,10 +135,11 @@ class TestBCTrainer:
         dataset.instructions = [dataset.instruction, "stack the red cube on the green one"]
         ids = torch.arange(dataset.data.shape[0]) % 2
         dataset.data[keys.INSTRUCTION_ID_KEY] = ids
-        seen, step_loss = [], trainer.step_loss
-        trainer.step_loss = lambda batch: (seen.append(batch.clone()), step_loss(batch))[1]
+        trainer.prepare.instructions = dataset.instructions  # what the loop's row preparation reads the ids against
+        seen, step_loss = [], trainer.step_losses[0]
+        trainer.step_losses = [lambda batch: (seen.append(batch.clone()), step_loss(batch))[1]]
         for _ in range(3):
-            assert torch.isfinite(torch.tensor(trainer.train_step()))
+            assert torch.isfinite(torch.tensor(loss_of(trainer)))
         for batch in seen:
             texts = row_instructions(batch)
             assert texts == [dataset.instructions[i] for i in batch[keys.INSTRUCTION_ID_KEY].tolist()]
@@ -137,7 +151,7 @@ class TestBCTrainer:
     def test_the_augmented_batch_is_what_the_loss_sees(self, smoke_cache, tmp_path):
         """``augment`` gets each row's text and its output is trained on: what recolouring relies on."""
         trainer = make_trainer(smoke_cache, tmp_path, batch_size=8)
-        given, seen, step_loss = [], [], trainer.step_loss
+        given, seen, step_loss = [], [], trainer.step_losses[0]
 
         def augment(batch, generator):
             given.append(list(batch.get_non_tensor(keys.INSTRUCTION_KEY)))
@@ -145,9 +159,9 @@ class TestBCTrainer:
             batch.set_non_tensor(keys.INSTRUCTION_KEY, "push the cube away")
             return batch
 
-        trainer.augment = augment
-        trainer.step_loss = lambda batch: (seen.append(batch.clone()), step_loss(batch))[1]
-        assert torch.isfinite(torch.tensor(trainer.train_step()))
+        trainer.prepare.augment = augment
+        trainer.step_losses = [lambda batch: (seen.append(batch.clone()), step_loss(batch))[1]]
+        assert torch.isfinite(torch.tensor(loss_of(trainer)))
         assert given == [[trainer.dataset.instruction] * 8]
         assert seen[0].get_non_tensor(keys.INSTRUCTION_KEY) == "push the cube away"
         assert not seen[0].get((*keys.IMAGE_KEY, "base_camera")).any()  # zeros, shifted: still zeros
@@ -156,26 +170,26 @@ class TestBCTrainer:
         """``curriculum.recolour_from``: the steps before it train on the rows as they are (a curriculum)."""
         trainer = make_trainer(smoke_cache, tmp_path, batch_size=8, recolour_from=2)
         calls = []
-        trainer.augment = lambda batch, generator: (calls.append(trainer.step), batch)[1]
+        trainer.prepare.augment = lambda batch, generator: (calls.append(trainer.step), batch)[1]
         for _ in range(4):
-            trainer.train_step()
+            loss_of(trainer)
         assert calls == [2, 3]
         with pytest.raises(ValueError, match=r"curriculum.recolour_from=10 must be in \[0, train.steps=10\)"):
-            TrainConfig(steps=10, recolour_from=10)
+            CurriculumConfig(recolour_from=10).check(10)
 
     def test_first_steps_share_ends_at_first_steps_until(self, smoke_cache, tmp_path):
         """``curriculum.first_steps_until``: the demos' first rows oversampled before it, every row equally likely from it."""
         trainer = make_trainer(smoke_cache, tmp_path, batch_size=64, first_steps_share=0.95, first_steps=1, first_steps_until=2)
         early = []
         for _ in range(4):
-            trainer.train_step()
-            early.append(float((trainer.buffer.sample()["step"] < 1).float().mean()))
+            loss_of(trainer)
+            early.append(float((trainer.sampler.sample()["step"] < 1).float().mean()))
         uniform = float((trainer.dataset.data["step"] < 1).float().mean())
         assert early[0] > 0.8 and max(early[2:]) < uniform + 0.2 < 0.8, (early, uniform)
         with pytest.raises(ValueError, match="curriculum.first_steps_until=5 ends an oversampling that curriculum.first_steps_share=0 never starts"):
-            TrainConfig(steps=10, first_steps_until=5)
+            CurriculumConfig(first_steps_until=5)
         with pytest.raises(ValueError, match=r"curriculum.first_steps_until=10 must be a step in \(0, train.steps=10\)"):
-            TrainConfig(steps=10, first_steps_share=0.5, first_steps_until=10)
+            CurriculumConfig(first_steps_share=0.5, first_steps_until=10).check(10)
 
     def test_first_steps_share_until_the_words_are_used_then_first_steps_after(self, smoke_cache, tmp_path):
         """``first_steps_until=instruction``: the share holds until the logged instruction_effect reaches
@@ -183,17 +197,17 @@ class TestBCTrainer:
         texts = ["pick up the red cube", "pick up the blue cube"]
 
         def early_share(trainer, draws=16):
-            return sum(float((trainer.buffer.sample()["step"] < 1).float().mean()) for _ in range(draws)) / draws
+            return sum(float((trainer.sampler.sample()["step"] < 1).float().mean()) for _ in range(draws)) / draws
 
         common = dict(batch_size=16, first_steps=1, first_steps_share=0.95, first_steps_until="instruction", first_steps_after=0.5,
                       steps=4, log_every=2)
         never = make_trainer(smoke_cache, tmp_path / "never", instructions=texts, instruction_check_min=1e9, **common)
-        never.run(save_at_end=False)
+        never.run()
         assert early_share(never) > 0.85  # the words never count as used: the first share throughout
         assert all("first_steps_share" not in row for row in never.history)
         # any measured effect counts as use: the share ends at the first log row (step 2)
         used = make_trainer(smoke_cache, tmp_path / "used", instructions=texts, instruction_check_min=1e-12, **common)
-        used.run(save_at_end=False)
+        used.run()
         assert [(row["step"], row["first_steps_share"]) for row in used.history if "first_steps_share" in row] == [(2, 0.5)]
         assert 0.3 < early_share(used) < 0.7
         used.save_checkpoint()
@@ -201,35 +215,35 @@ class TestBCTrainer:
         assert early_share(resumed) > 0.85  # built with the first share
         assert resumed.maybe_resume()  # the switch is in the history it restored, whatever the check would say now
         assert 0.3 < early_share(resumed) < 0.7
-        resumed.train_step()
+        loss_of(resumed)
         assert 0.3 < early_share(resumed) < 0.7
         with pytest.raises(ValueError, match="first_steps_until='instruction' ends the first-steps share once the policy uses the words"):
             make_trainer(smoke_cache, tmp_path / "one", **common)  # rows of one instruction
         with pytest.raises(ValueError, match="first_steps_until='words' must be a step in"):
-            TrainConfig(steps=10, first_steps_share=0.5, first_steps_until="words")
+            CurriculumConfig(first_steps_share=0.5, first_steps_until="words").check(10)
         with pytest.raises(ValueError, match="first_steps_after=0.5 is the share from curriculum.first_steps_until on, which is null"):
-            TrainConfig(steps=10, first_steps_share=0.9, first_steps_after=0.5)
+            CurriculumConfig(first_steps_share=0.9, first_steps_after=0.5)
         with pytest.raises(ValueError, match=r"first_steps_after=1.0 must be in \[0, 1\)"):
-            TrainConfig(steps=10, first_steps_share=0.9, first_steps_until=5, first_steps_after=1.0)
+            CurriculumConfig(first_steps_share=0.9, first_steps_until=5, first_steps_after=1.0)
 
     def test_resume_continues_at_the_saved_step(self, smoke_cache, tmp_path):
         first = make_trainer(smoke_cache, tmp_path)
         for _ in range(6):
-            first.train_step()
+            loss_of(first)
         first.save_checkpoint()
-        continued = [first.train_step() for _ in range(3)]
+        continued = [loss_of(first) for _ in range(3)]
 
         second = make_trainer(smoke_cache, tmp_path)  # fresh weights, then the checkpoint
         assert second.maybe_resume() and second.step == 6
         a, b = first.optimizer.state_dict(), second.optimizer.state_dict()
         assert a["param_groups"][0]["lr"] == b["param_groups"][0]["lr"] != 0
-        resumed = [second.train_step() for _ in range(3)]
+        resumed = [loss_of(second) for _ in range(3)]
         assert resumed == pytest.approx(continued, rel=1e-5)  # same data order, weights and optimizer moments
-        assert second.scheduler.last_epoch == first.scheduler.last_epoch
+        assert second.updater.scheduler.last_epoch == first.updater.scheduler.last_epoch
 
     def test_resume_refuses_another_policy_or_task(self, smoke_cache, tmp_path):
         first = make_trainer(smoke_cache, tmp_path)
-        first.train_step()
+        loss_of(first)
         first.save_checkpoint()
         with pytest.raises(ValueError, match=r"holds a different policy than this run builds \(compressor.k: 8 != 16\)"):
             make_trainer(smoke_cache, tmp_path, compressor={"k": 8}).maybe_resume()
@@ -267,9 +281,9 @@ class TestBCTrainer:
 
         first = make_trainer(smoke_cache, tmp_path)
         for _ in range(2):
-            first.train_step()
+            loss_of(first)
         first.save_checkpoint()  # step 2, complete
-        first.train_step()
+        loss_of(first)
         real, calls = os.replace, []
 
         def crash_before_the_new_one_lands(src, dst):
@@ -290,7 +304,7 @@ class TestBCTrainer:
 
     def test_checkpoint_is_a_loadable_policy(self, smoke_cache, tmp_path):
         trainer = make_trainer(smoke_cache, tmp_path)
-        trainer.train_step()
+        loss_of(trainer)
         path = trainer.save_checkpoint()
         trainer.save_checkpoint()  # replacing it leaves one complete checkpoint
         assert sorted(p.name for p in tmp_path.iterdir()) == ["last"]
@@ -298,20 +312,93 @@ class TestBCTrainer:
         torch.testing.assert_close(loaded.model.action_std, trainer.policy.model.action_std)  # stats travel along
 
 
+class TestLoop:
+    """What any phase relies on: losses summed and logged by name, the collection step's cadence, and a
+    resume that restores the tensors themselves."""
+
+    def test_every_loss_entry_is_summed_and_logged_under_its_own_name(self, smoke_cache, tmp_path):
+        from tensordict import TensorDict
+        from torchrl.objectives import LossModule
+
+        class ChunkMagnitude(LossModule):  # a second objective a phase could add: the predicted chunk's size
+            def __init__(self, policy):
+                super().__init__()
+                self.policy = policy
+
+            def forward(self, batch):
+                chunk = self.policy(batch.select(*self.policy.in_keys).copy()).get(keys.ACTION_CHUNK_NORMALIZED_KEY)
+                return TensorDict({"loss_magnitude": 0.1 * chunk.abs().mean(), "magnitude": chunk.abs().mean().detach()})
+
+        trainer = make_trainer(smoke_cache, tmp_path, steps=2, log_every=2)
+        trainer.losses.append(ChunkMagnitude(trainer.policy))
+        trainer.step_losses = trainer.losses
+        entries = trainer.train_step()
+        assert set(entries) == {"loss_bc", "loss_magnitude"}  # the detached diagnostic is not a loss
+        assert entries["loss_magnitude"] > 0
+        trainer.run()
+        row = next(r for r in trainer.history if "loss_bc" in r)
+        assert row["step"] == 2 and row["loss_magnitude"] > 0
+
+    def test_a_collection_step_runs_before_every_nth_update(self, smoke_cache, tmp_path):
+        class Count(Collection):
+            every = 3
+
+            def __init__(self):
+                self.at = []
+
+            def __call__(self, trainer):
+                self.at.append(trainer.step)
+                trainer.policy.eval()  # the loop puts the policy back in training mode
+
+        class Modes(Callback):
+            def __init__(self):
+                self.training = []
+
+            def after_update(self, trainer):
+                self.training.append(trainer.policy.training)
+
+        trainer = make_trainer(smoke_cache, tmp_path, steps=7)
+        trainer.collect, modes = Count(), Modes()
+        trainer.callbacks.append(modes)
+        trainer.run()
+        assert trainer.collect.at == [0, 3, 6] and all(modes.training) and len(modes.training) == 7
+
+    def test_resume_restores_the_weights_and_the_optimizer_moments(self, smoke_cache, tmp_path):
+        first = make_trainer(smoke_cache, tmp_path)
+        for _ in range(3):
+            loss_of(first)
+        first.save_checkpoint()
+        second = make_trainer(smoke_cache, tmp_path)
+        assert second.maybe_resume()
+        for (name, a), b in zip(first.policy.model.state_dict().items(), second.policy.model.state_dict().values()):
+            assert torch.equal(a, b), name
+        moments_a, moments_b = first.optimizer.state_dict()["state"], second.optimizer.state_dict()["state"]
+        assert moments_a.keys() == moments_b.keys() and moments_a
+        for index in moments_a:
+            for key in ("exp_avg", "exp_avg_sq", "step"):
+                assert torch.equal(moments_a[index][key], moments_b[index][key]), (index, key)
+
+    def test_a_last_checkpoint_without_its_trainer_state_is_refused(self, smoke_cache, tmp_path):
+        trainer = make_trainer(smoke_cache, tmp_path)
+        trainer.save_checkpoint()
+        (trainer.last_checkpoint / TRAINER_STATE).unlink()  # e.g. a policy copied in by hand
+        with pytest.raises(FileNotFoundError, match=r"last holds no trainer.pt: it is not a checkpoint this run can resume"):
+            make_trainer(smoke_cache, tmp_path).maybe_resume()
+        assert (trainer.last_checkpoint / "policy").is_dir()  # nothing was overwritten
+
+
 class TestKeptSteps:
     def test_every_nth_step_keeps_the_policy_it_had_then(self, smoke_cache, tmp_path):
         """``keep_every``: ``steps/step-<N>/`` holds the policy of step N (the run's ``last/`` moves on)."""
-        # eval_episodes=0: each run() below would end in a 10-episode evaluation (380 s of a 24-minute tier in session 21)
-        trainer = make_trainer(smoke_cache, tmp_path, steps=4, keep_every=2, checkpoint_every=4, eval_episodes=0)
+        trainer = make_trainer(smoke_cache, tmp_path, steps=4, keep_every=2, checkpoint_every=4)
         name = next(n for n, p in trainer.policy.model.named_parameters() if n.startswith("action_head") and p.ndim == 2)
         at = {}
-        for step in (1, 2, 3, 4):  # what run() does, step by step
-            trainer.cfg.steps = step
-            trainer.run()
+        for step in (1, 2, 3, 4):
+            trainer.run(until=step)
             at[step] = dict(trainer.policy.model.named_parameters())[name].detach().clone()
         assert sorted(p.name for p in (tmp_path / "steps").iterdir()) == ["step-2", "step-4"]
         for step in (2, 4):
-            kept = CompressorVLAPolicy.from_pretrained(trainer.kept_policy_dir(step)).model
+            kept = CompressorVLAPolicy.from_pretrained(KeepPolicy.directory(trainer.run_dir, step)).model
             torch.testing.assert_close(dict(kept.named_parameters())[name], at[step])
         assert not torch.allclose(at[2], at[4])
         with pytest.raises(ValueError, match=r"train.keep_every=0 must be positive"):
@@ -326,7 +413,7 @@ class TestMovingAverage:
         name = next(n for n, p in first.policy.model.named_parameters() if n.startswith("action_head") and p.ndim == 2)
         iterates = []
         for _ in range(3):
-            first.train_step()
+            loss_of(first)
             iterates.append(dict(first.policy.model.named_parameters())[name].detach().clone())
         expected = iterates[0]
         for w in iterates[1:]:
@@ -336,14 +423,14 @@ class TestMovingAverage:
         assert not torch.allclose(averaged, iterates[-1])  # not the iterate
 
         path = first.save_checkpoint()
-        continued = [first.train_step() for _ in range(2)]
+        continued = [loss_of(first) for _ in range(2)]
         # (loaded after continuing: building a policy draws from the global RNG that training also draws from)
         published = dict(CompressorVLAPolicy.from_pretrained(path / "policy").model.named_parameters())[name]
         torch.testing.assert_close(published, expected)
 
         second = make_trainer(smoke_cache, tmp_path, ema_decay=0.5)
         assert second.maybe_resume() and second.step == 3
-        assert [second.train_step() for _ in range(2)] == pytest.approx(continued, rel=1e-5)  # from the iterate
+        assert [loss_of(second) for _ in range(2)] == pytest.approx(continued, rel=1e-5)  # from the iterate
         torch.testing.assert_close(dict(second.evaluation_policy().model.named_parameters())[name],
                                    dict(first.evaluation_policy().model.named_parameters())[name])
 
