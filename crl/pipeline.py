@@ -34,7 +34,7 @@ from crl.modules.factory import policy_from_config
 from crl.run_spec import RunSpec
 from crl.training import CurriculumConfig, TrainConfig, behaviour_cloning_trainer, plot_history, write_history_csv
 
-__all__ = ["check_config", "check_run_directory", "CheckRunDirectory", "train_config", "curriculum_config", "demo_spec", "demo_specs", "suite_tasks", "eval_instruction_sets", "load_demos", "eval_env_kwargs", "final_evaluation",
+__all__ = ["check_config", "check_correct_config", "check_run_directory", "CheckRunDirectory", "train_config", "curriculum_config", "demo_spec", "demo_specs", "suite_tasks", "eval_instruction_sets", "load_demos", "eval_env_kwargs", "final_evaluation",
            "instruction_set_results", "print_results", "behaviour_cloning", "correct", "resolve_policy_dir"]
 
 
@@ -72,16 +72,46 @@ def check_run_directory(value: str) -> Path:
 
 
 class CheckRunDirectory(Callback):
-    """Hydra callback (``hydra.callbacks`` in ``configs/bc.yaml``): :func:`check_run_directory` on
-    ``checkpoint_dir`` before Hydra creates its run directory inside it, which would otherwise fail
-    with a bare ``NotADirectoryError`` under a regular file. Hydra turns a callback's exceptions into
-    warnings and goes on, so a refusal ends the process (``SystemExit``) with the message."""
+    """Hydra callback (``hydra.callbacks`` in ``configs/bc.yaml``): everything a run can check, checked
+    before Hydra creates its run directory inside ``checkpoint_dir``, so a refused run writes nothing:
+    :func:`check_run_directory` (a ``checkpoint_dir`` under a regular file would otherwise fail with a
+    bare ``NotADirectoryError``), then :func:`check_correct_config` for ``configs/correct.yaml``'s
+    runs or :func:`check_config` for ``bc.py``'s. Hydra turns a callback's exceptions into warnings and
+    goes on, so a refusal ends the process (``SystemExit``) with the message."""
 
     def on_run_start(self, config: DictConfig, **kwargs) -> None:
         try:
             check_run_directory(str(config.checkpoint_dir))
-        except OSError as error:
+            script = config.hydra.job.name if "hydra" in config else None  # the entry point: bc or correct
+            if script == "correct":
+                check_correct_config(config)
+            elif script == "bc":
+                check_config(config, script="bc.py")
+        except (OSError, ValueError, KeyError) as error:
             raise SystemExit(f"Error: {error}") from None
+
+
+def check_correct_config(cfg: DictConfig) -> None:
+    """:func:`check_config` for ``configs/correct.yaml`` (its BC stage's too, where ``init`` is unset), and
+    what the correction adds: the expert for every task collected, the replay mode, ``correct.*`` and
+    how a round splits over this job's processes."""
+    import os
+
+    from crl.correction import REPLAY_MODES, CorrectionConfig
+    from crl.experts import check_expert
+
+    tasks = suite_tasks(cfg)  # an unknown env fails here, naming the known ones
+    if cfg.correct.frames_per_round:  # the expert labels every state (none are collected by the demos-only control)
+        env = OmegaConf.to_container(cfg.env, resolve=True)
+        for name in tasks:
+            run = RunSpec.resolve(name, env=env)
+            check_expert(run.env_id, run.control_mode, what=f"correct.py env={name}")
+    check_config(cfg, script="correct.py")
+    if not cfg.init:  # the BC run it makes first
+        check_config(OmegaConf.merge(cfg, {"checkpoint_dir": cfg.bc_dir}), script="correct.py")
+    if cfg.replay not in REPLAY_MODES:
+        raise ValueError(f"replay={cfg.replay!r}; expected one of {list(REPLAY_MODES)}")
+    CorrectionConfig.from_config(cfg).check_processes(int(os.environ.get("WORLD_SIZE", "1")), train_config(cfg).strategy, tasks)
 
 
 def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:

@@ -17,41 +17,23 @@ eval.episodes held-out episodes; writes results.json, rounds.csv and correction_
 torchrun, rank 0 alone evaluates, logs and checkpoints (see crl.correction).
 """
 
-import os
 import time
 from pathlib import Path
 
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from crl.correction import REPLAY_MODES, CorrectionConfig
+from crl.correction import CorrectionConfig
 from crl.distributed import Distributed
-from crl.experts import check_expert
-from crl.pipeline import check_config, correct, print_results, suite_tasks, train_config
-from crl.run_spec import RunSpec
+from crl.pipeline import check_correct_config, correct, print_results, train_config
 
 
 @hydra.main(config_path="../configs", config_name="correct", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     started = time.perf_counter()
     run_dir = Path(hydra.utils.to_absolute_path(cfg.checkpoint_dir))
-    tasks = suite_tasks(cfg)  # an unknown env fails here, naming the known ones
-    # the expert labels every state: checked before the BC stage, not after it (none are collected with
-    # correct.frames_per_round=0, the demos-only control)
-    if cfg.correct.frames_per_round:
-        env = OmegaConf.to_container(cfg.env, resolve=True)
-        for name in tasks:
-            run = RunSpec.resolve(name, env=env)
-            check_expert(run.env_id, run.control_mode, what=f"correct.py env={name}")
-    check_config(cfg, script="correct.py")
-    if not cfg.init:  # the BC run it makes first
-        check_config(OmegaConf.merge(cfg, {"checkpoint_dir": cfg.bc_dir}), script="correct.py")
-    if cfg.replay not in REPLAY_MODES:
-        raise ValueError(f"replay={cfg.replay!r}; expected one of {list(REPLAY_MODES)}")
-    # checked now, before any demo or training; the corrections' share of the capacity is known once the demos are
-    correct_cfg = CorrectionConfig.from_config(cfg)
-    train_cfg = train_config(cfg)
-    correct_cfg.check_processes(int(os.environ.get("WORLD_SIZE", "1")), train_cfg.strategy, tasks)  # before the BC stage, not after it
+    check_correct_config(cfg)  # before the BC stage or any collection (the Hydra callback ran it before Hydra wrote anything)
+    correct_cfg, train_cfg = CorrectionConfig.from_config(cfg), train_config(cfg)
     dist = Distributed.from_environment(cfg.device)  # one process, or this rank of a torchrun job
     try:
         results = correct(cfg, run_dir, correct_cfg, train_cfg, dist, started)

@@ -24,14 +24,27 @@ def load_benchmark(name: str):
 SMOKE_DEMOS = dict(task="PickCube", num_demos=4, image_size=64, frame_stride=8)  # = configs/experiment/smoke.yaml (expert demos)
 
 
+#: the smoke demos as crl builds them (``SMOKE_DEMOS``, 328 kB), committed so that the fast tier trains on real
+#: expert demos without starting the simulator; the slow tier checks a fresh build makes the same cache
+#: (tests/data/test_dataset.py::TestCommittedSmokeCache)
+FIXTURE_DEMOS = Path(__file__).resolve().parent / "fixtures" / "demos"
+
+
 @pytest.fixture(scope="session")
 def demo_root(tmp_path_factory):
-    """A demo cache root shared by the whole session (each cache is made once)."""
-    return tmp_path_factory.mktemp("demos")
+    """A demo cache root shared by the whole session (each cache is made once), holding a copy of the
+    committed smoke cache (tests may write beside it, never into the repository)."""
+    import shutil
+
+    root = tmp_path_factory.mktemp("demos")
+    for cache in FIXTURE_DEMOS.iterdir():
+        shutil.copytree(cache, root / cache.name)
+    return root
 
 
 @pytest.fixture(scope="session")
 def smoke_cache(demo_root):
+    """The smoke demos' cache (found in ``demo_root``: the committed copy, built only if it is stale)."""
     from crl.data.dataset import DemoDatasetSpec, build_demo_dataset
 
     return build_demo_dataset(DemoDatasetSpec(**SMOKE_DEMOS), demo_root)

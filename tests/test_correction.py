@@ -83,6 +83,7 @@ class TestExpertMixer:
 
 
 class TestCollectedLabels:
+    @pytest.mark.slow  # ~30 s: a collector and the labeller; TestDAgger's fast cases collect through the same path
     def test_every_collected_state_carries_the_experts_chunk(self, dataset):
         """With beta=1 the expert drives: each executed action is the label of the state it was taken in, and the
         last states before success carry padded labels."""
@@ -356,6 +357,7 @@ def suite_dataset(demo_root):
 
 
 class TestSuiteCorrection:
+    @pytest.mark.slow  # ~2 minutes: two colour tasks' demos, then a round over both
     def test_a_round_collects_every_task_under_its_phrasings(self, suite_dataset, tmp_path):
         """Each task collects its share in its own env, episodes taking the task's phrasings in turn, from
         the same seed (the first scene shared by the tasks); every row keeps its instruction id."""
@@ -445,6 +447,7 @@ def correct(*overrides, timeout=300):
 
 
 class TestCorrectScript:
+    @pytest.mark.slow  # ~1 minute: five subprocesses
     def test_refusals_before_any_collection(self, dataset, smoke_cache, demo_root, tmp_path):
         other = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"),
                                    action_dim=8, proprio_dim=20)
@@ -468,6 +471,21 @@ class TestCorrectScript:
         result = correct(*common, "buffer.capacity=5", f"init={tmp_path / 'pick'}")
         assert result.returncode != 0 and f"buffer.capacity=5 must exceed the {len(dataset.data)} demo rows" in result.stderr
         assert not (tmp_path / "run" / "last").exists()
+
+
+class TestCorrectFromNothing:
+    @pytest.mark.slow  # ~4 minutes: the BC smoke stage, then two smoke-size rounds, in one invocation
+    def test_without_init_the_bc_stage_runs_first_and_the_rounds_start_from_it(self, smoke_cache, demo_root, tmp_path):
+        bc_dir, run = tmp_path / "bc", tmp_path / "run"
+        result = correct(f"data.dir={demo_root}", f"bc_dir={bc_dir}", f"checkpoint_dir={run}", "eval.episodes=1")
+        assert result.returncode == 0, result.stderr[-3000:]
+        assert "no init=: behaviour cloning first" in result.stdout
+        bc = json.loads((bc_dir / "results.json").read_text())
+        results = json.loads((run / "results.json").read_text())
+        assert bc["steps"] == 20 and results["init"] == str(bc_dir / "last" / "policy")
+        # +experiment=smoke sizes the rounds too: two of 40 frames and 10 steps
+        assert [r["round"] for r in results["rounds"]] == [0, 1, 2] and results["correction_rows"] == 80
+        assert results["rounds"][-1]["step"] == 20
 
 
 class TestCorrectUnderTorchrun:

@@ -16,3 +16,9 @@ optim:
 eval:
   num_envs: 1
   episodes: 2
+# scripts/correct.py's rounds at smoke size (two short rounds; bc.py carries and ignores them)
+correct:
+  rounds: 2
+  frames_per_round: 40
+  steps_per_round: 10
+  eval_episodes: 1

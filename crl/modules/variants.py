@@ -27,16 +27,24 @@ projector over every patch).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable
+from typing import Callable, Protocol
 
 from torch import nn
 
 from crl.modules.compressor import SemanticTaskCompressor, SpatialRefinementCompressor, TokenCompressor
 
-if TYPE_CHECKING:
-    from crl.modules.config import CompressorConfig
+__all__ = ["CompressorVariant", "CompressorSettings", "VARIANTS", "register_variant", "get_variant"]
 
-__all__ = ["CompressorVariant", "VARIANTS", "register_variant", "get_variant"]
+
+class CompressorSettings(Protocol):
+    """What a variant's builder reads of ``compressor.*`` (:class:`crl.modules.config.CompressorConfig` has it all):
+    declared here so that the registry does not import the config module that validates against it."""
+
+    k: int
+    w: int
+    num_heads: int
+    query_norm: bool
+    hint_init: str
 
 
 @dataclass(frozen=True)
@@ -44,16 +52,16 @@ class CompressorVariant:
     """One compressor configuration.
 
     Attributes:
-        build: ``(patch dim, language width, CompressorConfig) -> module or None``.
-        tokens: ``(patch grid (H, W), CompressorConfig) -> tokens per image``; it checks the
+        build: ``(patch dim, language width, compressor settings) -> module or None``.
+        tokens: ``(patch grid (H, W), compressor settings) -> tokens per image``; it checks the
             config against the grid (e.g. that w divides it).
         attention: the attention maps the module returns (``"stc"``, ``"src"``), which the policy's
             ``return_attention`` exposes and ``rollout_eval.py`` draws.
         description: one line for tables and errors.
     """
 
-    build: Callable[[int, int, "CompressorConfig"], nn.Module | None]
-    tokens: Callable[[tuple[int, int], "CompressorConfig"], int]
+    build: Callable[[int, int, CompressorSettings], nn.Module | None]
+    tokens: Callable[[tuple[int, int], CompressorSettings], int]
     attention: tuple[str, ...] = ()
     description: str = ""
     name: str = field(default="", compare=False)
@@ -80,7 +88,7 @@ def get_variant(name: str) -> CompressorVariant:
     return VARIANTS[name]
 
 
-def _windows(grid: tuple[int, int], cfg: CompressorConfig) -> int:
+def _windows(grid: tuple[int, int], cfg: CompressorSettings) -> int:
     height, width = grid
     if height % cfg.w or width % cfg.w:
         raise ValueError(f"compressor.w={cfg.w}: the window size must divide the patch grid {height}x{width}")
@@ -90,7 +98,7 @@ def _windows(grid: tuple[int, int], cfg: CompressorConfig) -> int:
 def _compressor(stc_guided: bool | None, src_guidance: str | None | bool):
     """A builder of STC (``stc_guided``: FiLM by the instruction or not; ``None``: no STC) and SRC
     (``src_guidance``: ``"add"``, ``"film"``, ``None`` unguided; ``False``: no SRC)."""
-    def build(dim: int, lang_dim: int, cfg: CompressorConfig) -> nn.Module:
+    def build(dim: int, lang_dim: int, cfg: CompressorSettings) -> nn.Module:
         stc = SemanticTaskCompressor(dim, lang_dim, cfg.k, cfg.num_heads, stc_guided, cfg.query_norm) if stc_guided is not None else None
         src = SpatialRefinementCompressor(dim, lang_dim, cfg.w, cfg.num_heads, src_guidance,
                                           cfg.hint_init if src_guidance == "add" else "random", cfg.query_norm) if src_guidance is not False else None

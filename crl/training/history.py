@@ -28,9 +28,11 @@ def plot_history(history: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    train = [(r["step"], r["loss_bc"]) for r in history if "loss_bc" in r]
-    if train:
-        ax.plot(*zip(*train), label="L1 loss (normalised)", color="tab:blue")
+    names = sorted({k for r in history for k in r if k.startswith("loss_")})
+    for name in names:  # every loss entry the phase logged (behaviour cloning: loss_bc, the L1 on normalised chunks)
+        curve = [(r["step"], r[name]) for r in history if name in r]
+        ax.plot(*zip(*curve), label="L1 loss (normalised)" if name == "loss_bc" else name,
+                **({"color": "tab:blue"} if name == "loss_bc" else {}))
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
     ax.set_yscale("log")
@@ -47,8 +49,8 @@ def plot_history(history: list[dict], path: Path) -> None:
         ax2.plot(*zip(*evals), "o-", label="closed-loop success", color="tab:green")
         ax2.set_ylabel("success rate")
         ax2.set_ylim(-0.02, 1.02)
-    if effect or entries:
-        ax.set_ylabel("loss; input effects")
+    if effect or entries or len(names) > 1:
+        ax.set_ylabel("loss; input effects" if effect or entries else "loss")
         ax.legend(loc="lower left", fontsize=8)
     ax.set_title("behaviour cloning")
     fig.tight_layout()

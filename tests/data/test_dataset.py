@@ -40,6 +40,21 @@ def cache(smoke_cache):
     return smoke_cache
 
 
+class TestCommittedSmokeCache:
+    @pytest.mark.slow  # ~45 s: the four expert demos built and rendered again
+    def test_a_fresh_build_makes_the_committed_cache(self, tmp_path):
+        """tests/fixtures/demos holds the smoke cache the fast tier trains on; it must be what crl builds today."""
+        from tests.conftest import FIXTURE_DEMOS
+
+        fresh = build_demo_dataset(DemoDatasetSpec(**SMOKE_DEMOS), tmp_path)
+        committed = FIXTURE_DEMOS / fresh.name
+        assert committed.is_dir(), f"the committed smoke cache is named {sorted(p.name for p in FIXTURE_DEMOS.iterdir())}, a build {fresh.name}"
+        a, b = (load_demo_dataset(path, chunk_size=8) for path in (fresh, committed))
+        assert a.seeds == b.seeds and a.instructions == b.instructions
+        for key in a.data.keys(True, True):
+            assert torch.equal(a.data[key], b.data[key]), key
+
+
 class TestBuildDemoDataset:
     def test_requested_number_of_successful_demos(self, cache):
         meta = json.loads((cache / META_FILE).read_text())
@@ -74,6 +89,7 @@ class TestBuildDemoDataset:
             checked_end |= bool(expected_pad.any())
         assert checked_end, "no frame near an episode end was checked"
 
+    @pytest.mark.slow  # 30-80 s: simulator replays or another build
     def test_demo_frames_are_what_the_env_shows(self, cache):
         """Frames rendered from recorded states equal the live env's at the demo's seed (same camera and view)."""
         from crl.envs import ManiSkillEnv
@@ -141,6 +157,7 @@ class TestBuildDemoDataset:
         with pytest.raises(ValueError, match="num_demos=0"):
             load_demo_dataset(cache, chunk_size=8, num_demos=0)
 
+    @pytest.mark.slow  # 30-80 s: simulator replays or another build
     def test_another_rendering_reuses_the_recorded_trajectories(self, cache, tmp_path, capsys):
         """Another image size or frame stride of the same demos renders the recorded states: the expert
         (or planner) does not run again, and the rows are those demos at the new settings."""
@@ -171,6 +188,7 @@ class TestBuildDemoDataset:
         with h5py.File(built / TRAJECTORIES) as new, h5py.File(cache / TRAJECTORIES) as source:
             assert all(torch.equal(torch.as_tensor(new[k]["actions"][:]), torch.as_tensor(source[k]["actions"][:])) for k in new)
 
+    @pytest.mark.slow  # 30-80 s: simulator replays or another build
     def test_a_robot_that_starts_elsewhere_never_renders_recorded_demos(self, cache, tmp_path):
         """``panda_wristcam`` moves as ``panda`` (one kinematic chain, a camera more), so its specs find ``panda``'s
         recorded trajectories; but ManiSkill's table scenes reset it with the hand turned 90 degrees, so PickCube's
@@ -260,6 +278,7 @@ class TestExpertDemos:
             assert len(f) >= 4 and all(bool(f[k]["success"][-1]) and not f[k]["success"][:-1].any() for k in f)
             assert f["traj_0"]["actions"].shape[-1] == 4
 
+    @pytest.mark.slow  # 30-80 s: simulator replays or another build
     def test_recorded_actions_replayed_in_the_crl_env_succeed(self, cache):
         from crl.envs import ManiSkillEnv
 
@@ -450,6 +469,7 @@ class TestBadInput:
             DemoDatasetSpec(task="PickCube", num_demos=1, image_size=64, demo_path=str(h5))
         assert sorted(p.name for p in tmp_path.iterdir()) == ["demos.h5", "demos.json"]  # nothing written
 
+    @pytest.mark.slow  # 30-80 s: simulator replays or another build
     def test_a_failed_build_leaves_nothing(self, cache, tmp_path, monkeypatch):
         import crl.data.dataset as dataset
 
@@ -463,6 +483,7 @@ class TestBadInput:
             build_demo_dataset(spec, tmp_path)
         assert list(tmp_path.iterdir()) == []
 
+    @pytest.mark.slow  # 30-80 s: simulator replays or another build
     def test_another_robots_recording_that_starts_elsewhere_is_refused_and_leaves_nothing(self, cache, tmp_path):
         """A user's file recorded by ``panda`` asked for ``panda_wristcam`` on a table scene: the start check that guards
         cache reuse guards it too (the demos would start with the hand turned 90 degrees from where evaluation does)."""

@@ -11,8 +11,8 @@ from crl.envs.tasks import PEG_HOLE_VIEW, PEG_INSERTION_VIEW
 from crl.envs.vulkan import configure_vulkan
 
 IMAGE = 32  # small frames keep the suite fast; the renderer's cost barely depends on size
-SLOW_SPEC_CHECKS = {"PegInsertionSide", "PickRedCube", "PickGreenCube", "PickYellowCube", "StackBlueOnGreen",
-                    "StackCube", "TwoRobotStackCube"}
+#: every task but PickCube: 13-16 s a check (the same wrapper; tests/envs/test_color_cubes.py builds every colour scene)
+SLOW_SPEC_CHECKS = set(TASKS) - {"PickCube"}
 
 
 @pytest.fixture(scope="module")
@@ -44,9 +44,6 @@ def motion_planned_actions(seed: int) -> list[torch.Tensor]:
 
 
 class TestManiSkillEnv:
-    # in the slow tier: PegInsertionSide (two cameras, wrist-camera arm: 26 s), the colour tasks beyond one
-    # per family (tests/envs/test_color_cubes.py checks every one's scene), StackCube (StackRedOnYellow, its
-    # subclass, stays fast) and TwoRobotStackCube (TwoRobotPickCube stays fast: the same two-arm layout)
     @pytest.mark.parametrize("task", [pytest.param(t, marks=pytest.mark.slow) if t in SLOW_SPEC_CHECKS else t for t in sorted(TASKS)])
     def test_check_env_specs_rgb(self, task):
         env = ManiSkillEnv(task, image_size=IMAGE)

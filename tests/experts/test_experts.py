@@ -25,7 +25,7 @@ def run_expert(env, expert, seed, random_steps=0, generator=None):
     return False, env.task.max_episode_steps
 
 
-@pytest.fixture(scope="module", params=TASKS)
+@pytest.fixture(scope="module", params=[pytest.param(t, marks=pytest.mark.slow) if t == "PegInsertionSide" else t for t in TASKS])  # Peg: 20-30 s a case
 def task_env(request):
     env = ManiSkillEnv(request.param, obs_mode="state")
     yield request.param, env
@@ -87,6 +87,7 @@ class TestPandaExperts:
 
 
 class TestExpertLabeller:
+    @pytest.mark.slow  # 20-40 s of expert episodes in the simulator
     def test_label_is_what_the_expert_then_does_in_the_live_env(self):
         """A chunk computed on the state-only copy equals the expert's next actions in the (rendering) env itself
         (seed 1,000,000 grasps at step 17 and succeeds at ~27)."""
@@ -132,6 +133,7 @@ class TestExpertLabeller:
         chunk = label[keys.ACTION_CHUNK_KEY]
         assert torch.equal(chunk[3:], chunk[2:3].expand(5, -1))  # pads repeat the last action
 
+    @pytest.mark.slow  # 20-40 s of expert episodes in the simulator
     def test_peg_labels_rebuild_the_episodes_peg_and_box_and_take_the_arms_target(self):
         """PegInsertionSide builds a new peg and box at every reset: the copy builds the live episode's own
         (from its seed) and takes the arm controller's last target (the expert corrects the hand's sag under

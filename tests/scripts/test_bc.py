@@ -21,6 +21,7 @@ def bc(*overrides, timeout=600):
 
 
 class TestBCScript:
+    @pytest.mark.slow  # ~2 minutes: the script end to end twice; the loop's numbers are tests/test_golden.py's, in the fast tier
     def test_smoke_run_writes_a_loadable_checkpoint_and_resumes(self, smoke_cache, demo_root, tmp_path):
         run = tmp_path / "run"
         result = bc("env=PickCube", "+experiment=smoke", f"data.dir={demo_root}", f"checkpoint_dir={run}")  # wandb, offline
@@ -137,6 +138,7 @@ class TestBCScript:
         assert results["eval_seeds"][0] == 1_000_000
         assert sorted(results["instruction_sets"]["heldout"]["tasks"]) == sorted(tasks)
 
+    @pytest.mark.slow  # a subprocess; TestCheckConfig refuses a subset in process
     def test_a_task_subset_of_a_suite_is_checked_before_any_work(self, tmp_path):
         result = bc("env=ColorSuite", "env.tasks=[PickBlueCube,PickCube]", "+experiment=smoke", f"checkpoint_dir={tmp_path}",
                     f"data.dir={tmp_path / 'data'}", timeout=120)
@@ -162,7 +164,14 @@ class TestBCScript:
         result = bc("+experiment=smoke", f"checkpoint_dir={tmp_path}", f"data.dir={tmp_path / 'data'}", timeout=120)
         assert result.returncode != 0 and "last is a file, where the run keeps its last checkpoint" in result.stderr
         assert (tmp_path / "last").read_text() == "not a checkpoint" and not (tmp_path / "data").exists()
-        assert sorted(p.name for p in tmp_path.iterdir()) == ["hydra", "last"]
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["last"]  # refused before Hydra wrote its run directory
+
+    def test_a_refused_value_writes_nothing(self, tmp_path):
+        """Every check runs in the Hydra callback, before Hydra makes ``checkpoint_dir/hydra/``."""
+        run = tmp_path / "run"
+        result = bc("+experiment=smoke", "compressor.w=3", f"checkpoint_dir={run}", f"data.dir={tmp_path / 'data'}", timeout=120)
+        assert result.returncode != 0 and "compressor.w=3: the window size must divide the patch grid 8x8" in result.stderr
+        assert "Traceback" not in result.stderr and not run.exists() and not (tmp_path / "data").exists()
 
 
 def compose_bc(*overrides, name="bc", hydra_config=False):

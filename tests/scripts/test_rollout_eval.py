@@ -39,6 +39,7 @@ def load_script():
 
 
 class TestRolloutEval:
+    @pytest.mark.slow  # ~35 s: the script's evaluation and media end to end
     def test_two_episodes_end_to_end_from_a_run_directory(self, checkpoint, tmp_path):
         out = tmp_path / "results.json"
         run_dir = checkpoint.parents[1]  # what bc.py prints and documents; its last policy is evaluated
@@ -59,6 +60,7 @@ class TestRolloutEval:
         assert f"{run_dir} is a run directory: using its last policy" in result.stdout
         assert report["checkpoint"] == str(checkpoint)
 
+    @pytest.mark.slow  # ~35 s: the script's evaluation and media end to end
     def test_no_videos_and_no_maps_write_the_json_alone(self, checkpoint, tmp_path):
         result = rollout_eval(f"checkpoint={checkpoint}", "env=PickCube", "episodes=1", f"output={tmp_path / 'r.json'}", "videos=0",
                               "attention_steps=[]", "env.max_episode_steps=5")

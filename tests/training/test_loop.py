@@ -182,7 +182,7 @@ class TestBehaviourCloningLoop:
         trainer = make_trainer(smoke_cache, tmp_path, batch_size=64, first_steps_share=0.95, first_steps=1, first_steps_until=2)
         early = []
         for _ in range(4):
-            loss_of(trainer)
+            trainer.run(until=trainer.step + 1)  # the curriculum is a callback of the loop
             early.append(float((trainer.sampler.sample()["step"] < 1).float().mean()))
         uniform = float((trainer.dataset.data["step"] < 1).float().mean())
         assert early[0] > 0.8 and max(early[2:]) < uniform + 0.2 < 0.8, (early, uniform)
