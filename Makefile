@@ -7,6 +7,9 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.crl-installed
 VULKAN_STAMP := .vulkan/.checked
 PYTEST_ARGS ?=
+# the fast tier in two pytest-xdist workers (one per core, one torch thread each: tests/conftest.py), 3.5 min on
+# 2 cores against 6.7 in one process (2026-12-25); PYTEST_WORKERS=0 runs it in one process
+PYTEST_WORKERS ?= 2
 
 .PHONY: setup text-mpnet bc test test-all bench clean-setup
 
@@ -44,7 +47,7 @@ bc: setup
 	$(PY) scripts/bc.py env=PickCube $(ARGS)
 
 test: setup
-	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+	$(PY) -m pytest -m "not slow" -n $(PYTEST_WORKERS) $(PYTEST_ARGS)
 
 test-all: setup
 	$(PY) -m pytest $(PYTEST_ARGS)

@@ -10,6 +10,11 @@ warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
 
 import pytest
 
+if os.environ.get("PYTEST_XDIST_WORKER"):  # pytest -n 2: one torch thread per worker, so two workers share the two cores
+    import torch
+
+    torch.set_num_threads(1)
+
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 

@@ -403,6 +403,7 @@ class TestSuiteCorrection:
         assert shares == [84] * 4 + [82] * 2 and sum(shares) == 500
         CorrectionConfig(frames_per_round=1000).check_processes(1, "ddp", get_suite("ColorSuite"))  # no longer refused
 
+    @pytest.mark.slow  # ~90 s: two colour tasks' demos built first
     def test_refusals(self, suite_dataset, tmp_path):
         policy = smoke_policy(suite_dataset)
         with pytest.raises(ValueError, match=r"frames_per_round=1 gives some of the 2 tasks no frames: expected at least 2"):

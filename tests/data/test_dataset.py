@@ -350,6 +350,7 @@ class TestExpertNoise:
 class TestExpertDetour:
     """``data.expert_detour``: the first k steps reach toward a cube the task does not name; the file records the expert's action."""
 
+    @pytest.mark.slow  # expert episodes in the simulator
     def test_the_arm_heads_for_another_cube_then_the_expert_recovers(self):
         from crl.data.demos import execution_detour
         from crl.experts import make_expert

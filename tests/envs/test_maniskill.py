@@ -234,6 +234,7 @@ class TestCameraViews:
             assert torch.allclose(td[keys.STATE_KEY][-3:], goal)
         assert sizes["crl"] > 3 * max(sizes["maniskill"], 1), sizes
 
+    @pytest.mark.slow  # a scene built and rendered twice
     def test_a_camera_the_scene_lacks_is_added_static_in_the_tasks_own_scene(self):
         """PegInsertionSide's ``hole_camera`` (``TaskSpec.added_cameras``): rendered where ``cameras`` names it, aimed at
         the box (the box's colour covers several times more of its frame than of the base camera's), while the scene,

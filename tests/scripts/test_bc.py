@@ -159,6 +159,7 @@ class TestBCScript:
         assert result.returncode == 1 and f"{tmp_path}/afile is a file; expected a directory there" in result.stderr
         assert "Traceback" not in result.stderr and sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
 
+    @pytest.mark.slow  # a subprocess; check_config refuses it in process (TestCheckConfig)
     def test_a_file_where_the_last_checkpoint_goes(self, tmp_path):
         (tmp_path / "last").write_text("not a checkpoint")
         result = bc("+experiment=smoke", f"checkpoint_dir={tmp_path}", f"data.dir={tmp_path / 'data'}", timeout=120)
@@ -216,6 +217,14 @@ class TestColorpickExperiment:
 class TestCheckConfig:
     """``check_config``, which scripts/bc.py runs before any demo is planned (the subprocess cases above
     show that it does): each bad value is refused with the key, the value and what was expected."""
+
+    def test_a_file_where_the_last_checkpoint_goes_is_refused(self, tmp_path):
+        from crl.pipeline import check_config
+
+        (tmp_path / "last").write_text("not a checkpoint")
+        with pytest.raises(NotADirectoryError, match="last is a file, where the run keeps its last checkpoint"):
+            check_config(compose_bc("+experiment=smoke", f"checkpoint_dir={tmp_path}", f"data.dir={tmp_path / 'data'}"))
+        assert (tmp_path / "last").read_text() == "not a checkpoint"
 
     @pytest.mark.parametrize(
         "override,message",

@@ -79,6 +79,7 @@ class TestRolloutEval:
             script.main(cfg)
         assert not list(tmp_path.iterdir())
 
+    @pytest.mark.slow  # a subprocess for one refusal
     def test_missing_checkpoint(self, tmp_path):
         result = rollout_eval(f"checkpoint={tmp_path}/nope", "episodes=1")
         assert result.returncode != 0 and f"{tmp_path}/nope holds no policy: expected a policy directory" in result.stderr
