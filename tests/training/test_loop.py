@@ -18,7 +18,7 @@ from crl.training import (Callback, Collection, CurriculumConfig, InstructionChe
 CURRICULUM = set(CurriculumConfig.__dataclass_fields__)
 
 
-def make_trainer(cache, run_dir, *, compressor=None, task="PickCube", device="cpu", instructions=None, **cfg):
+def make_trainer(cache, run_dir, *, compressor=None, task="PickCube", tasks=None, device="cpu", instructions=None, **cfg):
     """A behaviour-cloning loop on the smoke demos (no in-training evaluation); ``instructions``: the demos given these
     in turn (a multi-instruction dataset); curriculum.* fields go to its CurriculumConfig, the rest to TrainConfig."""
     torch.manual_seed(0)
@@ -31,7 +31,8 @@ def make_trainer(cache, run_dir, *, compressor=None, task="PickCube", device="cp
     defaults = dict(steps=40, batch_size=8, warmup_steps=5, eval_every=10_000, checkpoint_every=10_000, log_every=10)
     curriculum = CurriculumConfig(**{k: v for k, v in cfg.items() if k in CURRICULUM})
     train = TrainConfig(**{**defaults, **{k: v for k, v in cfg.items() if k not in CURRICULUM}})
-    trainer = behaviour_cloning_trainer(policy, dataset, train, run_dir=run_dir, task=task, device=device, curriculum=curriculum)
+    trainer = behaviour_cloning_trainer(policy, dataset, train, run_dir=run_dir, task=task, tasks=tasks, device=device,
+                                        curriculum=curriculum)
     trainer.dataset = dataset  # for the tests' convenience: the rows it trains on
     return trainer
 
@@ -249,6 +250,10 @@ class TestBehaviourCloningLoop:
             make_trainer(smoke_cache, tmp_path, compressor={"k": 8}).maybe_resume()
         with pytest.raises(ValueError, match="is a checkpoint of task PickCube, not StackCube"):
             make_trainer(smoke_cache, tmp_path, task="StackCube").maybe_resume()
+        suite = tmp_path / "suite"  # a suite's run resumed with other tasks of it (env.tasks)
+        make_trainer(smoke_cache, suite, task="ColorSuite", tasks=["PickRedCube", "PickBlueCube"]).save_checkpoint()
+        with pytest.raises(ValueError, match=r"was trained on ColorSuite's tasks \['PickRedCube', 'PickBlueCube'\], not \['PickRedCube'\]"):
+            make_trainer(smoke_cache, suite, task="ColorSuite", tasks=["PickRedCube"]).maybe_resume()
 
     def test_resume_uses_the_checkpoints_tokenizer(self, smoke_cache, tmp_path):
         """The vocabulary the weights were trained with comes back with them, whatever the default is today."""
