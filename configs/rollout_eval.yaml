@@ -7,7 +7,7 @@ checkpoint: null        # a policy directory (save_pretrained) or a run director
 runs_dir: runs
 episodes: 100
 seed: 1000000
-replan_interval: null   # steps of each chunk executed before re-planning; null: the task's (TaskSpec.replan_interval; most: the whole chunk)
+replan_interval: null   # steps of each chunk executed before re-planning; null: the checkpoint's (its run's), else the task's (most: the whole chunk)
 full_episodes: true     # ManiSkill's protocol: run to the limit, report success once and at the end
 output: results.json
 videos: 2               # episodes saved as captioned videos: the human-view camera beside the policy's view

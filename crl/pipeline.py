@@ -381,7 +381,7 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path, dist: Distributed | None =
     policy = policy_from_config(
         cfg.model, cfg.compressor, action_dim=dataset.data[keys.ACTION_CHUNK_KEY].shape[-1],
         proprio_dim=dataset.data[keys.STATE_KEY].shape[-1], cameras=list(spec.cameras), camera_views=spec.camera_views,
-        proprio=dataset.meta.get("proprio"),
+        proprio=dataset.meta.get("proprio"), replan_interval=train_cfg.replan_interval,  # travels with the checkpoint
     )
     logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project) if dist.is_main else None
     env_kwargs = eval_env_kwargs(spec)

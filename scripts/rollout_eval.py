@@ -67,8 +67,10 @@ def main(cfg: DictConfig) -> None:
         env.close()
         raise ValueError(f"checkpoint {checkpoint} predicts {policy.config.action_dim}-D actions; "
                          f"env {tasks[0]} takes {env.action_spec.shape[-1]}-D actions")
-    replan = RunSpec.resolve(cfg.env.id, tasks=cfg.env.get("tasks"), replan_interval=cfg.replan_interval,
-                             chunk_size=policy.config.chunk_size).replan_interval  # null: the task's (TaskSpec.replan_interval)
+    # null: the checkpoint's (what its run executed), else the task's (TaskSpec.replan_interval)
+    given = cfg.replan_interval if cfg.replan_interval is not None else policy.config.replan_interval
+    replan = RunSpec.resolve(cfg.env.id, tasks=cfg.env.get("tasks"), replan_interval=given,
+                             chunk_size=policy.config.chunk_size).replan_interval
     common = dict(episodes=cfg.episodes, seed=cfg.seed, replan_interval=replan,
                   stop_on_success=not cfg.full_episodes, record=max(cfg.videos, 1))
     if cfg.env.get("instruction") is not None and (is_suite(cfg.env.id) or cfg.instructions != "train"):

@@ -40,3 +40,17 @@ class TestRunSpec:
             RunSpec.resolve("PickCube", tasks=["PickCube"])
         with pytest.raises(ValueError, match="unknown task setting"):
             get_task("PickCube").with_overrides(fov=1.0)
+
+
+class TestTheResolvedIntervalTravelsWithTheCheckpoint:
+    def test_saved_and_loaded_and_never_a_reason_to_refuse_a_resume(self, tmp_path):
+        from crl.modules import CompressorVLAPolicy
+        from crl.modules.factory import load_config_group, policy_from_config
+
+        policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=8,
+                                    proprio_dim=4, replan_interval=RunSpec.resolve("TwoRobotStackCube", chunk_size=8).replan_interval)
+        loaded = CompressorVLAPolicy.from_pretrained(policy.save_pretrained(tmp_path / "policy"))
+        assert loaded.config.replan_interval == 4
+        other = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=8,
+                                   proprio_dim=4)
+        assert other.config.replan_interval is None and loaded.config.differences(other.config) == []

@@ -561,7 +561,7 @@ def _as_flag(value) -> torch.Tensor:
 
 
 def env_from_config(cfg) -> EnvBase:
-    """Build the env an ``env`` config group describes (``configs/env/<Name>.yaml``).
+    """Build the env an ``env`` config group describes (``env=<Name>``: ``configs/env/task.yaml`` with its id, :mod:`crl.envs.configs`).
 
     ``id`` names the task, ``num_envs`` the processes; every other non-null field is a
     :class:`ManiSkillEnv` argument.

@@ -1,4 +1,4 @@
-"""The task registry: short names (used by ``configs/env/<Name>.yaml``) -> ManiSkill settings.
+"""The task registry: short names (``env=<Name>``, one Hydra option each: :mod:`crl.envs.configs`) -> ManiSkill settings.
 
 Each task carries what a VLA needs and ManiSkill does not say: a natural-language instruction, the
 control mode the policy predicts in, an episode limit long enough for a motion-planned demo to

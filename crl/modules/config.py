@@ -163,6 +163,9 @@ class PolicyConfig:
             so evaluation renders what training saw; None: the task's registered views.
         proprio: the state entries it reads (``crl.envs.tasks.TaskSpec.proprio``), so evaluation
             builds the same state vector; None: the task's registered entries.
+        replan_interval: the steps of each chunk its run executed before re-planning (the run's
+            :class:`~crl.run_spec.RunSpec`), so evaluating the checkpoint runs chunks as training's
+            evaluations did; None: whole chunks (or, in a checkpoint saved before it was recorded, the task's).
     """
 
     action_dim: int = 4
@@ -178,6 +181,7 @@ class PolicyConfig:
     head_hidden: int | None = None
     camera_views: dict | None = None
     proprio: list[str] | None = None
+    replan_interval: int | None = None
 
     def __post_init__(self):
         if isinstance(self.vision, dict):
@@ -208,9 +212,10 @@ class PolicyConfig:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
-    #: where the weights came from, not what the network is: a saved policy reloads without them
+    #: where the weights came from and how its run executed them, not what the network is: a saved policy
+    #: reloads without them, and a resume does not compare them
     PROVENANCE = (("llm", "pretrained"), ("llm", "tokenizer"), ("vision", "pretrained"),
-                  ("text_encoder", "pretrained"), ("text_encoder", "tokenizer"))
+                  ("text_encoder", "pretrained"), ("text_encoder", "tokenizer"), ("replan_interval",))
 
     def differences(self, other: PolicyConfig) -> list[str]:
         """The settings in which two policies' networks differ, as ``"llm.hidden_size: 128 != 256"``

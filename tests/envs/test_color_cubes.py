@@ -125,13 +125,15 @@ class TestExperts:
 
 
 def test_every_task_and_suite_has_its_env_config():
-    """`env=<Name>` needs configs/env/<Name>.yaml: every registered task and suite has one, naming itself."""
+    """`env=<Name>` composes for every registered task and suite, naming itself, with the shared fields."""
     from pathlib import Path
 
+    from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    root = Path(__file__).resolve().parents[2] / "configs" / "env"
-    for name in [*TASKS, *SUITES]:
-        path = root / f"{name}.yaml"
-        assert path.is_file(), f"no {path}"
-        assert OmegaConf.load(path).id == name
+    root = Path(__file__).resolve().parents[2] / "configs"
+    shared = set(OmegaConf.load(root / "env" / "task.yaml"))
+    with initialize_config_dir(str(root), version_base="1.3"):
+        for name in [*TASKS, *SUITES]:
+            env = compose("bc", [f"env={name}"]).env
+            assert env.id == name and set(env) == shared, name
