@@ -8,7 +8,7 @@ STAMP := $(VENV)/.crl-installed
 VULKAN_STAMP := .vulkan/.checked
 PYTEST_ARGS ?=
 # the fast tier in two pytest-xdist workers (one per core, one torch thread each: tests/conftest.py), 3.5 min on
-# 2 cores against 6.7 in one process (2026-12-25); PYTEST_WORKERS=0 runs it in one process
+# 2 cores against 6.7 in one process (2026-12-25; docs/experiments/2026-12-25-one-loop-refactor.md); PYTEST_WORKERS=0 runs it in one process
 PYTEST_WORKERS ?= 2
 
 .PHONY: setup text-mpnet bc test test-all bench clean-setup
