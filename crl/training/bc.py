@@ -243,6 +243,9 @@ def behaviour_cloning_trainer(policy: CompressorVLAPolicy, dataset: DemoDataset,
         >>> trainer.maybe_resume(); summary = trainer.run()
     """
     curriculum = (curriculum or CurriculumConfig()).check(cfg.steps)
+    if curriculum.first_steps_until == FIRST_STEPS_UNTIL_WORDS and cfg.strategy == "fsdp" and dist is not None and dist.enabled:
+        raise ValueError(f"curriculum.first_steps_until={FIRST_STEPS_UNTIL_WORDS!r} waits for the logged instruction_effect, which "
+                         "train.strategy=fsdp does not measure (crl.training.diagnostics): give a step, or train.strategy=ddp")
     policy.model.set_normalization(**dataset.stats)
     policy.model.fit_instruction_standardisation(instruction_variants(dataset.instructions, augment))
     buffer = ReplayBuffer(storage=TensorStorage(dataset.data), batch_size=cfg.batch_size,

@@ -17,11 +17,11 @@ __all__ = ["Diagnostics", "module_grad_norms", "instruction_effect", "state_effe
 
 
 class Diagnostics(Callback):
-    """At the step of each log row: the gradient norm per module (``grad_norm.<module>``; not under
-    fsdp, where a shard's norm is not its module's), :func:`instruction_effect` (where the batch's rows
-    hold several instructions; the last measured value is kept until the next) and
-    :func:`state_effects` per proprio entry of ``state_columns`` (``state_effect.<entry>``), measured
-    on the batch just trained on, before the weights change.
+    """At the step of each log row: the gradient norm per module (``grad_norm.<module>``), :func:`instruction_effect`
+    (where the batch's rows hold several instructions; the last measured value is kept until the next) and
+    :func:`state_effects` per proprio entry of ``state_columns`` (``state_effect.<entry>``), measured on the batch
+    just trained on, before the weights change. None of them under fsdp (a shard's norm is not its module's; the
+    effects' forwards break the next checkpoint, see :meth:`after_backward`).
 
     Args:
         state_columns: proprio entry -> its columns of the state (the demo dataset's ``meta["state_columns"]``).
@@ -37,7 +37,10 @@ class Diagnostics(Callback):
         main = trainer.dist.is_main
         if main and not trainer.fsdp:
             trainer.row.update({f"grad_norm.{name}": value for name, value in module_grad_norms(trainer.policy.model).items()})
-        if main or trainer.fsdp:  # under fsdp every rank joins the forward's gathers
+        # not under fsdp: a no-grad forward between backward and the optimizer step leaves the root unit's
+        # action_queries gathering to a tensor without data (data_ptr 0; torch 2.13), which the next full-state
+        # checkpoint then fails to write (safetensors: "invalid shape, data type, or offset")
+        if main and not trainer.fsdp:
             effect = instruction_effect(trainer.policy, batch)
             self.instruction_effect = effect if effect is not None else self.instruction_effect
             if self.instruction_effect is not None:
