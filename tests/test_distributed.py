@@ -166,9 +166,12 @@ class TestDataParallel:
         assert job.returncode != 0  # torchrun tears the job down
         saved = torch.load(run / "last" / "trainer.pt", weights_only=True)["step"]
         assert 5 <= saved < 400
+        from crl.training.loop import checkpoint_fingerprint
+
+        fingerprint = checkpoint_fingerprint(run / "last")  # the weights and AdamW moments the restart must load
         again = torchrun(2, *args, f"train.steps={saved + 5}")
         assert again.returncode == 0, again.stderr[-3000:]
-        assert f"at step {saved}" in again.stdout and "rank 1 of 2" in again.stdout
+        assert f"at step {saved} ({fingerprint})" in again.stdout and "rank 1 of 2" in again.stdout
         results = json.loads((run / "results.json").read_text())
         assert results["steps"] == saved + 5 and results["processes"] == 2
         shutil.rmtree(run, ignore_errors=True)

@@ -25,6 +25,7 @@ evaluation: the full weights are gathered to rank 0).
 
 from __future__ import annotations
 
+import math
 import random
 import tempfile
 import time
@@ -42,7 +43,32 @@ from crl.modules.policy import CompressorVLAPolicy
 from crl.training.config import TrainConfig
 from crl.training.updater import Updater
 
-__all__ = ["Trainer", "Callback", "Collection"]
+__all__ = ["Trainer", "Callback", "Collection", "resume_fingerprint", "checkpoint_fingerprint"]
+
+
+def resume_fingerprint(model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> str:
+    """``"weights <sum>, moments <sum>"``: the float64 sums of every weight and buffer of ``model`` and of every
+    AdamW moment of ``optimizer``, as a resume prints them, so a test (or a person) can check that what was loaded
+    is what the checkpoint holds (:func:`checkpoint_fingerprint` reads the same from the files)."""
+    weights = math.fsum(float(t.double().sum()) for t in model.state_dict().values() if t.is_floating_point())
+    moments = math.fsum(float(v.double().sum()) for state in optimizer.state_dict()["state"].values()
+                        for k, v in state.items() if k in ("exp_avg", "exp_avg_sq"))
+    return f"weights {weights:.9e}, moments {moments:.9e}"  # fsum: the same figure whatever the order of the tensors
+
+
+def checkpoint_fingerprint(last: Path) -> str:
+    """:func:`resume_fingerprint` of a one-process or ddp checkpoint directory (``last/``), from its files."""
+    from safetensors.torch import load_file
+
+    from crl.checkpoint import TRAINER_STATE, load_trainer_state
+
+    state = load_trainer_state(Path(last) / TRAINER_STATE)
+    # the iterate training resumes from: trainer.pt's where policy/ publishes a moving average
+    tensors = state["iterate"] if "iterate" in state else load_file(str(Path(last) / "policy" / "model.safetensors"))
+    weights = math.fsum(float(t.double().sum()) for t in tensors.values() if t.is_floating_point())
+    moments = math.fsum(float(v.double().sum()) for s in state["optimizer"]["state"].values() for k, v in s.items()
+                        if k in ("exp_avg", "exp_avg_sq"))
+    return f"weights {weights:.9e}, moments {moments:.9e}"
 
 
 class Callback:
@@ -217,7 +243,8 @@ class Trainer:
         self.generator.set_state(state["rng"]["sampler"])
         for callback in self.callbacks:
             callback.on_resume(self)
-        print(f"[crl.train] resumed {self.last_checkpoint} at step {self.step}", flush=True)
+        fingerprint = "" if self.fsdp else f" ({resume_fingerprint(self.policy.model, self.optimizer)})"  # a shard's sums are not the run's
+        print(f"[crl.train] resumed {self.last_checkpoint} at step {self.step}{fingerprint}", flush=True)
         return True
 
     def evaluation_policy(self) -> CompressorVLAPolicy | None:

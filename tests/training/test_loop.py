@@ -383,6 +383,20 @@ class TestLoop:
             for key in ("exp_avg", "exp_avg_sq", "step"):
                 assert torch.equal(moments_a[index][key], moments_b[index][key]), (index, key)
 
+    def test_a_resume_prints_the_sums_of_what_it_loaded_which_are_the_checkpoints(self, smoke_cache, tmp_path, capsys):
+        from crl.training.loop import checkpoint_fingerprint, resume_fingerprint
+
+        first = make_trainer(smoke_cache, tmp_path)
+        for _ in range(2):
+            loss_of(first)
+        first.save_checkpoint()
+        expected = checkpoint_fingerprint(tmp_path / "last")
+        assert expected == resume_fingerprint(first.policy.model, first.optimizer)
+        assert make_trainer(smoke_cache, tmp_path).maybe_resume()
+        assert f"at step 2 ({expected})" in capsys.readouterr().out
+        loss_of(first)  # another step changes both sums
+        assert resume_fingerprint(first.policy.model, first.optimizer) != expected
+
     def test_a_last_checkpoint_without_its_trainer_state_is_refused(self, smoke_cache, tmp_path):
         trainer = make_trainer(smoke_cache, tmp_path)
         trainer.save_checkpoint()
