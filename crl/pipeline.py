@@ -179,11 +179,7 @@ def train_config(cfg: DictConfig) -> TrainConfig:
     """``train.*`` and ``optim.*`` as a :class:`TrainConfig`; ``train.steps: null`` and ``train.replan_interval:
     null`` take the run's (:class:`~crl.run_spec.RunSpec`: the task's, a suite's longest training)."""
     train = OmegaConf.to_container(cfg.train)
-    chunk = cfg.model.chunk_size
-    if train.get("replan_interval") is not None and not 1 <= train["replan_interval"] <= chunk:
-        raise ValueError(f"train.replan_interval={train['replan_interval']} must be in [1, model.chunk_size={chunk}] "
-                         "(steps of each chunk executed before re-planning), or null (the task's)")
-    run = RunSpec.from_config(cfg)
+    run = RunSpec.from_config(cfg)  # train.replan_interval checked against model.chunk_size there
     train["steps"], train["replan_interval"] = run.train_steps, run.replan_interval
     return TrainConfig(**train, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay,
                        batch_size=cfg.optim.batch_size, grad_clip=cfg.optim.grad_clip, backbone_lr=cfg.optim.get("backbone_lr"))

@@ -22,13 +22,14 @@ __all__ = ["RunSpec", "replan_interval_of"]
 TASK_OVERRIDES = ("control_mode", "cameras", "robot_uids", "camera_views", "proprio", "max_episode_steps")
 
 
-def replan_interval_of(tasks: Sequence[str], value: int | None = None, chunk_size: int | None = None) -> int | None:
-    """``value`` where given; else the tasks' ``TaskSpec.replan_interval`` where they all share one
-    shorter than ``chunk_size`` (a policy of shorter chunks than the recipe's runs them whole), or
-    ``None`` (whole chunks)."""
+def replan_interval_of(tasks: Sequence[str], value: int | None = None, chunk_size: int | None = None, *,
+                       key: str = "replan_interval") -> int | None:
+    """``value`` where given (checked against ``chunk_size``; ``key``: the setting it came from, for the
+    error); else the tasks' ``TaskSpec.replan_interval`` where they all share one shorter than ``chunk_size``
+    (a policy of shorter chunks than the recipe's runs them whole), or ``None`` (whole chunks)."""
     if value is not None:
         if chunk_size is not None and not 1 <= value <= chunk_size:
-            raise ValueError(f"replan_interval={value} must be in [1, model.chunk_size={chunk_size}] (steps of each chunk "
+            raise ValueError(f"{key}={value} must be in [1, model.chunk_size={chunk_size}] (steps of each chunk "
                              "executed before re-planning), or null (the task's)")
         return value
     found = {get_task(name).replan_interval for name in tasks}
@@ -77,16 +78,17 @@ class RunSpec:
 
     @classmethod
     def resolve(cls, name: str, *, tasks: Sequence[str] | None = None, env: Mapping | None = None, replan_interval: int | None = None,
-                chunk_size: int | None = None, demo_source: str | None = None, train_steps: int | None = None) -> RunSpec:
+                chunk_size: int | None = None, demo_source: str | None = None, train_steps: int | None = None,
+                replan_key: str = "replan_interval") -> RunSpec:
         """The spec of a run on ``name``: ``env`` holds the user's ``env.*`` (``None`` values keep the
         task's), the other arguments the user's ``train.replan_interval``, ``model.chunk_size``,
-        ``data.source`` and ``train.steps`` (``None``: the task's)."""
+        ``data.source`` and ``train.steps`` (``None``: the task's); ``replan_key`` names the re-plan setting in errors."""
         names = get_suite(name, tasks)  # an unknown name, or tasks of no suite, fails here naming the known ones
         given = {k: v for k, v in (env or {}).items() if k in TASK_OVERRIDES and v is not None}
         first = get_task(names[0]).with_overrides(**given)
         return cls(
             name=name, tasks=names, env_id=first.env_id, per_phrasing=is_suite(name) or len(first.instructions) > 1,
-            replan_interval=replan_interval_of(names, replan_interval, chunk_size),
+            replan_interval=replan_interval_of(names, replan_interval, chunk_size, key=replan_key),
             control_mode=first.control_mode, robot_uids=first.robot_uids, cameras=tuple(first.cameras),
             camera_views=dict(first.camera_views), proprio=tuple(first.proprio) if first.proprio is not None else None,
             max_episode_steps=first.max_episode_steps, demo_source=demo_source or first.demo_source,
@@ -103,7 +105,8 @@ class RunSpec:
         train = cfg.get("train") or {}
         data = cfg.get("data") or {}
         model = cfg.get("model") or {}
-        return cls.resolve(cfg.env.id, tasks=env.get("tasks"), env=env,
-                           replan_interval=replan_interval if replan_interval is not None else train.get("replan_interval"),
+        given, key = (replan_interval, "replan_interval") if replan_interval is not None else \
+            (train.get("replan_interval"), "train.replan_interval")
+        return cls.resolve(cfg.env.id, tasks=env.get("tasks"), env=env, replan_interval=given, replan_key=key,
                            chunk_size=chunk_size if chunk_size is not None else model.get("chunk_size"),
                            demo_source=data.get("source"), train_steps=train.get("steps"))

@@ -24,7 +24,8 @@ at most 6 of 255 on a recoloured pixel).
 Measured (README, "One policy, many instructions"): from the first step it does not teach the rule.
 With every row recoloured the policy never uses the instruction (the probe's loss the same under any
 instruction through 8,000 steps). Switched on after the plain rows have given the words a path into the
-chunk (``curriculum.recolour_from``, session 30: from step 1,500 of the grounding probe's 4,000), it does:
+chunk (``curriculum.recolour_from``: from step 1,500 of the grounding probe's 4,000,
+``benchmarks/results/grounding_probe-plateau.json``), it does:
 98% first-chunk top-1 on held-out scenes, against 38% for the plain rows alone.
 """
 

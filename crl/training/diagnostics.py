@@ -32,21 +32,19 @@ class Diagnostics(Callback):
         self.instruction_effect: float | None = None
 
     def after_backward(self, trainer, batch: TensorDictBase) -> None:
-        if (trainer.step + 1) % trainer.cfg.log_every:
+        # rank 0 measures; nothing under fsdp, where a shard's norm is not its module's and a no-grad forward between
+        # backward and the optimizer step leaves the root unit's action_queries gathering to a tensor without data
+        # (data_ptr 0; torch 2.13), which the next full-state checkpoint then fails to write (safetensors: "invalid
+        # shape, data type, or offset")
+        if (trainer.step + 1) % trainer.cfg.log_every or not trainer.dist.is_main or trainer.fsdp:
             return
-        main = trainer.dist.is_main
-        if main and not trainer.fsdp:
-            trainer.row.update({f"grad_norm.{name}": value for name, value in module_grad_norms(trainer.policy.model).items()})
-        # not under fsdp: a no-grad forward between backward and the optimizer step leaves the root unit's
-        # action_queries gathering to a tensor without data (data_ptr 0; torch 2.13), which the next full-state
-        # checkpoint then fails to write (safetensors: "invalid shape, data type, or offset")
-        if main and not trainer.fsdp:
-            effect = instruction_effect(trainer.policy, batch)
-            self.instruction_effect = effect if effect is not None else self.instruction_effect
-            if self.instruction_effect is not None:
-                trainer.row["instruction_effect"] = self.instruction_effect
-            trainer.row.update({f"state_effect.{name}": value
-                                for name, value in state_effects(trainer.policy, batch, self.state_columns).items()})
+        trainer.row.update({f"grad_norm.{name}": value for name, value in module_grad_norms(trainer.policy.model).items()})
+        effect = instruction_effect(trainer.policy, batch)
+        self.instruction_effect = effect if effect is not None else self.instruction_effect
+        if self.instruction_effect is not None:
+            trainer.row["instruction_effect"] = self.instruction_effect
+        trainer.row.update({f"state_effect.{name}": value
+                            for name, value in state_effects(trainer.policy, batch, self.state_columns).items()})
 
 
 def module_grad_norms(model: torch.nn.Module) -> dict[str, float]:

@@ -46,14 +46,21 @@ from crl.training.updater import Updater
 __all__ = ["Trainer", "Callback", "Collection", "resume_fingerprint", "checkpoint_fingerprint"]
 
 
-def resume_fingerprint(model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> str:
-    """``"weights <sum>, moments <sum>"``: the float64 sums of every weight and buffer of ``model`` and of every
-    AdamW moment of ``optimizer``, as a resume prints them, so a test (or a person) can check that what was loaded
-    is what the checkpoint holds (:func:`checkpoint_fingerprint` reads the same from the files)."""
-    weights = math.fsum(float(t.double().sum()) for t in model.state_dict().values() if t.is_floating_point())
-    moments = math.fsum(float(v.double().sum()) for state in optimizer.state_dict()["state"].values()
+def _fingerprint(weights, optimizer_state: dict) -> str:
+    """``"weights <sum>, moments <sum>"``: float64 sums of the floating-point ``weights`` and of the AdamW moments
+    of ``optimizer_state`` (an ``optimizer.state_dict()``), each with ``math.fsum``: the same figure whatever the
+    order of the tensors."""
+    total = math.fsum(float(t.double().sum()) for t in weights if t.is_floating_point())
+    moments = math.fsum(float(v.double().sum()) for state in optimizer_state["state"].values()
                         for k, v in state.items() if k in ("exp_avg", "exp_avg_sq"))
-    return f"weights {weights:.9e}, moments {moments:.9e}"  # fsum: the same figure whatever the order of the tensors
+    return f"weights {total:.9e}, moments {moments:.9e}"
+
+
+def resume_fingerprint(model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> str:
+    """The sums of every weight and buffer of ``model`` and of every AdamW moment of ``optimizer``, as a resume
+    prints them, so a test (or a person) can check that what was loaded is what the checkpoint holds
+    (:func:`checkpoint_fingerprint` reads the same from the files)."""
+    return _fingerprint(model.state_dict().values(), optimizer.state_dict())
 
 
 def checkpoint_fingerprint(last: Path) -> str:
@@ -64,11 +71,8 @@ def checkpoint_fingerprint(last: Path) -> str:
 
     state = load_trainer_state(Path(last) / TRAINER_STATE)
     # the iterate training resumes from: trainer.pt's where policy/ publishes a moving average
-    tensors = state["iterate"] if "iterate" in state else load_file(str(Path(last) / "policy" / "model.safetensors"))
-    weights = math.fsum(float(t.double().sum()) for t in tensors.values() if t.is_floating_point())
-    moments = math.fsum(float(v.double().sum()) for s in state["optimizer"]["state"].values() for k, v in s.items()
-                        if k in ("exp_avg", "exp_avg_sq"))
-    return f"weights {weights:.9e}, moments {moments:.9e}"
+    weights = state["iterate"] if "iterate" in state else load_file(str(Path(last) / "policy" / "model.safetensors"))
+    return _fingerprint(weights.values(), state["optimizer"])
 
 
 class Callback:
@@ -169,9 +173,9 @@ class Trainer:
             # broadcasts rank 0's weights at construction; all-reduces (averages) gradients in backward
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.step_losses = [DistributedDataParallel(loss, device_ids=ids) for loss in self.losses]
-        self.updater = Updater(policy.model, cfg)
-        if self.fsdp and self.updater.ema is not None:
+        if self.fsdp and cfg.ema_decay:  # before the average copies the sharded policy
             raise ValueError("train.ema_decay needs the whole policy in each process; under train.strategy=fsdp set train.ema_decay=0")
+        self.updater = Updater(policy.model, cfg)
         self.step = 0
         self.history: list[dict] = []
         self.row: dict = {}
