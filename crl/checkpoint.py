@@ -159,14 +159,15 @@ class Checkpointer:
         (e.g. ``{"task": ..., "tasks": ...}``; a key the checkpoint lacks passes), optimizer format,
         moving average (``ema_decay``: this run's, for the message) and parameter groups. Returns the saved ``trainer.pt`` state (``None``: nothing
         to resume). Call :meth:`recover` first."""
-        from crl.modules.vla import SHARDED_WEIGHTS_DIR, CompressorVLA
+        from crl.modules.vla import SHARDED_WEIGHTS_DIR
 
         if not self.exists():
             return None
         state = load_trainer_state(self.last / TRAINER_STATE)
         saved_format = state.get("optimizer_format", "indices")
+        # the model's own class reads it (a Compressor-VLA, or a phase's other learner: crl.finetune's residual agent);
         # a sharded checkpoint's weights are read into this run's shards below, never whole into each rank
-        loaded = CompressorVLA.from_pretrained(self.last / "policy", load_weights=saved_format != "sharded")
+        loaded = type(model).from_pretrained(self.last / "policy", load_weights=saved_format != "sharded")
         differences = model.config.differences(loaded.config)
         if differences:
             raise ValueError(f"{self.last} holds a different policy than this run builds ({'; '.join(differences)}): "
@@ -193,7 +194,7 @@ class Checkpointer:
         elif not self.fsdp:
             model.load_state_dict(loaded.state_dict())  # into this run's tensors, on its device
         # the vocabulary the weights were trained with, whatever the default tokenizer is today
-        for target in (model, *((ema.module,) if ema is not None else ())):
+        for target in (model, *((ema.module,) if ema is not None else ())) if hasattr(loaded, "tokenizer") else ():
             target.tokenizer, target.instructions = loaded.tokenizer, loaded.instructions
         if self.sharded:  # each rank reads the parts of its own shards, whatever the number of ranks that wrote them
             load_sharded(model, optimizer, self.last / "policy" / SHARDED_WEIGHTS_DIR, self.last / SHARDED_OPTIMIZER_DIR)

@@ -85,6 +85,11 @@ class CheckRunDirectory(Callback):
             script = config.hydra.job.name if "hydra" in config else None  # the entry point: bc or correct
             if script == "correct":
                 check_correct_config(config)
+            elif script == "finetune":
+                from crl.finetune.job import check_finetune_config
+
+                check_config(config, script="finetune.py")
+                check_finetune_config(config)
             elif script == "bc":
                 check_config(config, script="bc.py")
         except (OSError, ValueError, KeyError) as error:

@@ -22,3 +22,16 @@ correct:
   frames_per_round: 40
   steps_per_round: 10
   eval_episodes: 1
+# scripts/finetune.py at smoke size (100 env steps, 50 updates; the other scripts carry and ignore it)
+finetune:
+  env_steps: 100
+  frames_per_batch: 20
+  learning_starts: 20
+  critic_warmup: 10
+  batch_size: 16
+  hidden: 32
+  collectors: 1
+  eval_every: 50
+  eval_episodes: 1
+  checkpoint_every: 25
+  log_every: 5

@@ -174,8 +174,11 @@ class CompressorVLA(nn.Module):
         weights = {k: v.unflatten(0, (batch, cams)) for k, v in weights.items() if v is not None}
         return tokens.reshape(batch, cams * tokens.shape[1], -1), weights
 
-    def decode(self, visual_tokens: torch.Tensor, state: torch.Tensor | None, instructions: Sequence[str]) -> torch.Tensor:
-        """Visual tokens + proprio + instructions -> the normalised action chunk (B, chunk, A)."""
+    def decode(self, visual_tokens: torch.Tensor, state: torch.Tensor | None, instructions: Sequence[str], *,
+               return_hidden: bool = False):
+        """Visual tokens + proprio + instructions -> the normalised action chunk (B, chunk, A); with
+        ``return_hidden``, also the LLM's last hidden states at the action queries (B, chunk*A, D), what a
+        residual policy reads (:mod:`crl.finetune`) without another pass."""
         batch, device = visual_tokens.shape[0], visual_tokens.device
         embed = self.language_model.get_input_embeddings()
         ids, text_mask = self.instructions(instructions, device=device)
@@ -196,7 +199,9 @@ class CompressorVLA(nn.Module):
         mask = _parallel_decoding_mask(valid, actions.shape[1]).to(sequence.dtype)
         positions = (valid.cumsum(-1) - 1).clamp_min(0)
         hidden = self.language_model(inputs_embeds=sequence, attention_mask=mask, position_ids=positions).last_hidden_state
-        return self.action_head(hidden[:, -actions.shape[1] :])
+        queries = hidden[:, -actions.shape[1] :]
+        chunk = self.action_head(queries)
+        return (chunk, queries) if return_hidden else chunk
 
     def forward(self, images, state, instructions) -> torch.Tensor:
         tokens, _ = self.encode(images, instructions)

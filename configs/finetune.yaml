@@ -1,0 +1,44 @@
+# python scripts/finetune.py env=StackCube init=runs/bc/<run> [finetune.env_steps=N] [finetune.alpha=0.25]
+# A residual actor-critic (SAC) on top of the frozen BC policy: see crl/finetune. Every BC setting (env, model,
+# data, eval, logger) is configs/bc.yaml's; without init= the BC run is made first (scripts/bc.py's, in bc_dir).
+defaults:
+  - bc
+  - _self_
+
+init: null              # a BC or corrected run directory, or a policy directory; null: train one first (in bc_dir)
+bc_dir: runs/bc/${env.id}-${compressor.variant}-seed${seed}
+checkpoint_dir: runs/finetune/${env.id}-seed${seed}
+
+finetune:
+  algo: sac               # the residual's learner (TorchRL's SACLoss over a LayerNorm critic ensemble)
+  alpha: 0.25             # the residual's bound: a fraction of each action dimension's half-range
+  reward: sparse          # sparse: -1 per step until success, terminating there; dense: ManiSkill's normalized_dense - 1
+  critic_state: all       # simulator entries the critic reads (asymmetric): all, [] or actor / articulation names
+  env_steps: 50000        # env steps collected by the residual (the expert's demo episodes aside)
+  frames_per_batch: 200   # env steps per collection, over all collectors
+  utd: 0.5                # updates per env step
+  learning_starts: 1000   # env steps collected before the first update
+  critic_warmup: 1000     # updates of the critics alone before the actor and temperature move
+  batch_size: 256
+  lr: 3e-4
+  gamma: 0.97
+  n_step: 3               # n-step returns (TorchRL's MultiStep)
+  tau: 0.005              # target critics' soft-update rate
+  capacity: 200000        # online rows kept (features, not frames: ~1.5 KB each)
+  demo_episodes: 0        # episodes of the expert acting through the residual env (its action clipped to the bound)
+  demo_share: 0.5         # the share of every batch from those rows, where there are any
+  hidden: 256
+  layers: 2
+  critics: 2
+  init_std: 0.5           # the residual's pre-tanh standard deviation at step 0 (its mean starts at 0: the BC policy)
+  entropy_init: 0.05      # SAC's temperature at the start
+  collectors: 2           # simulator processes collecting (TorchRL MultiSyncCollector when > 1)
+  eval_every: 5000        # updates between evaluations on the validation seeds (from train.eval_seed)
+  eval_episodes: 20
+  checkpoint_every: 2500  # updates; each checkpoint holds the replay buffer: a killed run resumes with it
+  log_every: 50
+  seed: ${seed}
+
+hydra:
+  run:
+    dir: ${checkpoint_dir}/hydra

@@ -1,0 +1,395 @@
+"""Residual RL fine-tuning as a phase of the training loop: collect, store features, update the actor-critic.
+
+:func:`residual_trainer` composes a :class:`~crl.training.Trainer` from
+
+- the :class:`~crl.finetune.ResidualPolicy` it trains and publishes (actor + critics + entropy
+  coefficient in one :class:`~crl.finetune.ResidualAgent`), and its loss, TorchRL's ``SACLoss`` behind
+  :class:`CriticWarmup` (the actor and temperature wait ``critic_warmup`` updates while the critics learn
+  the base policy's values);
+- :class:`ResidualReplay`: online rows in a TorchRL buffer (features, not frames: a row is ~1.5 KB) and,
+  optionally, rows of the expert acting through the same env (``demo_episodes``), a fixed share of every
+  batch (``demo_share``, RLPD's 50/50 by default where there are demos);
+- :class:`ResidualCollection`: a TorchRL collector (``MultiSyncCollector`` over ``collectors`` simulator
+  processes) with the stochastic actor, TorchRL's ``MultiStep`` for n-step returns, the rates logged;
+- callbacks: the target critics' soft update (TorchRL's ``SoftUpdate``), evaluation of the deterministic
+  actor on held-out seeds, and checkpoints holding the buffer and the env steps reached, so that a killed
+  run resumes with what it had collected.
+
+``updates per env step`` is ``utd``: the loop collects ``frames_per_batch`` steps before every
+``frames_per_batch * utd`` updates.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import InteractionType, TensorDictModuleBase, set_interaction_type
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer
+from torchrl.data.postprocs import MultiStep
+from torchrl.objectives import SoftUpdate
+from torchrl.weight_update import SharedMemWeightSyncScheme
+from tqdm import tqdm
+
+from crl import keys
+from crl.finetune.agent import BASE_ACTION_KEY, OBSERVATION_KEY, PRIVILEGED_KEY, ResidualAgent, ResidualConfig, ResidualPolicy
+from crl.finetune.env import REWARDS, residual_env_factory
+from crl.training import Callback, Collection, TrainConfig, Trainer
+from crl.training.bc import Checkpoints
+
+__all__ = ["FinetuneConfig", "ResidualReplay", "ResidualCollection", "CriticWarmup", "TargetUpdate", "ResidualEvaluation",
+           "ExpertResidual", "residual_trainer", "evaluate_residual", "ALGOS", "ROW_KEYS"]
+
+ALGOS = ("sac",)
+BUFFER_DIR, STATE_FILE = "replay", "finetune.json"
+#: what a replay row keeps: the actor's and critic's inputs now and n steps on, the residual taken, the n-step reward
+ROW_KEYS = [OBSERVATION_KEY, PRIVILEGED_KEY, keys.ACTION_KEY, ("next", *OBSERVATION_KEY), ("next", *PRIVILEGED_KEY),
+            ("next", keys.REWARD_KEY), ("next", keys.DONE_KEY), ("next", keys.TERMINATED_KEY), "steps_to_next_obs"]
+
+
+@dataclass
+class FinetuneConfig:
+    """``finetune.*`` in ``configs/finetune.yaml``."""
+
+    algo: str = "sac"
+    alpha: float = 0.25  # the residual's bound, a fraction of each action dimension's half-range
+    reward: str = "sparse"  # sparse: -1 per step until success (terminates there); dense: ManiSkill's normalized_dense - 1
+    critic_state: object = "all"  # the simulator entries the critic reads: all, [] (none) or actor / articulation names
+    env_steps: int = 50_000  # env steps collected (demo episodes aside)
+    frames_per_batch: int = 200  # env steps per collection, over all collectors
+    utd: float = 0.5  # updates per env step
+    learning_starts: int = 1_000  # env steps collected before the first update
+    critic_warmup: int = 1_000  # updates of the critics alone before the actor and temperature move
+    batch_size: int = 256
+    lr: float = 3e-4
+    gamma: float = 0.97
+    n_step: int = 3
+    tau: float = 0.005  # the target critics' soft-update rate
+    capacity: int = 200_000
+    demo_episodes: int = 0  # episodes of the expert acting through the residual env (its action projected into the bound)
+    demo_share: float = 0.5  # the share of every batch from those rows, where there are any
+    hidden: int = 256
+    layers: int = 2
+    critics: int = 2
+    init_std: float = 0.5
+    entropy_init: float = 0.05
+    collectors: int = 2
+    eval_every: int = 5_000  # updates between evaluations on the validation seeds
+    eval_episodes: int = 20
+    checkpoint_every: int = 2_500  # updates
+    log_every: int = 50
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.algo not in ALGOS:
+            raise ValueError(f"finetune.algo={self.algo!r}; expected one of {list(ALGOS)} (a chunk-level PPO is not built yet)")
+        if not self.alpha > 0:
+            raise ValueError(f"finetune.alpha={self.alpha} must be > 0: the residual's bound (a fraction of each action's half-range)")
+        if self.reward not in REWARDS:
+            raise ValueError(f"finetune.reward={self.reward!r}; expected one of {list(REWARDS)}")
+        for name in ("env_steps", "frames_per_batch", "batch_size", "n_step", "capacity", "collectors", "eval_every",
+                     "checkpoint_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"finetune.{name}={getattr(self, name)} must be >= 1")
+        if self.frames_per_batch % self.collectors:
+            raise ValueError(f"finetune.frames_per_batch={self.frames_per_batch} must be divisible by finetune.collectors={self.collectors}")
+        if not self.utd > 0 or self.frames_per_batch * self.utd < 1 or (self.frames_per_batch * self.utd) % 1:
+            raise ValueError(f"finetune.utd={self.utd}: frames_per_batch x utd = {self.frames_per_batch * self.utd} must be a whole "
+                             "number >= 1 (the updates between two collections)")
+        if self.learning_starts < 0 or self.critic_warmup < 0 or self.demo_episodes < 0 or self.eval_episodes < 0:
+            raise ValueError("finetune.learning_starts, critic_warmup, demo_episodes and eval_episodes must be >= 0")
+        if not 0.0 <= self.demo_share < 1.0:
+            raise ValueError(f"finetune.demo_share={self.demo_share} must be in [0, 1)")
+        if not 0.0 < self.tau <= 1.0 or not 0.0 < self.gamma < 1.0 or not self.lr > 0:
+            raise ValueError(f"finetune.tau={self.tau} must be in (0, 1], gamma={self.gamma} in (0, 1), lr={self.lr} > 0")
+
+    @property
+    def updates(self) -> int:
+        return int(self.env_steps * self.utd)
+
+    @property
+    def updates_per_collection(self) -> int:
+        return int(self.frames_per_batch * self.utd)
+
+    def train_config(self) -> TrainConfig:
+        """The loop's settings: constant ``lr``, no weight decay, a loose clip (the losses' scales differ)."""
+        return TrainConfig(steps=self.updates, batch_size=self.batch_size, lr=self.lr, weight_decay=0.0, warmup_steps=0, decay_at=1.0,
+                           grad_clip=100.0, random_shift=0, log_every=self.log_every, eval_every=self.eval_every,
+                           eval_episodes=self.eval_episodes, checkpoint_every=self.checkpoint_every)
+
+    def residual_config(self, sizes: dict, *, replan_interval: int | None, privileged: list[str], base: str) -> ResidualConfig:
+        return ResidualConfig(**sizes, alpha=self.alpha, hidden=self.hidden, layers=self.layers, critics=self.critics,
+                              init_std=self.init_std, gamma=self.gamma, entropy_init=self.entropy_init,
+                              replan_interval=replan_interval, privileged=privileged, base=base)
+
+
+class ResidualReplay:
+    """Online rows (a TorchRL buffer, oldest evicted first) and demo rows (kept), a fixed ``demo_share``
+    of every batch from the demos where there are any."""
+
+    def __init__(self, capacity: int, batch_size: int, *, demo_share: float = 0.0, seed: int = 0):
+        self.online = ReplayBuffer(storage=LazyTensorStorage(capacity), sampler=RandomSampler())
+        self.demos = ReplayBuffer(storage=LazyTensorStorage(capacity), sampler=RandomSampler())
+        self.batch_size, self.demo_share = batch_size, demo_share
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __len__(self) -> int:
+        return len(self.online) + len(self.demos)
+
+    def sample(self) -> TensorDictBase:
+        if not len(self.online):
+            raise RuntimeError("ResidualReplay.sample() before any online row was collected")
+        n_demo = 0
+        if len(self.demos) and self.demo_share:
+            n_demo = int(torch.binomial(torch.tensor(float(self.batch_size)), torch.tensor(self.demo_share), generator=self.generator))
+        parts = [self.online.sample(self.batch_size - n_demo)] + ([self.demos.sample(n_demo)] if n_demo else [])
+        return torch.cat(parts) if len(parts) > 1 else parts[0]
+
+    def dumps(self, path: Path) -> None:
+        """The rows held (not the whole pre-allocated storage) as memory-mapped tensors, and each writer's cursor."""
+        for name in ("online", "demos"):
+            buffer, target = getattr(self, name), Path(path) / name
+            target.mkdir(parents=True, exist_ok=True)
+            if len(buffer):
+                buffer.storage[: len(buffer)].memmap(target / "rows")
+                (target / "cursor.json").write_text(json.dumps({"cursor": int(buffer.writer._cursor)}))
+
+    def loads(self, path: Path) -> None:
+        from tensordict import TensorDict
+
+        for name in ("online", "demos"):
+            source = Path(path) / name
+            if (source / "rows").is_dir():
+                buffer = getattr(self, name)
+                buffer.extend(TensorDict.load_memmap(source / "rows").clone())
+                buffer.writer._cursor = json.loads((source / "cursor.json").read_text())["cursor"]
+
+
+def transitions(batch: TensorDictBase, multistep: MultiStep | None) -> TensorDictBase:
+    """A collector's ``[envs, T]`` (or ``[T]``) batch as flat replay rows with n-step rewards and targets."""
+    if batch.ndim == 1:
+        batch = batch.unsqueeze(0)
+    if multistep is not None:
+        batch = multistep(batch.clone(False))
+    else:
+        batch.set("steps_to_next_obs", torch.ones(*batch.shape, 1, dtype=torch.int64))
+    return batch.select(*ROW_KEYS).reshape(-1)
+
+
+class ExpertResidual(TensorDictModuleBase):
+    """The expert as a residual actor: its next action ``(expert - base) / (alpha * half_range)``,
+    clipped to ``[-1, 1]``: what the expert would do within the residual's bound (the env needs
+    :class:`~crl.experts.ExpertLabels` before :class:`~crl.finetune.env.FrozenBasePolicy`)."""
+
+    def __init__(self, alpha: float, low: torch.Tensor, high: torch.Tensor):
+        super().__init__()
+        self.in_keys, self.out_keys = [keys.EXPERT_CHUNK_KEY, BASE_ACTION_KEY], [keys.ACTION_KEY]
+        self.alpha, self.half = alpha, (high - low) / 2
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        expert = tensordict.get(keys.EXPERT_CHUNK_KEY)[..., 0, :]
+        residual = (expert - tensordict.get(BASE_ACTION_KEY)) / (self.alpha * self.half)
+        return tensordict.set(keys.ACTION_KEY, residual.clamp(-1, 1))
+
+
+class CriticWarmup(torch.nn.Module):
+    """The SAC loss, with ``loss_actor`` and ``loss_alpha`` left out while ``warming`` (the first
+    ``critic_warmup`` updates: :class:`TargetUpdate` sets it from the loop's step)."""
+
+    def __init__(self, loss):
+        super().__init__()
+        self.loss, self.warming = loss, True
+
+    def forward(self, batch: TensorDictBase):
+        out = self.loss(batch)
+        return out.exclude("loss_actor", "loss_alpha") if self.warming else out
+
+
+class TargetUpdate(Callback):
+    """After every update: the target critics' soft update, the end of the critic warm-up, and the
+    SAC entries (temperature, entropy) in the next log row."""
+
+    def __init__(self, loss: CriticWarmup, tau: float, critic_warmup: int):
+        self.loss, self.critic_warmup = loss, critic_warmup
+        self.updater = SoftUpdate(loss.loss, tau=tau)
+
+    def after_update(self, trainer: Trainer) -> None:
+        self.updater.step()
+        self.loss.warming = trainer.step < self.critic_warmup
+        if trainer.logs_now:
+            trainer.row["entropy_coef"] = float(self.loss.loss.log_alpha.detach().exp())
+
+    def on_resume(self, trainer: Trainer) -> None:
+        self.loss.warming = trainer.step < self.critic_warmup
+
+
+class ResidualCollection(Collection, Callback):
+    """Before every ``every``-th update: ``frames`` env steps with the stochastic actor into the
+    replay (the first call collects ``learning_starts`` at least); the rates and the episodes that
+    ended in the batch (success, length) go to the next log row. Its state (env steps, episodes) is
+    saved with each checkpoint beside the buffer."""
+
+    def __init__(self, make_collector, replay: ResidualReplay, cfg: FinetuneConfig, multistep: MultiStep | None):
+        self.make_collector, self.replay, self.cfg, self.multistep = make_collector, replay, cfg, multistep
+        self.collector = None
+        self.every = cfg.updates_per_collection
+        self.env_steps, self.episodes, self.successes, self.collect_s = 0, 0, 0, 0.0
+        self.curve: list[dict] = []  # per collection: env steps, episodes ended, their success
+        self._iterator = None
+
+    def __call__(self, trainer: Trainer) -> None:
+        if self._iterator is None:  # seeded past the scenes of the env steps already collected (a resumed run sees new ones)
+            self.collector = self.make_collector(self.cfg.seed + self.env_steps)
+            self._iterator = iter(self.collector)
+        self.collector.update_policy_weights_()
+        started, frames, ended, solved = time.perf_counter(), 0, 0, 0
+        target = max(self.cfg.frames_per_batch, self.cfg.learning_starts - len(self.replay.online))
+        while frames < target:
+            batch = next(self._iterator)
+            done = batch.get(("next", keys.DONE_KEY)).reshape(-1)
+            success = batch.get(("next", keys.SUCCESS_KEY)).reshape(-1)
+            ended, solved = ended + int(done.sum()), solved + int((done & success).sum())
+            self.replay.online.extend(transitions(batch, self.multistep))
+            frames += batch.numel()
+        elapsed = time.perf_counter() - started
+        self.env_steps, self.episodes, self.successes = self.env_steps + frames, self.episodes + ended, self.successes + solved
+        self.collect_s += elapsed
+        trainer.row.update(env_steps=self.env_steps, env_steps_per_s=frames / elapsed, collect_s=self.collect_s)
+        if ended:
+            trainer.row["train_success"] = solved / ended
+        self.curve.append({"step": trainer.step, "env_steps": self.env_steps, "episodes": ended, "successes": solved})
+
+    def shutdown(self) -> None:
+        if self.collector is not None:
+            self.collector.shutdown()
+            self.collector, self._iterator = None, None
+
+    def state(self) -> dict:
+        return {"env_steps": self.env_steps, "episodes": self.episodes, "successes": self.successes, "collect_s": self.collect_s,
+                "curve": self.curve}
+
+    def load_state(self, state: dict) -> None:
+        self.env_steps, self.episodes, self.successes = state["env_steps"], state["episodes"], state["successes"]
+        self.collect_s, self.curve = state["collect_s"], state["curve"]
+
+    # -- as a callback: its state and the buffer travel with the checkpoint -------------------------
+
+    def extras(self):
+        def save(staging: Path) -> None:
+            self.replay.dumps(staging / BUFFER_DIR)
+            (staging / STATE_FILE).write_text(json.dumps(self.state()))
+
+        return [save]
+
+    def on_resume(self, trainer: Trainer) -> None:
+        last = trainer.last_checkpoint
+        self.replay.loads(last / BUFFER_DIR)
+        self.load_state(json.loads((last / STATE_FILE).read_text()))
+        print(f"[crl.finetune] resumed with {len(self.replay.online)} online and {len(self.replay.demos)} demo rows at "
+              f"{self.env_steps} env steps", flush=True)
+
+
+class ResidualEvaluation(Callback):
+    """Every ``every`` updates (and at the last): ``evaluate(agent, episodes) -> result`` on held-out seeds;
+    the success and subgoals go to the next log row and to :attr:`curve`."""
+
+    def __init__(self, evaluate, every: int, episodes: int, collection: ResidualCollection | None = None):
+        self.evaluate, self.every, self.episodes, self.collection = evaluate, every, episodes, collection
+        self.curve: list[dict] = []
+        self.eval_s = 0.0
+
+    def after_update(self, trainer: Trainer) -> None:
+        if not self.episodes or not (trainer.step % self.every == 0 or trainer.step == trainer.cfg.steps):
+            return
+        started = time.perf_counter()
+        result = self.evaluate(trainer.policy.model, self.episodes)
+        self.eval_s += time.perf_counter() - started
+        point = {"step": trainer.step, "env_steps": self.collection.env_steps if self.collection else None,
+                 "success_rate": result["success_rate"], "subgoal_rates": result["subgoal_rates"]}
+        self.curve.append(point)
+        trainer.row["val_success"] = result["success_rate"]
+        tqdm.write(f"[crl.finetune] step {trainer.step}, {point['env_steps']} env steps: success {result['success_rate']:.2f} "
+                   f"{result['subgoal_rates']}")
+        trainer.restart_clock()
+
+    def on_resume(self, trainer: Trainer) -> None:
+        self.curve = [row for row in trainer.history if "val_success" in row]  # what the log kept
+        self.curve = [{"step": r["step"], "env_steps": r.get("env_steps"), "success_rate": r["val_success"]} for r in self.curve]
+
+
+def evaluate_residual(agent: ResidualAgent, env, *, seeds, progress: bool = True) -> dict:
+    """Episodes of the deterministic residual actor on ``env`` (a residual env of this process, terminating
+    at success: success once per episode), one per seed: ``success_rate``, ``subgoal_rates``, lengths."""
+    from crl.evaluation import subgoal_rates
+
+    success, lengths, flags = [], [], []
+    policy = ResidualPolicy(agent).eval()
+    with torch.no_grad(), set_interaction_type(InteractionType.DETERMINISTIC):
+        for seed in tqdm(seeds, desc="evaluating the residual", disable=not progress, leave=False):
+            env.set_seed(seed)
+            td = env.rollout(env.base_env.task.max_episode_steps, policy, break_when_any_done=True)
+            success.append(bool(td["next", keys.SUCCESS_KEY].any()))
+            lengths.append(td.shape[-1])
+            flags.append(dict(env.base_env.episode_flags))
+    n = max(len(seeds), 1)
+    return {"success_rate": sum(success) / n, "episodes": len(seeds), "mean_episode_length": sum(lengths) / n, "seeds": list(seeds),
+            "success_per_episode": success, "subgoal_rates": subgoal_rates(flags), "flags_per_episode": flags}
+
+
+def make_collector(factory, actor, cfg: FinetuneConfig, seed: int):
+    """TorchRL's ``Collector`` (one simulator) or ``MultiSyncCollector`` (``cfg.collectors`` spawned
+    processes, the actor's weights shared with them) over the residual env, endless."""
+    if cfg.collectors == 1:
+        env = factory()
+        env.set_seed(seed)
+        return Collector(env, actor, frames_per_batch=cfg.frames_per_batch, total_frames=-1)
+    torch.multiprocessing.set_sharing_strategy("file_system")  # as crl.correction's collectors (see there)
+    collector = MultiSyncCollector([factory] * cfg.collectors, actor, frames_per_batch=cfg.frames_per_batch, total_frames=-1,
+                                   cat_results="stack", num_threads=torch.get_num_threads(), num_sub_threads=1, use_buffers=False,
+                                   weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
+    collector.set_seed(seed)
+    return collector
+
+
+def residual_trainer(agent: ResidualAgent, cfg: FinetuneConfig, *, factory, run_dir, task: str, evaluate=None, logger=None,
+                     demo_factory=None) -> tuple[Trainer, ResidualCollection, ResidualEvaluation]:
+    """The loop that fine-tunes ``agent`` on the residual env ``factory()`` builds (see the module
+    docstring). ``evaluate(agent, episodes) -> result`` runs the in-training evaluations;
+    ``demo_factory``: the same env with the expert's labels, for ``cfg.demo_episodes``."""
+    replay = ResidualReplay(cfg.capacity, cfg.batch_size, demo_share=cfg.demo_share, seed=cfg.seed)
+    multistep = MultiStep(gamma=cfg.gamma, n_steps=cfg.n_step) if cfg.n_step > 1 else None
+    policy = ResidualPolicy(agent)
+    collection = ResidualCollection(partial(make_collector, factory, agent.actor, cfg), replay, cfg, multistep)
+    loss = CriticWarmup(agent.loss)
+    evaluation = ResidualEvaluation(evaluate, cfg.eval_every, cfg.eval_episodes if evaluate is not None else 0, collection)
+    callbacks = [TargetUpdate(loss, cfg.tau, cfg.critic_warmup), collection, evaluation, Checkpoints(cfg.checkpoint_every)]
+    trainer = Trainer(policy, cfg.train_config(), sampler=replay, losses=[loss], collect=collection, callbacks=callbacks,
+                      run_dir=run_dir, identity={"task": task}, seed=cfg.seed, logger=logger, desc="fine-tuning")
+    if cfg.demo_episodes and demo_factory is not None:
+        trainer.demo_source = lambda: collect_demos(demo_factory, replay, cfg, multistep)
+    return trainer, collection, evaluation
+
+
+def collect_demos(factory, replay: ResidualReplay, cfg: FinetuneConfig, multistep: MultiStep | None) -> dict:
+    """``cfg.demo_episodes`` episodes of :class:`ExpertResidual` through the residual env into
+    ``replay.demos`` (one simulator, seeds from ``cfg.seed + 10**6``); returns their success rate."""
+    env = factory()
+    spec = env.base_env.full_action_spec[keys.ACTION_KEY]
+    actor = ExpertResidual(cfg.alpha, spec.space.low, spec.space.high)
+    solved = 0
+    try:
+        with torch.no_grad():
+            for i in tqdm(range(cfg.demo_episodes), desc="expert episodes through the residual"):
+                env.set_seed(cfg.seed + 10**6 + i)
+                episode = env.rollout(env.base_env.task.max_episode_steps, actor, break_when_any_done=True)
+                solved += bool(episode["next", keys.SUCCESS_KEY].any())
+                replay.demos.extend(transitions(episode, multistep))
+    finally:
+        env.close()
+    return {"episodes": cfg.demo_episodes, "success_rate": solved / max(cfg.demo_episodes, 1), "rows": len(replay.demos)}

@@ -1,0 +1,237 @@
+"""Residual RL fine-tuning on the real simulator: the frozen policy inside the env, the residual's bound,
+the SAC learner on the training loop, the replay that survives a checkpoint, the script's refusals and
+its resume after a kill."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+from tensordict.nn import InteractionType, set_interaction_type
+
+from crl import keys
+from crl.envs import get_task, make_env
+from crl.finetune import FinetuneConfig, ResidualAgent, ResidualConfig, ResidualPolicy, residual_env, residual_trainer
+from crl.finetune.agent import BASE_ACTION_KEY, OBSERVATION_KEY, PRIVILEGED_KEY
+from crl.finetune.env import residual_env_factory
+from crl.finetune.run import ROW_KEYS, ExpertResidual, ResidualReplay, transitions
+from crl.modules import make_closed_loop_actor
+from crl.modules.factory import load_config_group, policy_from_config
+from crl.modules.policy import with_init_tracker
+
+ROOT = Path(__file__).resolve().parents[1]
+TASK = get_task("PickCube")
+
+
+@pytest.fixture(scope="module")
+def policy_dir(tmp_path_factory):
+    """A random-weights default-architecture PickCube policy, saved (what ``init=`` names)."""
+    env = make_env("PickCube", image_size=64, cameras=["base_camera"], camera_views=TASK.camera_views, proprio=TASK.proprio)
+    torch.manual_seed(0)
+    policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), env=env)
+    env.close()
+    return policy.save_pretrained(tmp_path_factory.mktemp("init") / "policy")
+
+
+def small_agent(env, **overrides) -> ResidualAgent:
+    sizes = env.transform[-1].sizes()
+    return ResidualAgent(ResidualConfig(**sizes, hidden=32, **overrides))
+
+
+class TestFrozenBasePolicy:
+    def test_zero_residual_is_the_bc_policy(self, policy_dir):
+        """With r = 0 the env steps exactly as the policy's own closed-loop actor makes it (same actions, states)."""
+        from crl.modules import CompressorVLAPolicy
+
+        policy = CompressorVLAPolicy.from_pretrained(policy_dir).eval()
+        reference_env = with_init_tracker(make_env("PickCube", image_size=64, cameras=["base_camera"], camera_views=TASK.camera_views,
+                                                   proprio=TASK.proprio))
+        reference_env.set_seed(5)
+        with torch.no_grad():
+            reference = reference_env.rollout(10, make_closed_loop_actor(policy, 4))
+        reference_env.close()
+        env = residual_env("PickCube", policy_dir, alpha=0.25, replan_interval=4)
+        agent = small_agent(env)
+        env.set_seed(5)
+        with torch.no_grad(), set_interaction_type(InteractionType.DETERMINISTIC):
+            out = env.rollout(10, ResidualPolicy(agent))  # a fresh agent: its deterministic residual is exactly 0
+        env.close()
+        assert (out[keys.ACTION_KEY] == 0).all()
+        torch.testing.assert_close(out[BASE_ACTION_KEY], reference[keys.ACTION_KEY], rtol=0, atol=0)
+        torch.testing.assert_close(out["next", *keys.STATE_KEY], reference["next", *keys.STATE_KEY], rtol=0, atol=0)
+        assert (*keys.IMAGE_KEY, "base_camera") not in out.keys(True)  # features travel, not frames
+        assert out[OBSERVATION_KEY].shape == (10, agent.config.observation_dim)
+
+    def test_residual_moves_the_action_within_its_bound(self, policy_dir):
+        env = residual_env("PickCube", policy_dir, alpha=0.25, privileged=[])
+        spec = env.base_env.action_spec
+        assert env.action_spec.space.low.eq(-1).all() and env.action_spec.space.high.eq(1).all()
+        td = env.reset()
+        base = td[BASE_ACTION_KEY].clone()
+        td[keys.ACTION_KEY] = torch.tensor([1.0, -1.0, 0.5, 0.0])
+        applied = env.transform[-1]._inv_call(td.clone())[keys.ACTION_KEY]
+        half = (spec.space.high - spec.space.low) / 2
+        expected = torch.minimum(torch.maximum(base + 0.25 * td[keys.ACTION_KEY] * half, spec.space.low), spec.space.high)
+        expected[3] = base[3]
+        torch.testing.assert_close(applied, expected)
+        assert td[PRIVILEGED_KEY].numel() == 0
+        env.close()
+
+    def test_critic_state_names(self, policy_dir):
+        env = residual_env("PickCube", policy_dir, alpha=0.25, privileged=["cube"])
+        assert env.transform[-1].sizes()["privileged_dim"] == 13  # the cube's pose and velocities
+        env.close()
+        env = residual_env("PickCube", policy_dir, alpha=0.25, privileged=["no_such_actor"])
+        with pytest.raises(ValueError, match="no_such_actor.*not in PickCube-v1's simulator state; it has .*cube"):
+            env.reset()
+        env.close()
+
+    def test_expert_through_the_residual_gets_the_sparse_reward(self, policy_dir):
+        """The expert, with a bound wide enough to reach its actions, solves the task through the residual env:
+        -1 per step, 0 at the step that succeeds, which terminates the episode."""
+        env = residual_env_factory("PickCube", str(policy_dir), alpha=2.0, privileged=[], expert=True)()
+        spec = env.base_env.action_spec
+        env.set_seed(3)
+        with torch.no_grad():
+            episode = env.rollout(TASK.max_episode_steps, ExpertResidual(2.0, spec.space.low, spec.space.high), break_when_any_done=True)
+        env.close()
+        reward, success = episode["next", keys.REWARD_KEY].flatten(), episode["next", keys.SUCCESS_KEY].flatten()
+        assert success[-1] and not success[:-1].any()
+        assert episode["next", keys.TERMINATED_KEY].flatten()[-1]
+        assert reward[:-1].eq(-1).all() and reward[-1] == 0
+        rows = transitions(episode, None)
+        assert set(ROW_KEYS) <= set(rows.keys(True, True)) and rows.shape[0] == episode.shape[0]
+
+
+class TestConfig:
+    @pytest.mark.parametrize("bad, message", [
+        (dict(algo="ppo2"), "finetune.algo='ppo2'; expected one of"),
+        (dict(alpha=0.0), "finetune.alpha=0.0 must be > 0"),
+        (dict(utd=0.3, frames_per_batch=5, collectors=1), "frames_per_batch x utd = 1.5 must be a whole number"),
+        (dict(frames_per_batch=201, collectors=2), "divisible by finetune.collectors=2"),
+        (dict(reward="shaped"), "finetune.reward='shaped'"),
+    ])
+    def test_refused(self, bad, message):
+        with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(".", r"\.")):
+            FinetuneConfig(**bad)
+
+    def test_unknown_key_and_suite(self):
+        from crl.finetune.job import check_finetune_config
+
+        cfg = OmegaConf.create({"env": {"id": "PickCube"}, "init": None, "finetune": {"alphaa": 1}})
+        with pytest.raises(ValueError, match=r"unknown finetune setting\(s\) \['alphaa'\]"):
+            check_finetune_config(cfg)
+        cfg = OmegaConf.create({"env": {"id": "ColorSuite"}, "init": None, "finetune": {}})
+        with pytest.raises(ValueError, match="ColorSuite is a suite"):
+            check_finetune_config(cfg)
+
+
+class TestReplay:
+    def test_demo_share_and_round_trip(self, tmp_path):
+        replay = ResidualReplay(capacity=50, batch_size=200, demo_share=0.5, seed=0)
+        rows = lambda n, v: TensorDict({"x": torch.full((n, 1), float(v))}, [n])  # noqa: E731
+        replay.online.extend(rows(80, 1.0))  # past capacity: the writer wraps
+        replay.demos.extend(rows(10, 2.0))
+        share = float((replay.sample()["x"] == 2.0).float().mean())
+        assert 0.35 < share < 0.65
+        replay.dumps(tmp_path)
+        again = ResidualReplay(capacity=50, batch_size=8)
+        again.loads(tmp_path)
+        assert len(again.online) == 50 and len(again.demos) == 10
+        assert again.online.writer._cursor == replay.online.writer._cursor
+        torch.testing.assert_close(again.online.storage[:50]["x"], replay.online.storage[:50]["x"])
+
+
+class TestOnTheLoop:
+    def test_critics_warm_up_then_the_actor_moves(self, policy_dir, tmp_path):
+        """The SAC phase on the one training loop: the critics alone for critic_warmup updates (the actor's
+        weights unchanged, its residual still 0), then all three losses; the buffer and the env steps are in
+        the checkpoint, and a resume restores them."""
+        cfg = FinetuneConfig(env_steps=60, frames_per_batch=20, utd=1, learning_starts=20, critic_warmup=20, batch_size=16, hidden=32,
+                             collectors=1, eval_every=1000, eval_episodes=0, checkpoint_every=20, log_every=5)
+        factory = residual_env_factory("PickCube", str(policy_dir), alpha=0.25, replan_interval=4)
+        probe = factory()
+        torch.manual_seed(0)
+        agent = ResidualAgent(cfg.residual_config(probe.transform[-1].sizes(), replan_interval=4, privileged=[], base=str(policy_dir)))
+        probe.close()
+        actor_before = {k: v.clone() for k, v in agent.actor.state_dict().items()}
+        trainer, collection, _ = residual_trainer(agent, cfg, factory=factory, run_dir=tmp_path, task="PickCube")
+        try:
+            trainer.run(until=20)
+            for k, v in agent.actor.state_dict().items():
+                torch.testing.assert_close(v, actor_before[k], rtol=0, atol=0)
+            assert all(set(k for k in row if k.startswith("loss_")) == {"loss_qvalue"} for row in trainer.history)
+            trainer.run()
+        finally:
+            collection.shutdown()
+        assert {"loss_actor", "loss_qvalue", "loss_alpha"} <= set(trainer.history[-1])
+        assert any(not torch.equal(v, actor_before[k]) for k, v in agent.actor.state_dict().items())
+        assert collection.env_steps == 60 and len(collection.replay.online) == 60
+        assert [row["env_steps"] for row in trainer.history if "env_steps" in row] == [20, 40, 60]  # the rows after each collection
+
+        agent2 = ResidualAgent(agent.config)
+        trainer2, collection2, _ = residual_trainer(agent2, cfg, factory=factory, run_dir=tmp_path, task="PickCube")
+        assert trainer2.maybe_resume() and trainer2.step == 60
+        assert collection2.env_steps == 60 and len(collection2.replay.online) == 60
+        for k, v in agent.state_dict().items():
+            torch.testing.assert_close(agent2.state_dict()[k], v, rtol=0, atol=0)
+
+
+def run_finetune(*overrides, timeout=600):
+    return subprocess.run([sys.executable, "scripts/finetune.py", "env=PickCube", "+experiment=smoke", "logger.backend=csv", *overrides],
+                          cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.slow
+class TestScript:
+    def test_refusals_before_any_simulation(self, policy_dir, tmp_path):
+        """Each refused before an env is built, naming the value (and nothing is written)."""
+        for override, message in [("finetune.algo=ppo2", "finetune.algo='ppo2'"), ("finetune.alpha=-1", "finetune.alpha=-1"),
+                                  (f"init={tmp_path / 'nothing'}", "holds no policy")]:
+            done = run_finetune(f"init={policy_dir}", override, f"checkpoint_dir={tmp_path / 'run'}", timeout=120)
+            assert done.returncode != 0 and message in done.stderr + done.stdout, done.stderr[-2000:]
+            assert not (tmp_path / "run").exists()
+
+    def test_init_for_another_task(self, tmp_path):
+        """A TwoRobotPickCube policy (8-D actions) refused on PickCube before any collection."""
+        env = make_env("TwoRobotPickCube", image_size=64)
+        policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), env=env)
+        env.close()
+        policy.save_pretrained(tmp_path / "two_arm")
+        done = run_finetune(f"init={tmp_path / 'two_arm'}", f"checkpoint_dir={tmp_path / 'run'}", timeout=300)
+        assert done.returncode != 0 and "8-D actions" in done.stderr and "another task" in done.stderr, done.stderr[-2000:]
+        assert not (tmp_path / "run" / "last").exists()
+
+    def test_killed_run_resumes_with_its_buffer(self, policy_dir, tmp_path):
+        """kill -9 after the first checkpoint; the rerun resumes there with the rows collected, and finishes."""
+        run_dir = tmp_path / "run"
+        args = [sys.executable, "scripts/finetune.py", "env=PickCube", "+experiment=smoke", "logger.backend=csv", f"init={policy_dir}",
+                f"checkpoint_dir={run_dir}", "finetune.env_steps=2000", "finetune.checkpoint_every=50", "finetune.eval_every=100000"]
+        process = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        deadline = time.time() + 400
+        while not (run_dir / "last" / "finetune.json").exists() and time.time() < deadline:
+            time.sleep(1)
+        time.sleep(2)
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
+        saved = json.loads((run_dir / "last" / "finetune.json").read_text())
+        assert saved["env_steps"] > 0
+        done = run_finetune(f"init={policy_dir}", f"checkpoint_dir={run_dir}", "finetune.env_steps=2000", "finetune.checkpoint_every=50",
+                            "finetune.eval_every=100000")
+        assert done.returncode == 0, done.stderr[-3000:]
+        assert f"at {saved['env_steps']} env steps" in done.stdout and "[crl.train] resumed" in done.stdout
+        results = json.loads((run_dir / "results.json").read_text())
+        assert results["env_steps"] == 2000 and results["updates"] == 1000
+
+    def test_two_collector_processes(self, policy_dir, tmp_path):
+        done = run_finetune(f"init={policy_dir}", f"checkpoint_dir={tmp_path / 'run'}", "finetune.collectors=2")
+        assert done.returncode == 0, done.stderr[-3000:]
+        results = json.loads((tmp_path / "run" / "results.json").read_text())
+        assert results["env_steps"] == 100 and results["episodes"] == 2
