@@ -10,7 +10,8 @@ bc_dir: runs/bc/${env.id}-${compressor.variant}-seed${seed}
 checkpoint_dir: runs/finetune/${env.id}-seed${seed}
 
 finetune:
-  algo: sac               # the residual's learner (TorchRL's SACLoss over a LayerNorm critic ensemble)
+  algo: sac               # sac: the residual (TorchRL's SACLoss over a LayerNorm critic ensemble); ppo: chunk-level
+                          # PPO on the VLA itself (ClipPPOLoss + GAE over chunk decisions; for many envs: crl/finetune/ppo.py)
   alpha: 0.25             # the residual's bound: a fraction of each action dimension's half-range
   reward: sparse          # sparse: -1 per step until success, terminating there; dense: ManiSkill's normalized_dense - 1
   critic_state: all       # simulator entries the critic reads (asymmetric): all, [] or actor / articulation names
@@ -38,6 +39,16 @@ finetune:
   checkpoint_every: 2500  # updates; each checkpoint holds the replay buffer: a killed run resumes with it
   log_every: 50
   seed: ${seed}
+  ppo:                    # algo=ppo only (lr, gamma, env_steps, critic_state above apply too)
+    train: head           # head: the L1 head and the log-std; decoder: LLM, proprio projector, queries, head (LoRA where pretrained)
+    epochs: 4
+    minibatch: 64         # decisions per update
+    decisions_per_batch: 128  # chunk decisions per collection
+    clip: 0.2
+    gae_lambda: 0.95
+    entropy_coef: 0.0
+    init_std: 0.3         # the chunk Gaussian's standard deviation at step 0 (normalised action units)
+    value_hidden: 256
 
 hydra:
   run:

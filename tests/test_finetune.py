@@ -20,7 +20,7 @@ from crl import keys
 from crl.envs import get_task, make_env
 from crl.finetune import FinetuneConfig, ResidualAgent, ResidualConfig, ResidualPolicy, residual_env, residual_trainer
 from crl.finetune.agent import BASE_ACTION_KEY, OBSERVATION_KEY, PRIVILEGED_KEY
-from crl.finetune.env import residual_env_factory
+from crl.finetune.env import residual_env_factory, residual_sizes
 from crl.finetune.run import ROW_KEYS, ExpertResidual, ResidualReplay, transitions
 from crl.modules import make_closed_loop_actor
 from crl.modules.factory import load_config_group, policy_from_config
@@ -41,7 +41,7 @@ def policy_dir(tmp_path_factory):
 
 
 def small_agent(env, **overrides) -> ResidualAgent:
-    sizes = env.transform[-1].sizes()
+    sizes = residual_sizes(env)
     return ResidualAgent(ResidualConfig(**sizes, hidden=32, **overrides))
 
 
@@ -86,11 +86,11 @@ class TestFrozenBasePolicy:
 
     def test_critic_state_names(self, policy_dir):
         env = residual_env("PickCube", policy_dir, alpha=0.25, privileged=["cube"])
-        assert env.transform[-1].sizes()["privileged_dim"] == 13  # the cube's pose and velocities
+        assert residual_sizes(env)["privileged_dim"] == 13  # the cube's pose and velocities
         env.close()
         env = residual_env("PickCube", policy_dir, alpha=0.25, privileged=["no_such_actor"])
         with pytest.raises(ValueError, match="no_such_actor.*not in PickCube-v1's simulator state; it has .*cube"):
-            env.reset()
+            residual_sizes(env)
         env.close()
 
     def test_expert_through_the_residual_gets_the_sparse_reward(self, policy_dir):
@@ -159,7 +159,7 @@ class TestOnTheLoop:
         factory = residual_env_factory("PickCube", str(policy_dir), alpha=0.25, replan_interval=4)
         probe = factory()
         torch.manual_seed(0)
-        agent = ResidualAgent(cfg.residual_config(probe.transform[-1].sizes(), replan_interval=4, privileged=[], base=str(policy_dir)))
+        agent = ResidualAgent(cfg.residual_config(residual_sizes(probe), replan_interval=4, privileged=[], base=str(policy_dir)))
         probe.close()
         actor_before = {k: v.clone() for k, v in agent.actor.state_dict().items()}
         trainer, collection, _ = residual_trainer(agent, cfg, factory=factory, run_dir=tmp_path, task="PickCube")
@@ -182,6 +182,36 @@ class TestOnTheLoop:
         assert collection2.env_steps == 60 and len(collection2.replay.online) == 60
         for k, v in agent.state_dict().items():
             torch.testing.assert_close(agent2.state_dict()[k], v, rtol=0, atol=0)
+
+
+class TestChunkPPO:
+    def test_collects_chunks_and_trains_the_head_alone(self, policy_dir, tmp_path):
+        """One decision = replan_interval actions through TorchRL's MultiAction (rewards summed, -1 per step);
+        ClipPPOLoss + GAE on the loop move the head and the log-std and nothing else of the VLA; the published
+        policy is a plain Compressor-VLA directory."""
+        from crl.finetune.ppo import ChunkPPOAgent, PPOConfig, SAMPLE_KEY, chunk_env_factory, ppo_trainer
+        from crl.modules import CompressorVLA, CompressorVLAPolicy
+
+        policy = CompressorVLAPolicy.from_pretrained(policy_dir)
+        ppo = PPOConfig(decisions_per_batch=6, minibatch=3, epochs=1)
+        factory = chunk_env_factory("PickCube", policy, steps=4, privileged=["cube"])
+        agent = ChunkPPOAgent(policy.model, ppo.settings(steps=4, action_dim=4, privileged_dim=13, gamma=0.97))
+        before = {k: v.clone() for k, v in policy.model.state_dict().items()}
+        trainer, collection = ppo_trainer(agent, ppo, factory=factory, decisions=12, lr=1e-3, run_dir=tmp_path, task="PickCube",
+                                          log_every=1)
+        try:
+            trainer.run()
+        finally:
+            collection.collector.shutdown()
+        assert trainer.step == 4 and collection.decisions == 12 and collection.env_steps == 48  # no episode ends in 48 steps
+        assert {"loss_objective", "loss_critic"} <= set(trainer.history[-1])
+        batch = collection.sampler.batch
+        assert batch[SAMPLE_KEY].shape == (6, 16) and batch["next", "reward"].eq(-4).all()  # 4 steps, -1 each
+        moved = {k for k, v in policy.model.state_dict().items() if not torch.equal(v, before[k])}
+        assert moved and all(k.startswith("action_head.") for k in moved), sorted(moved)[:5]
+        published = CompressorVLA.from_pretrained(tmp_path / "last" / "policy" / "vla")
+        for k, v in published.state_dict().items():
+            torch.testing.assert_close(v, policy.model.state_dict()[k], rtol=0, atol=0)
 
 
 def run_finetune(*overrides, timeout=600):

@@ -35,3 +35,7 @@ finetune:
   eval_episodes: 1
   checkpoint_every: 25
   log_every: 5
+  ppo:                    # finetune.algo=ppo at smoke size: two collections of 8 decisions
+    decisions_per_batch: 8
+    minibatch: 4
+    epochs: 1

@@ -10,8 +10,6 @@ features; at every step it writes
   hidden states at this step's action queries, the normalised proprio state, the base action and the
   step's index in the chunk (one-hot), one float vector: what the residual actor reads;
 - ``("residual", "base_action")``: the base policy's action for this step (env units);
-- ``("residual", "privileged")``: the named entries of the simulator's state (ManiSkill's
-  ``get_state_dict()``: poses and velocities of actors and articulations), for the critic alone;
 - ``reward``: ``-1`` per step until success (``reward="sparse"``; the step that succeeds gets 0 and the
   episode terminates there), or ManiSkill's ``normalized_dense`` reward minus 1 (``reward="dense"``),
 
@@ -19,6 +17,10 @@ and drops the frames from its output (``keep_frames=False``), so collected rows 
 pixels: the replay stores them (the project's token replay). Its action is the residual
 ``r in [-1, 1]^A``, which becomes ``clip(base + alpha * r * half_range, low, high)`` before the simulator
 steps. With ``r = 0`` the env acts exactly as the BC policy's closed-loop actor does.
+
+:class:`SimulatorState` writes ``("residual", "privileged")`` beside it: the named entries of the
+simulator's state (ManiSkill's ``get_state_dict()``: poses and velocities of actors and articulations),
+for the critic alone.
 
 Example:
     >>> env = residual_env("StackCube", "runs/bc/StackCube/last/policy", alpha=0.25)
@@ -41,7 +43,7 @@ from crl import keys
 from crl.finetune.agent import BASE_ACTION_KEY, OBSERVATION_KEY, PRIVILEGED_KEY
 from crl.modules.policy import instruction_list
 
-__all__ = ["FrozenBasePolicy", "residual_env", "residual_env_factory", "privileged_entries", "REWARDS"]
+__all__ = ["FrozenBasePolicy", "SimulatorState", "residual_env", "residual_env_factory", "residual_sizes", "privileged_entries", "REWARDS"]
 
 REWARDS = ("sparse", "dense")
 
@@ -66,6 +68,57 @@ def privileged_entries(base_env, names: Sequence[str] | str | None) -> list[tupl
     return [known[n] for n in names]
 
 
+class SimulatorState(Transform):
+    """Writes the named entries of the simulator's state (:func:`privileged_entries`) as one float vector at
+    ``("residual", "privileged")`` after every reset and step: what an asymmetric critic reads (the actor
+    never does). The parent's base env must be a crl ManiSkill env in this process."""
+
+    def __init__(self, names: Sequence[str] | str | None = "all"):
+        super().__init__(in_keys=[], out_keys=[PRIVILEGED_KEY])
+        self.names = names
+        self._entries: list[tuple[str, str]] | None = None
+
+    @property
+    def entries(self) -> list[tuple[str, str]]:
+        """The ``(group, name)`` entries read (an unknown name is refused here, on first use)."""
+        if self._entries is None:
+            self._entries = privileged_entries(_maniskill(self), self.names)
+        return self._entries
+
+    def _read(self) -> torch.Tensor:
+        if not self.entries:
+            return torch.zeros(0)
+        state = _maniskill(self)._env.unwrapped.get_state_dict()
+        return torch.cat([torch.as_tensor(state[group][name]).reshape(-1) for group, name in self.entries]).float()
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset.set(PRIVILEGED_KEY, self._read())
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return next_tensordict.set(PRIVILEGED_KEY, self._read())
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec[PRIVILEGED_KEY] = Unbounded((self._read().numel(),), dtype=torch.float32)
+        return observation_spec
+
+
+def _maniskill(transform: Transform):
+    from crl.envs.maniskill import ManiSkillWrapper
+
+    base = transform.parent.base_env if transform.parent is not None else None
+    if not isinstance(base, ManiSkillWrapper):
+        raise TypeError(f"{type(transform).__name__} needs a crl ManiSkill env in this process as its base env, got {type(base).__name__}")
+    return base
+
+
+def residual_sizes(env) -> dict:
+    """``observation_dim``, ``action_dim``, ``privileged_dim`` of a residual env, from its specs: what
+    :class:`~crl.finetune.ResidualConfig` needs."""
+    spec = env.observation_spec
+    return {"observation_dim": spec[OBSERVATION_KEY].shape[-1], "action_dim": env.action_spec.shape[-1],
+            "privileged_dim": spec[PRIVILEGED_KEY].shape[-1] if PRIVILEGED_KEY in spec.keys(True) else 0}
+
+
 class FrozenBasePolicy(Transform):
     """Run the frozen ``policy`` inside the env and turn the env's action into its residual; see the
     module docstring.
@@ -75,22 +128,18 @@ class FrozenBasePolicy(Transform):
             the process the env lives in: what a collector's worker builds).
         alpha: the residual's bound, in units of each action dimension's half-range.
         replan_interval: steps of each chunk executed before the next re-plan (``None``: the whole chunk).
-        privileged: the simulator entries the critic reads (see :func:`privileged_entries`).
         reward: ``"sparse"`` or ``"dense"`` (see the module docstring).
         keep_frames: keep ``("observation", "image")`` in the output (evaluation recordings).
     """
 
-    def __init__(self, policy, *, alpha: float, replan_interval: int | None = None, privileged: Sequence[str] | str | None = "all",
-                 reward: str = "sparse", keep_frames: bool = False):
-        super().__init__(in_keys=[], out_keys=[OBSERVATION_KEY, BASE_ACTION_KEY, PRIVILEGED_KEY])
+    def __init__(self, policy, *, alpha: float, replan_interval: int | None = None, reward: str = "sparse", keep_frames: bool = False):
+        super().__init__(in_keys=[], out_keys=[OBSERVATION_KEY, BASE_ACTION_KEY])
         if not alpha > 0:
             raise ValueError(f"finetune.alpha={alpha} must be > 0")
         if reward not in REWARDS:
             raise ValueError(f"finetune.reward={reward!r}; expected one of {list(REWARDS)}")
         self._policy, self._policy_dir = (None, Path(policy)) if isinstance(policy, (str, Path)) else (policy, None)
         self.alpha, self.replan_interval, self.reward, self.keep_frames = alpha, replan_interval, reward, keep_frames
-        self.privileged_names = privileged
-        self._entries: list[tuple[str, str]] | None = None
         self._plan: dict | None = None  # the current chunk and features
         self._index = 0  # the step's index in the current chunk
 
@@ -113,14 +162,6 @@ class FrozenBasePolicy(Transform):
     @property
     def interval(self) -> int:
         return self.replan_interval or self.chunk_size
-
-    def _base_env(self):
-        from crl.envs.maniskill import ManiSkillWrapper
-
-        base = self.parent.base_env if self.parent is not None else None
-        if not isinstance(base, ManiSkillWrapper):
-            raise TypeError(f"FrozenBasePolicy needs a crl ManiSkill env in this process as its base env, got {type(base).__name__}")
-        return base
 
     def _replan(self, td: TensorDictBase) -> None:
         """One pass of the frozen policy on ``td``'s observation (what the closed-loop actor computes)."""
@@ -149,19 +190,9 @@ class FrozenBasePolicy(Transform):
         base_action = plan["actions"][i]
         td.set(OBSERVATION_KEY, torch.cat([plan["visual"], plan["queries"][i], plan["state"], base_action, step]).float())
         td.set(BASE_ACTION_KEY, base_action.float())
-        td.set(PRIVILEGED_KEY, self._privileged())
         if not self.keep_frames:
             td = td.exclude(keys.IMAGE_KEY)
         return td
-
-    def _privileged(self) -> torch.Tensor:
-        base = self._base_env()
-        if self._entries is None:
-            self._entries = privileged_entries(base, self.privileged_names)
-        if not self._entries:
-            return torch.zeros(0)
-        state = base._env.unwrapped.get_state_dict()
-        return torch.cat([torch.as_tensor(state[group][name]).reshape(-1) for group, name in self._entries]).float()
 
     # -- Transform API ----------------------------------------------------------------------------
 
@@ -201,25 +232,13 @@ class FrozenBasePolicy(Transform):
         return input_spec
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        sizes = self.sizes()
-        observation_spec[OBSERVATION_KEY] = Unbounded((sizes["observation_dim"],), dtype=torch.float32)
-        observation_spec[BASE_ACTION_KEY] = Unbounded((sizes["action_dim"],), dtype=torch.float32)
-        observation_spec[PRIVILEGED_KEY] = Unbounded((sizes["privileged_dim"],), dtype=torch.float32)
+        config = self.policy.model.config
+        width = 2 * config.llm.hidden_size + config.proprio_dim + config.action_dim + config.chunk_size
+        observation_spec[OBSERVATION_KEY] = Unbounded((width,), dtype=torch.float32)
+        observation_spec[BASE_ACTION_KEY] = Unbounded((config.action_dim,), dtype=torch.float32)
         if not self.keep_frames:
             del observation_spec[keys.IMAGE_KEY]
         return observation_spec
-
-    def sizes(self) -> dict:
-        """``observation_dim``, ``action_dim``, ``privileged_dim``: what :class:`~crl.finetune.ResidualConfig` needs."""
-        config = self.policy.model.config
-        D = config.llm.hidden_size
-        base = self._base_env()
-        if self._entries is None:
-            self._entries = privileged_entries(base, self.privileged_names)
-        state = base._env.unwrapped.get_state_dict()
-        privileged = sum(torch.as_tensor(state[group][name]).numel() for group, name in self._entries)
-        return {"observation_dim": 2 * D + config.proprio_dim + config.action_dim + config.chunk_size,
-                "action_dim": config.action_dim, "privileged_dim": privileged}
 
 
 def residual_env(task: str, policy, *, alpha: float, replan_interval: int | None = None, privileged="all", reward: str = "sparse",
@@ -243,16 +262,17 @@ def residual_env_factory(task: str, policy, *, alpha: float, replan_interval: in
                   **policy_env_kwargs(loaded, env_kwargs))
     if reward == "dense":
         kwargs["reward_mode"] = "normalized_dense"
-    transform = dict(alpha=alpha, replan_interval=replan_interval, privileged=privileged, reward=reward, keep_frames=keep_frames)
-    return partial(_residual_env, task, policy, kwargs, transform, seed, loaded.config.chunk_size if expert else 0)
+    transform = dict(alpha=alpha, replan_interval=replan_interval, reward=reward, keep_frames=keep_frames)
+    return partial(_residual_env, task, policy, kwargs, transform, privileged, seed, loaded.config.chunk_size if expert else 0)
 
 
-def _residual_env(task: str, policy, kwargs: dict, transform: dict, seed: int | None, expert_chunk: int = 0) -> TransformedEnv:
+def _residual_env(task: str, policy, kwargs: dict, transform: dict, privileged, seed: int | None, expert_chunk: int = 0) -> TransformedEnv:
     from crl.envs import ManiSkillEnv
     from crl.experts import ExpertLabels
 
     labels = [ExpertLabels(expert_chunk)] if expert_chunk else []
-    env = TransformedEnv(ManiSkillEnv(task, **kwargs), Compose(InitTracker(), *labels, FrozenBasePolicy(policy, **transform)))
+    env = TransformedEnv(ManiSkillEnv(task, **kwargs),
+                         Compose(InitTracker(), *labels, SimulatorState(privileged), FrozenBasePolicy(policy, **transform)))
     if seed is not None:
         env.set_seed(seed)
     return env

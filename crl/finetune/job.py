@@ -21,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from crl.finetune.agent import BASE_DIR, ResidualAgent
-from crl.finetune.env import residual_env_factory
+from crl.finetune.env import SimulatorState, residual_env_factory, residual_sizes
 from crl.finetune.run import FinetuneConfig, evaluate_residual, residual_trainer
 from crl.io import save_figure, write_text_atomic
 from crl.run_spec import RunSpec
@@ -77,7 +77,7 @@ def _eval_worker(job: dict) -> dict:
     torch.set_num_threads(1)
     agent, base = load_finetuned(job["checkpoint"])
     env = residual_env_factory(job["task"], str(base), alpha=agent.config.alpha, replan_interval=agent.config.replan_interval,
-                               privileged=agent.config.privileged or None, env_kwargs=job["env_kwargs"])()
+                               privileged=None, env_kwargs=job["env_kwargs"])()  # the actor alone: no critic state
     try:
         return evaluate_residual(agent, env, seeds=job["seeds"], progress=False)
     finally:
@@ -151,17 +151,20 @@ def finetune(cfg: DictConfig, run_dir: Path, started: float | None = None) -> di
     common = dict(alpha=ft.alpha, replan_interval=replan, reward=ft.reward, env_kwargs=env_kwargs)
     factory = residual_env_factory(cfg.env.id, str(init), privileged=ft.critic_state, **common)
 
+    if ft.algo == "ppo":
+        return _finetune_ppo(cfg, ft, run_dir, init, policy, replan, env_kwargs, started, bc_done)
+
     # one env in this process, before any collection: the checks, the sizes, then the validation episodes
     validation_env = residual_env_factory(cfg.env.id, policy, privileged=ft.critic_state, **common)()
     try:
         check_policy_for_env(policy, validation_env, init)
-        base = validation_env.transform[-1]
-        sizes = base.sizes()  # an unknown finetune.critic_state name is refused here, naming the scene's
+        sizes = residual_sizes(validation_env)  # an unknown finetune.critic_state name is refused here, naming the scene's
+        entries = next(t for t in validation_env.transform if isinstance(t, SimulatorState)).entries
     except Exception:
         validation_env.close()
         raise
     torch.manual_seed(cfg.seed)
-    agent = ResidualAgent(ft.residual_config(sizes, replan_interval=replan, privileged=[n for _, n in base._entries], base=str(init)))
+    agent = ResidualAgent(ft.residual_config(sizes, replan_interval=replan, privileged=[n for _, n in entries], base=str(init)))
 
     def validate(agent, episodes):
         return evaluate_residual(agent, validation_env, seeds=range(cfg.train.eval_seed, cfg.train.eval_seed + episodes), progress=False)
@@ -196,8 +199,10 @@ def finetune(cfg: DictConfig, run_dir: Path, started: float | None = None) -> di
         "env_steps": collection.env_steps, "updates": trainer.step, "train_episodes": collection.episodes,
         "train_success": collection.successes / max(collection.episodes, 1), "demos": demos,
         "updates_per_env_step": ft.utd, "validation": evaluation.curve, "collection": collection.curve,
-        "wall_s": {"bc": bc_done - started, "collect": collection.collect_s, "validation": evaluation.eval_s,
-                   "update": finetune_done - bc_done - collection.collect_s - evaluation.eval_s, "eval": eval_done - finetune_done,
+        "wall_s": {"bc": bc_done - started, "demos": demos["wall_s"] if demos else 0.0, "collect": collection.collect_s,
+                   "validation": evaluation.eval_s,
+                   "update": finetune_done - bc_done - collection.collect_s - evaluation.eval_s - (demos["wall_s"] if demos else 0.0),
+                   "eval": eval_done - finetune_done,
                    "total": eval_done - started},
         "env_steps_per_s": collection.env_steps / max(collection.collect_s, 1e-9),
         "checkpoint": str(trainer.last_checkpoint / "policy"), "finetune": asdict(ft),
@@ -214,3 +219,55 @@ def _bc_figure(init: Path) -> float | None:
         if candidate.is_file():
             return json.loads(candidate.read_text()).get("success_rate")
     return None
+
+
+def _finetune_ppo(cfg: DictConfig, ft: FinetuneConfig, run_dir: Path, init: Path, policy, replan: int | None, env_kwargs: dict,
+                  started: float, bc_done: float) -> dict:
+    """``finetune.algo=ppo``: chunk-level PPO on the VLA itself (:mod:`crl.finetune.ppo`)."""
+    from crl.evaluation import evaluate
+    from crl.finetune.agent import PRIVILEGED_KEY
+    from crl.finetune.ppo import ChunkPPOAgent, chunk_env_factory, ppo_trainer
+    from crl.loggers import make_logger
+    from crl.modules.policy import CompressorVLAPolicy
+    from crl.training import plot_history, write_history_csv
+
+    steps = replan or policy.config.chunk_size
+    factory = chunk_env_factory(cfg.env.id, policy, steps=steps, privileged=ft.critic_state, env_kwargs=env_kwargs)
+    probe = factory()  # the checks and the value's input size, before any collection
+    try:
+        check_policy_for_env(policy, probe, init)
+        privileged_dim = probe.observation_spec[PRIVILEGED_KEY].shape[-1]
+    finally:
+        probe.close()
+    agent = ChunkPPOAgent(policy.model, ft.ppo.settings(steps=steps, action_dim=policy.config.action_dim, privileged_dim=privileged_dim,
+                                                        gamma=ft.gamma))
+    logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project)
+    trainer, collection = ppo_trainer(agent, ft.ppo, factory=factory, decisions=-(-ft.env_steps // steps), lr=ft.lr, run_dir=run_dir,
+                                      task=cfg.env.id, seed=cfg.seed, logger=logger, log_every=ft.log_every)
+    try:
+        trainer.maybe_resume()
+        trainer.run()
+    finally:
+        collection.collector.shutdown()
+    finetune_done = time.perf_counter()
+    write_history_csv(trainer.history, run_dir / "history.csv")
+    plot_history(trainer.history, run_dir / "training_curve.png")
+    final = evaluate(CompressorVLAPolicy(agent.vla).eval(), cfg.env.id, episodes=cfg.eval.episodes, seed=cfg.eval.seed, replan_interval=replan,
+                     stop_on_success=True, env_kwargs=env_kwargs, num_envs=cfg.eval.num_envs)
+    eval_done = time.perf_counter()
+    results = {
+        "task": cfg.env.id, "init": str(init), "algo": "ppo", "success_rate": final["success_rate"],
+        "success": "once per episode (episodes end at success)", "episodes": final["episodes"],
+        "eval_seeds": [final["seeds"][0], final["seeds"][-1]], "subgoal_rates": final["subgoal_rates"],
+        "mean_episode_length": final["mean_episode_length"], "bc_success_rate": _bc_figure(init),
+        "env_steps": collection.env_steps, "decisions": collection.decisions, "updates": trainer.step,
+        "train_episodes": collection.episodes, "train_success": collection.successes / max(collection.episodes, 1),
+        "wall_s": {"bc": bc_done - started, "collect": collection.collect_s, "update": finetune_done - bc_done - collection.collect_s,
+                   "eval": eval_done - finetune_done, "total": eval_done - started},
+        "env_steps_per_s": collection.env_steps / max(collection.collect_s, 1e-9),
+        "checkpoint": str(trainer.last_checkpoint / "policy" / "vla"), "finetune": asdict(ft),
+        "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+    write_text_atomic(run_dir / "results.json", json.dumps(results, indent=2))
+    logger.close()
+    return results

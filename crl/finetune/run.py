@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from functools import partial
 from pathlib import Path
 
@@ -46,7 +46,7 @@ from crl.training.bc import Checkpoints
 __all__ = ["FinetuneConfig", "ResidualReplay", "ResidualCollection", "CriticWarmup", "TargetUpdate", "ResidualEvaluation",
            "ExpertResidual", "residual_trainer", "evaluate_residual", "ALGOS", "ROW_KEYS"]
 
-ALGOS = ("sac",)
+ALGOS = ("sac", "ppo")  # sac: the residual (the default); ppo: chunk-level PPO on the VLA itself (crl.finetune.ppo)
 BUFFER_DIR, STATE_FILE = "replay", "finetune.json"
 #: what a replay row keeps: the actor's and critic's inputs now and n steps on, the residual taken, the n-step reward
 ROW_KEYS = [OBSERVATION_KEY, PRIVILEGED_KEY, keys.ACTION_KEY, ("next", *OBSERVATION_KEY), ("next", *PRIVILEGED_KEY),
@@ -85,10 +85,19 @@ class FinetuneConfig:
     checkpoint_every: int = 2_500  # updates
     log_every: int = 50
     seed: int = 0
+    ppo: object = None  # algo=ppo: crl.finetune.ppo.PPOConfig's fields (a dict from the config)
 
     def __post_init__(self):
+        from crl.finetune.ppo import PPOConfig
+
         if self.algo not in ALGOS:
-            raise ValueError(f"finetune.algo={self.algo!r}; expected one of {list(ALGOS)} (a chunk-level PPO is not built yet)")
+            raise ValueError(f"finetune.algo={self.algo!r}; expected one of {list(ALGOS)}")
+        if not isinstance(self.ppo, PPOConfig):
+            known = {f.name for f in fields(PPOConfig)}
+            unknown = sorted(set(self.ppo or {}) - known)
+            if unknown:
+                raise ValueError(f"unknown finetune.ppo setting(s) {unknown}; known: {sorted(known)}")
+            self.ppo = PPOConfig(**(self.ppo or {}))
         if not self.alpha > 0:
             raise ValueError(f"finetune.alpha={self.alpha} must be > 0: the residual's bound (a fraction of each action's half-range)")
         if self.reward not in REWARDS:
@@ -244,11 +253,11 @@ class ResidualCollection(Collection, Callback):
         self._iterator = None
 
     def __call__(self, trainer: Trainer) -> None:
+        started, frames, ended, solved = time.perf_counter(), 0, 0, 0  # the collectors' start-up counts as collection
         if self._iterator is None:  # seeded past the scenes of the env steps already collected (a resumed run sees new ones)
             self.collector = self.make_collector(self.cfg.seed + self.env_steps)
             self._iterator = iter(self.collector)
         self.collector.update_policy_weights_()
-        started, frames, ended, solved = time.perf_counter(), 0, 0, 0
         target = max(self.cfg.frames_per_batch, self.cfg.learning_starts - len(self.replay.online))
         while frames < target:
             batch = next(self._iterator)
@@ -379,6 +388,7 @@ def residual_trainer(agent: ResidualAgent, cfg: FinetuneConfig, *, factory, run_
 def collect_demos(factory, replay: ResidualReplay, cfg: FinetuneConfig, multistep: MultiStep | None) -> dict:
     """``cfg.demo_episodes`` episodes of :class:`ExpertResidual` through the residual env into
     ``replay.demos`` (one simulator, seeds from ``cfg.seed + 10**6``); returns their success rate."""
+    started = time.perf_counter()
     env = factory()
     spec = env.base_env.full_action_spec[keys.ACTION_KEY]
     actor = ExpertResidual(cfg.alpha, spec.space.low, spec.space.high)
@@ -392,4 +402,5 @@ def collect_demos(factory, replay: ResidualReplay, cfg: FinetuneConfig, multiste
                 replay.demos.extend(transitions(episode, multistep))
     finally:
         env.close()
-    return {"episodes": cfg.demo_episodes, "success_rate": solved / max(cfg.demo_episodes, 1), "rows": len(replay.demos)}
+    return {"episodes": cfg.demo_episodes, "success_rate": solved / max(cfg.demo_episodes, 1), "rows": len(replay.demos),
+            "wall_s": time.perf_counter() - started}
