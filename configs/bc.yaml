@@ -16,7 +16,7 @@ env:
 
 data:
   num_demos: null        # null: the task's own (crl/envs/tasks.py: 400; a suite: each task's); N: N (a suite: split evenly)
-                         # data costs ~2.0 s per planned demo here (plan + convert + render); see README, time budget
+                         # data costs ~2.0 s per planned demo here (plan + convert + render); see docs/experiments/2026-12-25-behaviour-cloning-record.md
   frame_stride: 4        # render every 4th demo step: frames are the cost of RGB demos on a CPU
   source: null           # planner: ManiSkill's motion planner + conversion; expert: crl's scripted expert (crl/experts);
                          # null: the task's (crl/envs/tasks.py: expert for PickCube, where it was measured better)

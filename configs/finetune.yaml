@@ -15,11 +15,11 @@ finetune:
   alpha: 0.25             # the residual's bound: a fraction of each action dimension's half-range
   reward: sparse          # sparse: -1 per step until success, terminating there; dense: ManiSkill's normalized_dense - 1
   critic_state: all       # simulator entries the critic reads (asymmetric): all, [] or actor / articulation names
-  env_steps: 50000        # env steps collected by the residual (the expert's demo episodes aside)
+  env_steps: 80000        # env steps collected by the residual (the expert's demo episodes aside): ~1 hour here
   frames_per_batch: 200   # env steps per collection, over all collectors
-  utd: 0.5                # updates per env step
-  learning_starts: 1000   # env steps collected before the first update
-  critic_warmup: 1000     # updates of the critics alone before the actor and temperature move
+  utd: 1                  # updates per env step (an update is ~15 ms here, overhead-bound: benchmarks/results/finetune-*.json)
+  learning_starts: 2000   # env steps collected before the first update
+  critic_warmup: 2000     # updates of the critics alone before the actor and temperature move
   batch_size: 256
   lr: 3e-4
   gamma: 0.97
@@ -34,7 +34,7 @@ finetune:
   init_std: 0.5           # the residual's pre-tanh standard deviation at step 0 (its mean starts at 0: the BC policy)
   entropy_init: 0.05      # SAC's temperature at the start
   collectors: 2           # simulator processes collecting (TorchRL MultiSyncCollector when > 1)
-  eval_every: 5000        # updates between evaluations on the validation seeds (from train.eval_seed)
+  eval_every: 10000       # updates between evaluations on the validation seeds (from train.eval_seed)
   eval_episodes: 20
   checkpoint_every: 2500  # updates; each checkpoint holds the replay buffer: a killed run resumes with it
   log_every: 50

@@ -1,6 +1,6 @@
 # @package _global_
 # The colour suite's four pick tasks (one policy, four instructions, only the words say which cube) with the recipe
-# measured in sessions 41-43 (README, "Language that generalises"): 128 px, 600 scenes (2,400 demos), MPNet instruction
+# measured in sessions 41-43 (docs/experiments/2026-12-25-instruction-suite-record.md, "Language that generalises"): 128 px, 600 scenes (2,400 demos), MPNet instruction
 # features (make text-mpnet), the colours permuted from step 2,000, word dropout, LayerNorm on the compressor's queries
 # and the demos' first frames at 90% of each batch until the policy uses the words, 50% after (the first share takes
 # training seeds off the plateau where the words are never used; held throughout, one seed never learnt to read the

@@ -26,6 +26,7 @@ correct:
 finetune:
   env_steps: 100
   frames_per_batch: 20
+  utd: 0.5
   learning_starts: 20
   critic_warmup: 10
   batch_size: 16

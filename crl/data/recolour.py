@@ -21,7 +21,7 @@ face's dark channels). Checked against the simulator's render of the same state 
 moved to each other's poses (``tests/data/test_recolour.py``, ``benchmarks/recolour_fidelity.py``:
 at most 6 of 255 on a recoloured pixel).
 
-Measured (README, "One policy, many instructions"): from the first step it does not teach the rule.
+Measured (docs/experiments/2026-12-25-instruction-suite-record.md): from the first step it does not teach the rule.
 With every row recoloured the policy never uses the instruction (the probe's loss the same under any
 instruction through 8,000 steps). Switched on after the plain rows have given the words a path into the
 chunk (``curriculum.recolour_from``: from step 1,500 of the grounding probe's 4,000,

@@ -25,7 +25,7 @@ PICK_CUBE_VIEW = {"base_camera": {"fov": 0.9, "eye": [0.3, 0.0, 0.6], "target": 
 #: PickCube's proprio without the joint velocities. Motion-planned demos move smoothly, so qvel
 #: predicts the next action without looking at the cube: with it a BC policy learnt the demos'
 #: timing and went where the cube was not (4% held-out); without it, 13% at the same 4000 steps
-#: and 96% at 10,000 (README, "Measured"), though its training loss is twice as high.
+#: and 96% at 10,000 (docs/experiments/2026-12-25-behaviour-cloning-record.md, "Measured"), though its training loss is twice as high.
 NO_VELOCITY = ("qpos", "is_grasped", "tcp_pose", "goal_pos")
 
 #: PushCube's base camera in front of the table, looking back at the robot. From above (ManiSkill's
@@ -238,7 +238,7 @@ TASKS: dict[str, TaskSpec] = {
         camera_views=PICK_CUBE_VIEW,
         proprio=NO_VELOCITY,
         # 96% held-out against the planner's 83% at 400 demos x 6000 steps, data in 1.9 min against
-        # 13.3 (README, "Expert demos")
+        # 13.3 (docs/experts.md)
         demo_source="expert",
     ),
     "StackCube": TaskSpec(
@@ -255,7 +255,7 @@ TASKS: dict[str, TaskSpec] = {
         # 6,000 steps: 65% held-out in a ~68-min run (session 14); 5,000 (the x0.1 decay at 3,333):
         # 63% in 53 min from nothing (session 17), 47% (session 21); 10,000-10,427 on a ~2x faster
         # machine: 76% (session 22, seed 0) and 71% in 37.7 min from nothing (session 23, seed 1)
-        # (README, "StackCube with its recipe")
+        # (docs/experiments/2026-12-25-behaviour-cloning-record.md, "StackCube with its recipe")
         train_steps=10000,
     ),
     "PushCube": TaskSpec(
@@ -313,14 +313,14 @@ TASKS: dict[str, TaskSpec] = {
         demo_source="expert",  # ManiSkill has no motion-planning solution for any two-robot task
         # 6,000 steps learnt the right arm's phase only: 5% held-out (session 12); 10,000 (the x0.1 decay at
         # 6,667): 18%, the left arm's grasp 29% -> 56%, in 58.5 min from nothing at ~4.2 steps/s (session 23;
-        # README, "Two arms"); 15,000 (session 24): 21%, within noise, for ~23 min more
+        # docs/experiments/2026-12-25-behaviour-cloning-record.md, "Two arms"); 15,000 (session 24): 21%, within noise, for ~23 min more
         train_steps=10000,
         # 800 demos (session 25): 23% against 400's 18%, every subgoal up (green placed 53 -> 64%, blue grasped
         # 56 -> 68%), 57.2 min from nothing (data 11.5: +4.7; the same 10,000 steps): more placing examples help
         num_demos=800,
         # re-planning every 4 steps of the 8-step chunk (session 25, the 800-demo policy, the same 100 held-out
         # seeds): 35% against 23% for whole chunks, the stack 23 -> 36%: the placing and stacking need feedback
-        # within a chunk (README, "Two arms")
+        # within a chunk (docs/experiments/2026-12-25-behaviour-cloning-record.md, "Two arms")
         replan_interval=4,
     ),
 }

@@ -61,11 +61,11 @@ class FinetuneConfig:
     alpha: float = 0.25  # the residual's bound, a fraction of each action dimension's half-range
     reward: str = "sparse"  # sparse: -1 per step until success (terminates there); dense: ManiSkill's normalized_dense - 1
     critic_state: object = "all"  # the simulator entries the critic reads: all, [] (none) or actor / articulation names
-    env_steps: int = 50_000  # env steps collected (demo episodes aside)
+    env_steps: int = 80_000  # env steps collected (demo episodes aside)
     frames_per_batch: int = 200  # env steps per collection, over all collectors
-    utd: float = 0.5  # updates per env step
-    learning_starts: int = 1_000  # env steps collected before the first update
-    critic_warmup: int = 1_000  # updates of the critics alone before the actor and temperature move
+    utd: float = 1.0  # updates per env step
+    learning_starts: int = 2_000  # env steps collected before the first update
+    critic_warmup: int = 2_000  # updates of the critics alone before the actor and temperature move
     batch_size: int = 256
     lr: float = 3e-4
     gamma: float = 0.97
@@ -80,7 +80,7 @@ class FinetuneConfig:
     init_std: float = 0.5
     entropy_init: float = 0.05
     collectors: int = 2
-    eval_every: int = 5_000  # updates between evaluations on the validation seeds
+    eval_every: int = 10_000  # updates between evaluations on the validation seeds
     eval_episodes: int = 20
     checkpoint_every: int = 2_500  # updates
     log_every: int = 50

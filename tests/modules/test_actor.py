@@ -82,7 +82,7 @@ README = Path(__file__).resolve().parents[2] / "README.md"
 def readme_pipeline_example() -> str:
     """The python block under the README's "In your own TorchRL pipeline" heading, as written."""
     text = README.read_text()
-    section = text[text.index("### In your own TorchRL pipeline"):]
+    section = text[text.index("## In your own TorchRL pipeline"):]
     return section[section.index("```python\n") + len("```python\n"): section.index("\n```\n")]
 
 

@@ -30,11 +30,11 @@ class TestCountMacs:
 
 
 def readme_flops_rows() -> list[dict]:
-    """The rows of the README's "FLOPs at paper scale" table: variant, k, w, tokens, TMACs, ratio."""
+    """The rows of the "FLOPs at paper scale" table of ``docs/policy.md``: variant, k, w, tokens, TMACs, ratio."""
     from pathlib import Path
 
-    text = (Path(__file__).resolve().parents[2] / "README.md").read_text()
-    section = text[text.index("### FLOPs at paper scale"):]
+    text = (Path(__file__).resolve().parents[2] / "docs" / "policy.md").read_text()
+    section = text[text.index("## FLOPs at paper scale"):]
     rows = []
     for line in section.splitlines():
         cells = [c.strip().strip("*") for c in line.strip().strip("|").split("|")]

@@ -185,7 +185,7 @@ def compose_bc(*overrides, name="bc", hydra_config=False):
 
 class TestColorpickExperiment:
     def test_is_the_measured_recipe(self, tmp_path):
-        """``+experiment=colorpick`` trains what session 43's ablation command measured (README, "Language that
+        """``+experiment=colorpick`` trains what session 43's ablation command measured (docs/experiments/2026-12-25-instruction-suite-record.md, "Language that
         generalises"): the same env, data, model, compressor and train settings but those that only keep or check."""
         import argparse
 
