@@ -149,6 +149,27 @@ class TestReplay:
         torch.testing.assert_close(again.online.storage[:50]["x"], replay.online.storage[:50]["x"])
 
 
+    def test_n_step_rows_take_the_flags_of_the_step_they_bootstrap_from(self):
+        """MultiStep's rows: a row k < n steps before a success is terminal (no bootstrap from the terminal
+        state); a row cut by the batch's end bootstraps from the batch's last next observation."""
+        from torchrl.data.postprocs import MultiStep
+
+        T, ended = 8, 3
+        obs = torch.arange(T, dtype=torch.float32).unsqueeze(-1)
+        done = torch.zeros(T, 1, dtype=torch.bool)
+        done[ended] = True
+        batch = TensorDict({OBSERVATION_KEY: obs, PRIVILEGED_KEY: obs, keys.ACTION_KEY: torch.zeros(T, 1),
+                            ("next", *OBSERVATION_KEY): obs + 1, ("next", *PRIVILEGED_KEY): obs + 1,
+                            ("next", keys.REWARD_KEY): -torch.ones(T, 1), ("next", keys.DONE_KEY): done.clone(),
+                            ("next", keys.TERMINATED_KEY): done.clone(), ("collector", "traj_ids"): torch.tensor([0] * 4 + [1] * 4)}, [T])
+        rows = transitions(batch, MultiStep(gamma=0.9, n_steps=3))
+        assert rows["steps_to_next_obs"].flatten().tolist() == [3, 3, 2, 1, 3, 3, 2, 1]
+        assert rows["next", *OBSERVATION_KEY].flatten().tolist() == [3, 4, 4, 4, 7, 8, 8, 8]
+        assert rows["next", keys.TERMINATED_KEY].flatten().tolist() == [False, True, True, True, False, False, False, False]
+        assert rows["next", keys.DONE_KEY].flatten().tolist() == [False, True, True, True, False, False, False, False]
+        torch.testing.assert_close(rows["next", keys.REWARD_KEY].flatten(), torch.tensor([-2.71, -2.71, -1.9, -1.0] * 2))
+
+
 class TestOnTheLoop:
     def test_critics_warm_up_then_the_actor_moves(self, policy_dir, tmp_path):
         """The SAC phase on the one training loop: the critics alone for critic_warmup updates (the actor's
@@ -202,7 +223,7 @@ class TestChunkPPO:
         try:
             trainer.run()
         finally:
-            collection.collector.shutdown()
+            collection.shutdown()
         assert trainer.step == 4 and collection.decisions == 12 and collection.env_steps == 48  # no episode ends in 48 steps
         assert {"loss_objective", "loss_critic"} <= set(trainer.history[-1])
         batch = collection.sampler.batch

@@ -46,7 +46,8 @@ class ResidualConfig:
     """The residual learner; ``finetune.*`` in ``configs/finetune.yaml`` sets the trainable half.
 
     The sizes (``observation_dim``, ``privileged_dim``, ``action_dim``) come from the env
-    (:meth:`crl.finetune.env.FrozenBasePolicy.sizes`); ``privileged`` names its entries.
+    (:func:`crl.finetune.env.residual_sizes`); ``privileged`` names the simulator entries the critic reads,
+    ``replan_interval`` the base policy's re-planning: both define the rows, so a resume must match them.
     """
 
     observation_dim: int
@@ -59,11 +60,11 @@ class ResidualConfig:
     init_std: float = 0.5  # the pre-tanh standard deviation at initialisation (exploration at step 0)
     gamma: float = 0.97
     entropy_init: float = 0.05  # SAC's temperature at the start (learnt towards -action_dim entropy)
-    replan_interval: int | None = None  # provenance: the base policy's re-plan interval
-    privileged: list[str] = field(default_factory=list)  # provenance: the simulator entries the critic reads
+    replan_interval: int | None = None  # the base policy's re-plan interval (the env's dynamics for the residual)
+    privileged: list[str] = field(default_factory=list)  # the simulator entries the critic reads
     base: str = ""  # provenance: where the frozen policy came from (a copy is saved beside the weights)
 
-    PROVENANCE = ("replan_interval", "privileged", "base")
+    PROVENANCE = ("base",)
 
     def __post_init__(self):
         if not self.alpha > 0:

@@ -16,7 +16,7 @@ features; at every step it writes
 and drops the frames from its output (``keep_frames=False``), so collected rows carry features, not
 pixels: the replay stores them (the project's token replay). Its action is the residual
 ``r in [-1, 1]^A``, which becomes ``clip(base + alpha * r * half_range, low, high)`` before the simulator
-steps. With ``r = 0`` the env acts exactly as the BC policy's closed-loop actor does.
+steps (a component with ``r = 0`` is the base action as it is, unclipped, as the BC policy sends it). With ``r = 0`` the env acts exactly as the BC policy's closed-loop actor does.
 
 :class:`SimulatorState` writes ``("residual", "privileged")`` beside it: the named entries of the
 simulator's state (ManiSkill's ``get_state_dict()``: poses and velocities of actors and articulations),

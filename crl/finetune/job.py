@@ -172,13 +172,17 @@ def finetune(cfg: DictConfig, run_dir: Path, started: float | None = None) -> di
     logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project)
     demo_factory = residual_env_factory(cfg.env.id, str(init), privileged=ft.critic_state, expert=True, **common) if ft.demo_episodes else None
     trainer, collection, evaluation = residual_trainer(agent, ft, factory=factory, run_dir=run_dir, task=cfg.env.id, evaluate=validate,
-                                                       logger=logger, demo_factory=demo_factory)
+                                                       logger=logger, demo_factory=demo_factory,
+                                                       identity={"init": str(init), "reward": ft.reward, "n_step": ft.n_step,
+                                                                 "gamma": ft.gamma})
     demos = None
     try:
         resumed = trainer.maybe_resume()
         if not resumed and ft.demo_episodes:
             demos = trainer.demo_source()
             print(f"[crl.finetune] expert through the residual: {demos}", flush=True)
+        if not resumed and ft.eval_episodes:
+            evaluation.evaluate_now(trainer)  # step 0: the frozen policy (the residual is 0)
         trainer.run()
     finally:
         collection.shutdown()
@@ -198,7 +202,7 @@ def finetune(cfg: DictConfig, run_dir: Path, started: float | None = None) -> di
         "mean_episode_length": final["mean_episode_length"], "bc_success_rate": baseline,
         "env_steps": collection.env_steps, "updates": trainer.step, "train_episodes": collection.episodes,
         "train_success": collection.successes / max(collection.episodes, 1), "demos": demos,
-        "updates_per_env_step": ft.utd, "validation": evaluation.curve, "collection": collection.curve,
+        "updates_per_env_step": trainer.step / max(collection.env_steps, 1), "validation": evaluation.curve, "collection": collection.curve,
         "wall_s": {"bc": bc_done - started, "demos": demos["wall_s"] if demos else 0.0, "collect": collection.collect_s,
                    "validation": evaluation.eval_s,
                    "update": finetune_done - bc_done - collection.collect_s - evaluation.eval_s - (demos["wall_s"] if demos else 0.0),
@@ -248,7 +252,7 @@ def _finetune_ppo(cfg: DictConfig, ft: FinetuneConfig, run_dir: Path, init: Path
         trainer.maybe_resume()
         trainer.run()
     finally:
-        collection.collector.shutdown()
+        collection.shutdown()
     finetune_done = time.perf_counter()
     write_history_csv(trainer.history, run_dir / "history.csv")
     plot_history(trainer.history, run_dir / "training_curve.png")

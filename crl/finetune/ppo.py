@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from dataclasses import asdict, dataclass, fields
 from functools import partial
 from pathlib import Path
@@ -37,7 +38,7 @@ from crl import keys
 from crl.finetune.agent import PRIVILEGED_KEY, mlp
 from crl.finetune.env import SimulatorState
 from crl.io import staged_directory
-from crl.training import Collection, Trainer
+from crl.training import Callback, Collection, Trainer
 
 __all__ = ["PPOConfig", "ChunkPPOSettings", "ChunkPPOAgent", "ChunkPPOPolicy", "chunk_env_factory", "OnPolicyBatches", "PPOCollection", "ppo_trainer",
            "SAMPLE_KEY", "EXECUTED_KEY", "PPO_TRAIN"]
@@ -45,7 +46,7 @@ __all__ = ["PPOConfig", "ChunkPPOSettings", "ChunkPPOAgent", "ChunkPPOPolicy", "
 SAMPLE_KEY = ("ppo", "sample")  # the sampled normalised steps, flat [R * A]: what the log-probability is of
 EXECUTED_KEY = ("ppo", "chunk")  # the same steps in env units, [R, A]: what MultiAction executes
 LOG_PROB_KEY = ("ppo", "sample_log_prob")
-CONFIG_FILE, WEIGHTS_FILE, VLA_DIR = "ppo_config.json", "ppo.safetensors", "vla"
+CONFIG_FILE, WEIGHTS_FILE, VLA_DIR, STATE_FILE = "ppo_config.json", "ppo.safetensors", "vla", "ppo.json"
 PPO_TRAIN = ("head", "decoder")
 
 
@@ -254,22 +255,21 @@ class OnPolicyBatches:
         return self.batch[index]
 
 
-class PPOCollection(Collection):
+class PPOCollection(Collection, Callback):
     """Before every ``ppo.updates_per_collection`` updates: one batch of decisions from the collector, its
-    advantages and value targets (GAE, no gradient), as the sampler's batch; rates to the log row."""
+    advantages and value targets (GAE, no gradient), as the sampler's batch; rates to the log row. Its
+    counters travel with each checkpoint; a resumed run's collector starts on new scenes."""
 
-    def __init__(self, collector, sampler: OnPolicyBatches, agent: ChunkPPOAgent, ppo: PPOConfig):
-        import time
-
-        self._time = time.perf_counter
-        self.collector, self.sampler, self.agent = collector, sampler, agent
+    def __init__(self, make_collector, sampler: OnPolicyBatches, agent: ChunkPPOAgent, ppo: PPOConfig, seed: int = 0):
+        self.make_collector, self.sampler, self.agent, self.seed = make_collector, sampler, agent, seed
         self.every = ppo.updates_per_collection
         self.env_steps, self.decisions, self.episodes, self.successes, self.collect_s = 0, 0, 0, 0, 0.0
-        self._iterator = None
+        self.collector, self._iterator = None, None
 
     def __call__(self, trainer: Trainer) -> None:
-        started = self._time()
+        started = time.perf_counter()
         if self._iterator is None:
+            self.collector = self.make_collector(self.seed + self.env_steps)
             self._iterator = iter(self.collector)
         self.collector.update_policy_weights_()
         batch = next(self._iterator)
@@ -280,12 +280,30 @@ class PPOCollection(Collection):
         ended, solved = int(done.sum()), int((done & success).sum())
         steps = int(-batch.get(("next", keys.REWARD_KEY)).sum() + solved)  # every executed step costs -1 but the successes' last
         self.sampler.set(batch.reshape(-1))
-        elapsed = self._time() - started
+        elapsed = time.perf_counter() - started
         self.env_steps, self.decisions = self.env_steps + steps, self.decisions + batch.numel()
         self.episodes, self.successes, self.collect_s = self.episodes + ended, self.successes + solved, self.collect_s + elapsed
         trainer.row.update(env_steps=self.env_steps, env_steps_per_s=steps / elapsed)
         if ended:
             trainer.row["train_success"] = solved / ended
+
+    def shutdown(self) -> None:
+        if self.collector is not None:
+            self.collector.shutdown()
+            self.collector, self._iterator = None, None
+
+    def extras(self):
+        names = ("env_steps", "decisions", "episodes", "successes", "collect_s")
+
+        def save(staging: Path) -> None:
+            (staging / STATE_FILE).write_text(json.dumps({name: getattr(self, name) for name in names}))
+
+        return [save]
+
+    def on_resume(self, trainer: Trainer) -> None:
+        for name, value in json.loads((trainer.last_checkpoint / STATE_FILE).read_text()).items():
+            setattr(self, name, value)
+        # checkpoints are taken at collection boundaries (Checkpoints(every)): the next update collects anew
 
 
 def ppo_trainer(agent: ChunkPPOAgent, ppo: PPOConfig, *, factory, decisions: int, lr: float, run_dir, task: str, seed: int = 0,
@@ -296,11 +314,13 @@ def ppo_trainer(agent: ChunkPPOAgent, ppo: PPOConfig, *, factory, decisions: int
 
     from crl.training import TrainConfig
 
-    env = factory()
-    env.set_seed(seed)
-    collector = Collector(env, agent.actor, frames_per_batch=ppo.decisions_per_batch, total_frames=-1)
+    def make_collector(at: int):
+        env = factory()
+        env.set_seed(at)
+        return Collector(env, agent.actor, frames_per_batch=ppo.decisions_per_batch, total_frames=-1)
+
     sampler = OnPolicyBatches(ppo.minibatch, seed=seed)
-    collection = PPOCollection(collector, sampler, agent, ppo)
+    collection = PPOCollection(make_collector, sampler, agent, ppo, seed=seed)
     collections = -(-decisions // ppo.decisions_per_batch)
     cfg = TrainConfig(steps=collections * collection.every, batch_size=ppo.minibatch, lr=lr, weight_decay=0.0, warmup_steps=0, decay_at=1.0,
                       grad_clip=1.0, random_shift=0, log_every=log_every, eval_every=10**9, eval_episodes=0,
@@ -308,7 +328,7 @@ def ppo_trainer(agent: ChunkPPOAgent, ppo: PPOConfig, *, factory, decisions: int
     from crl.training.bc import Checkpoints
 
     trainer = Trainer(ChunkPPOPolicy(agent), cfg, sampler=sampler, losses=[agent.loss], collect=collection,
-                      callbacks=[*callbacks, Checkpoints(collection.every)], run_dir=run_dir, identity={"task": task}, seed=seed,
+                      callbacks=[*callbacks, collection, Checkpoints(collection.every)], run_dir=run_dir, identity={"task": task}, seed=seed,
                       logger=logger, desc="chunk PPO")
     return trainer, collection
 

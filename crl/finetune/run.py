@@ -5,7 +5,7 @@
 - the :class:`~crl.finetune.ResidualPolicy` it trains and publishes (actor + critics + entropy
   coefficient in one :class:`~crl.finetune.ResidualAgent`), and its loss, TorchRL's ``SACLoss`` behind
   :class:`CriticWarmup` (the actor and temperature wait ``critic_warmup`` updates while the critics learn
-  the base policy's values);
+  the values of the initial residual: the base policy with the actor's exploration noise);
 - :class:`ResidualReplay`: online rows in a TorchRL buffer (features, not frames: a row is ~1.5 KB) and,
   optionally, rows of the expert acting through the same env (``demo_episodes``), a fixed share of every
   batch (``demo_share``, RLPD's 50/50 by default where there are demos);
@@ -15,8 +15,8 @@
   actor on held-out seeds, and checkpoints holding the buffer and the env steps reached, so that a killed
   run resumes with what it had collected.
 
-``updates per env step`` is ``utd``: the loop collects ``frames_per_batch`` steps before every
-``frames_per_batch * utd`` updates.
+``updates per env step`` is ``utd``: the loop collects ``learning_starts`` env steps first, then
+``frames_per_batch`` steps before every ``frames_per_batch * utd`` updates, ``env_steps`` in all.
 """
 
 from __future__ import annotations
@@ -47,7 +47,8 @@ __all__ = ["FinetuneConfig", "ResidualReplay", "ResidualCollection", "CriticWarm
            "ExpertResidual", "residual_trainer", "evaluate_residual", "ALGOS", "ROW_KEYS"]
 
 ALGOS = ("sac", "ppo")  # sac: the residual (the default); ppo: chunk-level PPO on the VLA itself (crl.finetune.ppo)
-BUFFER_DIR, STATE_FILE = "replay", "finetune.json"
+BUFFER_DIR, STATE_FILE, VALIDATION_FILE = "replay", "finetune.json", "validation.json"
+DEMO_SEED_BASE = 3_000_000  # the expert's episodes through the residual env (evaluation: 1,000,000 up; validation: 2,000,000 up)
 #: what a replay row keeps: the actor's and critic's inputs now and n steps on, the residual taken, the n-step reward
 ROW_KEYS = [OBSERVATION_KEY, PRIVILEGED_KEY, keys.ACTION_KEY, ("next", *OBSERVATION_KEY), ("next", *PRIVILEGED_KEY),
             ("next", keys.REWARD_KEY), ("next", keys.DONE_KEY), ("next", keys.TERMINATED_KEY), "steps_to_next_obs"]
@@ -64,7 +65,7 @@ class FinetuneConfig:
     env_steps: int = 80_000  # env steps collected (demo episodes aside)
     frames_per_batch: int = 200  # env steps per collection, over all collectors
     utd: float = 1.0  # updates per env step
-    learning_starts: int = 2_000  # env steps collected before the first update
+    learning_starts: int = 2_000  # env steps collected before the first update (part of env_steps)
     critic_warmup: int = 2_000  # updates of the critics alone before the actor and temperature move
     batch_size: int = 256
     lr: float = 3e-4
@@ -119,8 +120,19 @@ class FinetuneConfig:
             raise ValueError(f"finetune.tau={self.tau} must be in (0, 1], gamma={self.gamma} in (0, 1), lr={self.lr} > 0")
 
     @property
+    def first_collection(self) -> int:
+        """Env steps of the first collection: ``learning_starts`` (at least one batch), in whole batches."""
+        return max(1, -(-self.learning_starts // self.frames_per_batch)) * self.frames_per_batch
+
+    @property
+    def collections(self) -> int:
+        """Collections in the run: the first, then one batch each until ``env_steps`` (rounded up to whole batches)."""
+        return 1 + max(0, -(-(self.env_steps - self.first_collection) // self.frames_per_batch))
+
+    @property
     def updates(self) -> int:
-        return int(self.env_steps * self.utd)
+        """Updates in the run: ``updates_per_collection`` after each collection (``utd`` per env step beyond the first)."""
+        return self.collections * self.updates_per_collection
 
     @property
     def updates_per_collection(self) -> int:
@@ -184,10 +196,18 @@ def transitions(batch: TensorDictBase, multistep: MultiStep | None) -> TensorDic
     """A collector's ``[envs, T]`` (or ``[T]``) batch as flat replay rows with n-step rewards and targets."""
     if batch.ndim == 1:
         batch = batch.unsqueeze(0)
-    if multistep is not None:
-        batch = multistep(batch.clone(False))
-    else:
+    if multistep is None:
         batch.set("steps_to_next_obs", torch.ones(*batch.shape, 1, dtype=torch.int64))
+        return batch.select(*ROW_KEYS).reshape(-1)
+    flags = {key: batch.get(("next", key)).clone() for key in (keys.DONE_KEY, keys.TERMINATED_KEY)}
+    batch = multistep(batch.clone(False))
+    # MultiStep moves the next observation up to n steps on but leaves the done flags at step t's: a row k < n steps
+    # before a success would bootstrap from the terminal state. Its flags are those of the step its next observation
+    # follows, t + steps_to_next_obs - 1.
+    steps = batch.get("steps_to_next_obs").reshape(*batch.shape)
+    last = (torch.arange(batch.shape[-1]) + steps - 1).clamp_max(batch.shape[-1] - 1)
+    for key, flag in flags.items():
+        batch.set(("next", key), flag.gather(1, last.unsqueeze(-1)))
     return batch.select(*ROW_KEYS).reshape(-1)
 
 
@@ -258,7 +278,7 @@ class ResidualCollection(Collection, Callback):
             self.collector = self.make_collector(self.cfg.seed + self.env_steps)
             self._iterator = iter(self.collector)
         self.collector.update_policy_weights_()
-        target = max(self.cfg.frames_per_batch, self.cfg.learning_starts - len(self.replay.online))
+        target = self.cfg.first_collection if not self.env_steps else self.cfg.frames_per_batch
         while frames < target:
             batch = next(self._iterator)
             done = batch.get(("next", keys.DONE_KEY)).reshape(-1)
@@ -312,24 +332,34 @@ class ResidualEvaluation(Callback):
         self.evaluate, self.every, self.episodes, self.collection = evaluate, every, episodes, collection
         self.curve: list[dict] = []
         self.eval_s = 0.0
+        self.started = time.perf_counter()  # each point's wall_s counts from here (this process: a resume starts again)
 
     def after_update(self, trainer: Trainer) -> None:
-        if not self.episodes or not (trainer.step % self.every == 0 or trainer.step == trainer.cfg.steps):
-            return
+        if self.episodes and (trainer.step % self.every == 0 or trainer.step == trainer.cfg.steps):
+            self.evaluate_now(trainer)
+
+    def evaluate_now(self, trainer: Trainer) -> None:
+        """One evaluation now (at step 0: the frozen policy's own figure on the validation seeds, where the curve starts)."""
         started = time.perf_counter()
         result = self.evaluate(trainer.policy.model, self.episodes)
         self.eval_s += time.perf_counter() - started
         point = {"step": trainer.step, "env_steps": self.collection.env_steps if self.collection else None,
-                 "success_rate": result["success_rate"], "subgoal_rates": result["subgoal_rates"]}
+                 "wall_s": started - self.started, "success_rate": result["success_rate"], "subgoal_rates": result["subgoal_rates"]}
         self.curve.append(point)
         trainer.row["val_success"] = result["success_rate"]
         tqdm.write(f"[crl.finetune] step {trainer.step}, {point['env_steps']} env steps: success {result['success_rate']:.2f} "
                    f"{result['subgoal_rates']}")
         trainer.restart_clock()
 
+    def extras(self):
+        def save(staging: Path) -> None:
+            (staging / VALIDATION_FILE).write_text(json.dumps({"curve": self.curve, "eval_s": self.eval_s}))
+
+        return [save]
+
     def on_resume(self, trainer: Trainer) -> None:
-        self.curve = [row for row in trainer.history if "val_success" in row]  # what the log kept
-        self.curve = [{"step": r["step"], "env_steps": r.get("env_steps"), "success_rate": r["val_success"]} for r in self.curve]
+        saved = json.loads((trainer.last_checkpoint / VALIDATION_FILE).read_text())
+        self.curve, self.eval_s = saved["curve"], saved["eval_s"]
 
 
 def evaluate_residual(agent: ResidualAgent, env, *, seeds, progress: bool = True) -> dict:
@@ -367,10 +397,11 @@ def make_collector(factory, actor, cfg: FinetuneConfig, seed: int):
 
 
 def residual_trainer(agent: ResidualAgent, cfg: FinetuneConfig, *, factory, run_dir, task: str, evaluate=None, logger=None,
-                     demo_factory=None) -> tuple[Trainer, ResidualCollection, ResidualEvaluation]:
+                     demo_factory=None, identity: dict | None = None) -> tuple[Trainer, ResidualCollection, ResidualEvaluation]:
     """The loop that fine-tunes ``agent`` on the residual env ``factory()`` builds (see the module
     docstring). ``evaluate(agent, episodes) -> result`` runs the in-training evaluations;
-    ``demo_factory``: the same env with the expert's labels, for ``cfg.demo_episodes``."""
+    ``demo_factory``: the same env with the expert's labels, for ``cfg.demo_episodes``; ``identity``: what a
+    resume must match besides the task (the run's init, reward, returns)."""
     replay = ResidualReplay(cfg.capacity, cfg.batch_size, demo_share=cfg.demo_share, seed=cfg.seed)
     multistep = MultiStep(gamma=cfg.gamma, n_steps=cfg.n_step) if cfg.n_step > 1 else None
     policy = ResidualPolicy(agent)
@@ -379,7 +410,7 @@ def residual_trainer(agent: ResidualAgent, cfg: FinetuneConfig, *, factory, run_
     evaluation = ResidualEvaluation(evaluate, cfg.eval_every, cfg.eval_episodes if evaluate is not None else 0, collection)
     callbacks = [TargetUpdate(loss, cfg.tau, cfg.critic_warmup), collection, evaluation, Checkpoints(cfg.checkpoint_every)]
     trainer = Trainer(policy, cfg.train_config(), sampler=replay, losses=[loss], collect=collection, callbacks=callbacks,
-                      run_dir=run_dir, identity={"task": task}, seed=cfg.seed, logger=logger, desc="fine-tuning")
+                      run_dir=run_dir, identity={"task": task, **(identity or {})}, seed=cfg.seed, logger=logger, desc="fine-tuning")
     if cfg.demo_episodes and demo_factory is not None:
         trainer.demo_source = lambda: collect_demos(demo_factory, replay, cfg, multistep)
     return trainer, collection, evaluation
@@ -387,7 +418,8 @@ def residual_trainer(agent: ResidualAgent, cfg: FinetuneConfig, *, factory, run_
 
 def collect_demos(factory, replay: ResidualReplay, cfg: FinetuneConfig, multistep: MultiStep | None) -> dict:
     """``cfg.demo_episodes`` episodes of :class:`ExpertResidual` through the residual env into
-    ``replay.demos`` (one simulator, seeds from ``cfg.seed + 10**6``); returns their success rate."""
+    ``replay.demos`` (one simulator, seeds from :data:`DEMO_SEED_BASE`, disjoint from the final evaluation's
+    1,000,000 up and the validation's 2,000,000 up); returns their success rate."""
     started = time.perf_counter()
     env = factory()
     spec = env.base_env.full_action_spec[keys.ACTION_KEY]
@@ -396,7 +428,7 @@ def collect_demos(factory, replay: ResidualReplay, cfg: FinetuneConfig, multiste
     try:
         with torch.no_grad():
             for i in tqdm(range(cfg.demo_episodes), desc="expert episodes through the residual"):
-                env.set_seed(cfg.seed + 10**6 + i)
+                env.set_seed(DEMO_SEED_BASE + 100_000 * cfg.seed + i)
                 episode = env.rollout(env.base_env.task.max_episode_steps, actor, break_when_any_done=True)
                 solved += bool(episode["next", keys.SUCCESS_KEY].any())
                 replay.demos.extend(transitions(episode, multistep))
