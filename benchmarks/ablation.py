@@ -91,7 +91,7 @@ def budget_key(args) -> str:
     fields = {"suite": args.suite, "tasks": args.tasks, "demos": args.demos, "steps": args.steps,
               "episodes": args.episodes, "train_eval_episodes": args.train_eval_episodes, "seed": args.seed}
     if args.text_encoder:  # only when set, so the budgets of earlier rows keep their hash
-        # standardised features since session 38: a row trained on raw ones (budget-870bed5c) is never resumed as one
+        # the features are standardised: a row trained on raw ones (budget-870bed5c) is never resumed as one
         fields["text_encoder"] = {"name": args.text_encoder, "features": "standardised"}
     if args.set:  # likewise; in any order the same budget
         fields["set"] = sorted(args.set)

@@ -9,8 +9,9 @@ of the cache's demos between ``--steps`` (e.g. after the grasp, where the goal d
 are given, one entry at a time, another row's value of that proprio entry (qpos, tcp_pose,
 goal_pos, ...), and the mean absolute change of the normalised action chunk is printed
 (:func:`crl.training.state_effects`, the measure training logs as ``state_effect.<entry>``). ~0: the
-policy ignores the entry. Session 43: a colour-suite seed that grasps the named cube and never
-carries it to the goal reads goal_pos at 0.006, two that carry it at 0.49 and 0.56.
+policy ignores the entry. On the colour suite's pick tasks a seed that grasps the named cube and never
+carries it to the goal reads goal_pos at 0.005, two that carry it at 0.53 and 0.58
+(``benchmarks/results/input_effects-colorpick-128px-mpnet-s43.json``).
 """
 
 from __future__ import annotations

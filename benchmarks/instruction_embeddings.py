@@ -16,7 +16,8 @@ mean-pooled MiniLM features are also shown), and any trained ``--checkpoint`` (w
 actually learnt). This is a property of the embeddings, not a success rate: a policy can still
 ignore a well-placed vector, or act well from a poorly placed one.
 
-Colour readout (the suite's held-out gap is its colour synonyms, session 39; :func:`readout_probe`):
+Colour readout (the suite's held-out gap is its colour synonyms:
+``benchmarks/results/instruction_following-words-colorpick-128px-s39.json``; :func:`readout_probe`):
 for each ``--text-encoder``, a linear colour readout of the standardised, mean-pooled features fitted
 on the pick tasks' training phrasings (and once more with the training-only synonym rewrites added),
 scored on each held-out phrasing and on unseen colour words in a training phrasing.

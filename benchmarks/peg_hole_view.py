@@ -32,9 +32,9 @@ import torch  # noqa: E402
 
 from crl.io import with_extension, write_text_atomic  # noqa: E402
 
-#: the views hole_camera was chosen against: session 36's candidate (beside the peg's path, 12 degrees down) and one
+#: the views hole_camera was chosen against: the first candidate (beside the peg's path, 12 degrees down) and one
 #: from higher up, nearer the hole's axis (its opening as wide, but the hand passes in front of the hole on some seeds)
-REFERENCE_VIEWS = {"session 36 candidate": {"fov": 0.6, "eye": [0.45, -0.05, 0.2], "target": [0.0, 0.3, 0.08]},
+REFERENCE_VIEWS = {"beside the path, 12 degrees down": {"fov": 0.6, "eye": [0.45, -0.05, 0.2], "target": [0.0, 0.3, 0.08]},
                    "higher, nearer the axis": {"fov": 0.6, "eye": [0.25, -0.15, 0.25], "target": [0.0, 0.3, 0.08]}}
 
 

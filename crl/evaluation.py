@@ -18,6 +18,7 @@ from tqdm import tqdm
 from crl import keys
 from crl.envs import make_env
 from crl.envs.tasks import SUITES, get_suite, get_task
+from crl.io import spawn_pool
 from crl.modules.policy import CompressorVLAPolicy, make_closed_loop_actor, with_init_tracker
 
 __all__ = ["evaluate", "evaluate_suite", "validation", "with_task_success", "EpisodeRecording", "policy_env_kwargs", "subgoal_rates", "format_rates", "EVAL_SEED_BASE",
@@ -209,7 +210,6 @@ def _worker(job: dict) -> dict:
 
 
 def _evaluate_in_processes(policy, task, seeds, num_envs, *, record, **kwargs) -> dict:
-    import multiprocessing as mp
     import tempfile
 
     num_envs = min(num_envs, len(seeds))
@@ -220,7 +220,7 @@ def _evaluate_in_processes(policy, task, seeds, num_envs, *, record, **kwargs) -
         # the first `record` episodes, wherever their block runs
         jobs = [dict(checkpoint=str(checkpoint), task=task, episodes=len(b), seed=b[0],
                      record=max(0, min(len(b), record - bounds[i])), **kwargs) for i, b in enumerate(blocks)]
-        with mp.get_context("spawn").Pool(num_envs) as pool:
+        with spawn_pool(num_envs) as pool:
             parts = list(tqdm(pool.imap(_worker, jobs), total=len(jobs), desc=f"evaluating on {task} in {num_envs} processes"))
     n = len(seeds)
     per_episode = [s for part in parts for s in part["success_per_episode"]]
@@ -317,12 +317,11 @@ def evaluate_suite(
     if num_envs == 1 or len(jobs) == 1:
         parts = [evaluate(policy, progress=False, **job) for job in tqdm(jobs, desc=f"evaluating on {name}")]
     else:
-        import multiprocessing as mp
         import tempfile
 
         with tempfile.TemporaryDirectory(prefix="crl-eval-") as tmp:
             checkpoint = str(policy.save_pretrained(f"{tmp}/policy"))
-            with mp.get_context("spawn").Pool(min(num_envs, len(jobs))) as pool:
+            with spawn_pool(min(num_envs, len(jobs))) as pool:
                 parts = list(tqdm(pool.imap(_worker, [dict(checkpoint=checkpoint, **job) for job in jobs]), total=len(jobs),
                                   desc=f"evaluating on {name} in {min(num_envs, len(jobs))} processes"))
     summary = {}

@@ -100,3 +100,26 @@ def recover_directory(final: str | os.PathLike) -> bool:
     for leftover in old:
         shutil.rmtree(leftover, ignore_errors=True)
     return recovered
+
+
+@contextlib.contextmanager
+def spawn_pool(processes: int, **kwargs) -> Iterator:
+    """A ``multiprocessing`` pool of spawned processes (one simulator each) that ends cleanly.
+
+    ``with Pool(...)`` terminates its workers on exit; a terminated worker cannot release the semaphores
+    its imports created (tqdm's lock), and the parent's ``resource_tracker`` then warns of "leaked
+    semaphore objects" at shutdown. Here the workers are closed and joined after the body, so they exit on
+    their own; on an error they are terminated, as ``Pool`` does.
+    """
+    import multiprocessing as mp
+
+    pool = mp.get_context("spawn").Pool(processes, **kwargs)
+    try:
+        yield pool
+    except BaseException:
+        pool.terminate()
+        raise
+    else:
+        pool.close()
+    finally:
+        pool.join()

@@ -202,8 +202,8 @@ def _args(**change):
 
 def test_a_compressor_key_every_row_must_take_is_checked_before_any_work(benchmark, tmp_path, capsys):
     """``--set compressor.<key>=...`` reaches every row's config: a row whose YAML lacks the key is refused at once,
-    not when Hydra refuses it at that row's turn (session 44: ``none`` had no query_norm and failed after the rows
-    before it). Every variant takes query_norm, the key the measured recipe sets."""
+    not when Hydra refuses it at that row's turn (a row lacking the key would otherwise fail only after the rows
+    before it had trained). Every variant takes query_norm, the key the measured recipe sets."""
     runs = str(tmp_path / "runs")
     with pytest.raises(SystemExit):
         benchmark.main(["--variants", "stc_src", "stc_only", "--set", "compressor.hint_init=zero", "--runs", runs])

@@ -1,6 +1,8 @@
 """crl.io: results file names keep their dots; atomic writes leave no temporary file; a staged directory
-replaces the old one only when complete."""
+replaces the old one only when complete; a spawned pool ends without leaking its semaphores."""
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -51,3 +53,33 @@ def test_a_saved_figure_replaces_the_old_file_whole_and_is_closed(tmp_path):
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert [p.name for p in path.parent.iterdir()] == ["curve.png"]  # no temporary file left beside it
     assert not plt.fignum_exists(fig.number)
+
+
+POOL_SCRIPT = """
+import sys, tqdm
+from crl.io import spawn_pool
+
+def work(i):
+    tqdm.tqdm.get_lock()  # a semaphore in the worker, as the evaluation's and the demo pipeline's imports make
+    return i
+
+if __name__ == "__main__":
+    if sys.argv[1] == "spawn_pool":
+        with spawn_pool(2) as pool:
+            print(sum(pool.map(work, range(4))))
+    else:
+        import multiprocessing as mp
+        with mp.get_context("spawn").Pool(2) as pool:
+            print(sum(pool.map(work, range(4))))
+"""
+
+
+@pytest.mark.parametrize("pool, leaks", [("spawn_pool", False), ("Pool", True)])
+def test_a_spawn_pool_ends_without_leaked_semaphores(tmp_path, pool, leaks):
+    """``with Pool`` terminates its workers and the resource tracker warns at shutdown (the warning ``make
+    bc`` ended with); :func:`spawn_pool` joins them and nothing is reported."""
+    script = tmp_path / "pool_script.py"
+    script.write_text(POOL_SCRIPT)
+    result = subprocess.run([sys.executable, str(script), pool], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert result.returncode == 0 and result.stdout.strip() == "6", result.stderr
+    assert ("resource_tracker" in result.stderr) is leaks, result.stderr

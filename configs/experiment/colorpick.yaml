@@ -1,7 +1,8 @@
 # @package _global_
 # The colour suite's four pick tasks (one policy, four instructions, only the words say which cube) with the recipe
-# measured in sessions 41-43 (docs/experiments/2026-12-25-instruction-suite-record.md, "Language that generalises"): 128 px, 600 scenes (2,400 demos), MPNet instruction
-# features (make text-mpnet), the colours permuted from step 2,000, word dropout, LayerNorm on the compressor's queries
+# measured in docs/experiments/2026-12-25-instruction-suite-record.md ("Language that generalises"; its three seeds:
+# benchmarks/results/ablation-colorpick-128px-mpnet-dropout-qnorm-schedule.{json,md}): 128 px, 600 scenes (2,400 demos),
+# MPNet instruction features (make text-mpnet), the colours permuted from step 2,000, word dropout, LayerNorm on the compressor's queries
 # and the demos' first frames at 90% of each batch until the policy uses the words, 50% after (the first share takes
 # training seeds off the plateau where the words are never used; held throughout, one seed never learnt to read the
 # goal). `python scripts/bc.py +experiment=colorpick`: ~30-45 min of training and ~3-4 min of evaluation on 2 cores once
@@ -29,7 +30,7 @@ train:
 curriculum:
   first_steps_share: 0.9
   first_steps_until: instruction  # the five-row mean instruction_effect at instruction_check_min (0.05): then
-  first_steps_after: 0.5          # this share (session 43: the switch came at step 1,250-1,450)
+  first_steps_after: 0.5          # this share (the measured runs switched at step 1,250-1,450)
   recolour_share: 1.0
   recolour_from: 2000
   word_dropout: 0.3

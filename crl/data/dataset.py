@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing as mp
 import os
 import shutil
 import time
@@ -32,6 +31,7 @@ from tqdm import tqdm
 from crl import keys
 from crl.data.demos import DEMO_SOURCES, convert_demos, demo_seeds, expert_demos, plan_demos
 from crl.envs.tasks import get_task
+from crl.io import spawn_pool
 
 __all__ = ["combine_datasets", "DemoDatasetSpec", "DemoDataset", "instruction_ids", "build_demo_dataset", "find_larger_cache", "load_demo_dataset"]
 
@@ -620,9 +620,8 @@ def _match_robot_names(env_states: dict, env) -> tuple[dict, str | None]:
 def _render(converted: Path, trajs: list[str], seeds: dict[str, int], spec: DemoDatasetSpec,
             num_procs: int) -> tuple[TensorDict, TensorDict, list]:
     jobs = [(str(converted), t, spec.frame_stride, seeds[t]) for t in trajs]
-    ctx = mp.get_context("spawn")
     results = []
-    with ctx.Pool(max(1, num_procs), initializer=_init_worker, initargs=(asdict(spec),)) as pool:
+    with spawn_pool(max(1, num_procs), initializer=_init_worker, initargs=(asdict(spec),)) as pool:
         for result in tqdm(pool.imap(_render_episode, jobs), total=len(jobs), desc=f"rendering {spec.task} demo frames"):
             results.append(result)
     lengths = torch.tensor([r["actions"].shape[0] for r in results])

@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from crl.envs.tasks import TaskSpec
 from crl.envs.vulkan import configure_vulkan
+from crl.io import spawn_pool
 
 __all__ = ["MOTION_PLANNED_TASKS", "DEMO_SOURCES", "plan_demos", "convert_demos", "expert_demos", "expert_seed_limit", "demo_seeds",
            "execution_noise", "execution_detour"]
@@ -135,7 +136,6 @@ def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int =
     acts. In the clean demos the arm's own heading tells which cube it goes to after a few steps,
     so only the first frames need the instruction; after a detour, the instruction alone does.
     """
-    import multiprocessing as mp
 
     from mani_skill.trajectory.merge_trajectory import merge_trajectories
 
@@ -152,7 +152,7 @@ def expert_demos(task: TaskSpec, num_demos: int, out_dir: Path, num_procs: int =
     out_dir.mkdir(parents=True, exist_ok=True)
     num_procs = max(1, min(num_procs, num_demos))
     parts, solved, next_seed, named = [], [], first_seed, 0
-    with mp.get_context("spawn").Pool(num_procs) as pool:
+    with spawn_pool(num_procs) as pool:
         while len(solved) < num_demos:  # a few seeds more than needed; another pass if the expert failed more
             wanted = num_demos - len(solved)
             count = wanted + max(2, math.ceil(0.05 * wanted))

@@ -2,16 +2,17 @@
 
 A policy learns the words its demos say. The colour suite's policies read "red" and "lift" and "box"
 alike once the instruction tokens come from a pretrained text model (all-MiniLM-L6-v2), but not a
-colour word they never trained on: ``benchmarks/instruction_following.py --template`` on session 38's
-standardised MiniLM policy, 40 held-out scenes, first-chunk top-1 (chance 25%): "pick up the {colour}
-cube and move it to the goal" 97%, "grab the {colour} block and bring it to the target" 94% (verbs and
-noun changed), "pick up the {synonym} cube and move it to the goal" 42% (the colour word alone
-changed: crimson, emerald, azure, golden). :class:`InstructionSynonyms` trains on several words per
-colour (``crl.envs.tasks.COLOR_TRAIN_SYNONYMS``, disjoint from the held-out ones), so the policy learns
-what the colour words share rather than four tokens. :class:`WordDropout` drops the other words, so the
-policy cannot key on a training phrasing's exact words (session 40: a static-embedding policy trained
-with ``curriculum.word_dropout=0.3`` followed every phrasing that keeps the palette word as well as the
-training one, 96% first-chunk top-1, against 54-97% without).
+colour word they never trained on: ``benchmarks/instruction_following.py --template`` on a standardised
+MiniLM policy, 40 held-out scenes, first-chunk top-1 (chance 25%): "pick up the {colour} cube and move it
+to the goal" 97%, "grab the {colour} block and bring it to the target" 94% (verbs and noun changed),
+"pick up the {synonym} cube and move it to the goal" 42% (the colour word alone changed: crimson,
+emerald, azure, golden; ``benchmarks/results/instruction_following-words-colorpick-128px-s39.json``).
+:class:`InstructionSynonyms` trains on several words per colour (``crl.envs.tasks.COLOR_TRAIN_SYNONYMS``,
+disjoint from the held-out ones), so the policy learns what the colour words share rather than four tokens.
+:class:`WordDropout` drops the other words, so the policy cannot key on a training phrasing's exact words: a
+static-embedding policy trained with ``curriculum.word_dropout=0.3`` followed every phrasing that keeps the
+palette word as well as the training one, 96% first-chunk top-1, against 54-97% without
+(``benchmarks/results/instruction_following-words-colorpick-128px-wordllama{,-dropout}-s40.json``).
 """
 
 from __future__ import annotations
@@ -110,10 +111,12 @@ class WordDropout:
     Word dropout (Iyyer et al., 2015, for text classifiers): a policy that may lose any of "pick", "up",
     "cube", "goal" on any row cannot tie the named cube to one exact sequence of tokens, only to the words
     that are never dropped (``keep``: for the colour suite its colour words, the only ones that tell its
-    tasks apart). Session 40's static-embedding policy followed "grab the {colour} cube and bring it to the
-    goal" on 97% of new scenes and "grab the {colour} block and bring it to the target" on 54%: it had
-    learnt the phrasings, not the colour word. Words are split on whitespace (punctuation stays with its
-    word, "goal," is the word "goal"); a row whose words would all go keeps its instruction.
+    tasks apart). A static-embedding policy trained without it followed "grab the {colour} cube and bring it
+    to the goal" on 97% of new scenes and "grab the {colour} block and bring it to the target" on 54%: it had
+    learnt the phrasings, not the colour word
+    (``benchmarks/results/instruction_following-words-colorpick-128px-wordllama-s40.json``). Words are split on
+    whitespace (punctuation stays with its word, "goal," is the word "goal"); a row whose words would all go keeps
+    its instruction.
 
     Example:
         >>> WordDropout(1.0, keep={"red"}).rewrite("lift the red cube")

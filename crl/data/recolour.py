@@ -3,11 +3,11 @@
 The colour suite's policies memorise scenes instead of learning which cube a colour word names:
 with 150 scenes a policy follows the instruction on its own demo scenes (51% first-chunk top-1) and
 not on new ones (chance), and only 600 scenes moved held-out following off chance (38% at 3,000
-steps, session 20). Scenes cost expert episodes and rendering; a colouring costs nothing. A row
-recoloured by a permutation ``pi`` of the palette (every red pixel of a cube made ``pi(red)``, ...)
-with each colour word of its instruction replaced by its image under ``pi`` is another valid row:
-the same layout, the same arm, the same action chunk, the cube the instruction names still the one
-the chunk goes to. Twenty-four colourings of each layout leave no layout whose target can be
+steps; ``benchmarks/results/instruction_following-colorpick.json``). Scenes cost expert episodes and
+rendering; a colouring costs nothing. A row recoloured by a permutation ``pi`` of the palette (every red
+pixel of a cube made ``pi(red)``, ...) with each colour word of its instruction replaced by its image
+under ``pi`` is another valid row: the same layout, the same arm, the same action chunk, the cube the
+instruction names still the one the chunk goes to. Twenty-four colourings of each layout leave no layout whose target can be
 memorised without reading the cube's colour.
 
 It can be exact because the suite's cubes are flat primitives: the CPU renderer draws a cube

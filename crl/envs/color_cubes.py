@@ -4,7 +4,7 @@ Each episode shows every cube of :data:`PALETTE` (four 4 cm cubes of different c
 lies is drawn from the episode's seed alone, not from the task, so one seed is one scene under every
 instruction of the suite (LIBERO-Goal's design: the same layout, only the goal differs). Demos of the
 suite's tasks share their seeds, so the training data holds each scene under six instructions and the
-frame alone cannot say what to do. Until session 19 a scene showed three of the four colours, drawn
+frame alone cannot say what to do. The suite's ``-v1`` scenes showed three of the four colours, drawn
 per task (the named ones always among them): no scene appeared under two instructions, and a policy
 fitted its demos from the layout alone (training loss 0.04, 3% held-out, the instruction ignored).
 Two families, one ManiSkill task id per named colour (so every crl data path, which knows tasks by

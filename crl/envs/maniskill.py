@@ -228,7 +228,7 @@ class ManiSkillWrapper(_EnvWrapper):
 
     def _reset(self, tensordict: TensorDictBase | None = None, seed: int | None = None, **kwargs) -> TensorDictBase:
         """``reset(seed=s)`` (gymnasium's spelling) is ``set_seed(s)`` then ``reset()``: TorchRL passes
-        the keyword here, and until session 19 it was dropped silently (the episode then unseeded)."""
+        the keyword here, and an env that dropped it would run the episode unseeded, silently."""
         self._check_open()
         if seed is not None:
             self._set_seed(seed)

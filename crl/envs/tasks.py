@@ -72,10 +72,12 @@ PEG_INSERTION_VIEW = {"base_camera": {"fov": 1.15, "eye": [0.6, -0.03, 0.55], "t
 #: aimed at the box's spawn area (x -0.05..0.05, y 0.2..0.4, yaw 90 +- 22.5 degrees) with a narrow field of view.
 #: The hole's opening at 128 px over 100 held-out scenes (``benchmarks/peg_hole_view.py``, geometry at reset):
 #: median 14.4 px across (10% of scenes under 10.3), in frame in all; the front view PEG_INSERTION_VIEW 2.0
-#: (under 0.1 in 10%: edge-on or hidden); session 36's candidate from higher up (0.45, -0.05, 0.2) 9.8 (4.9).
+#: (under 0.1 in 10%: edge-on or hidden); a candidate from higher up (0.45, -0.05, 0.2) 9.8 (4.9)
+#: (``benchmarks/results/peg_hole_view.{json,md}``).
 #: It costs 70 against 54 ms per env step at 128 px (``benchmarks/camera_cost.py --task PegInsertionSide``).
-#: Trained on beside the front view (session 38, 128 px, 4,000 steps): 2% held-out, grasped 32%, pre-inserted 4%,
-#: level with the wrist camera's 2 / 38 / 5%: opt-in, not the default, until a longer run shows a gain.
+#: Trained on beside the front view (128 px, 4,000 steps): 2% held-out, grasped 32%, pre-inserted 4%, level with the
+#: wrist camera's 2 / 38 / 5% (``benchmarks/results/bc-PegInsertionSide-128px-{hole-4000-s38,wrist-4000-s36}.json``):
+#: opt-in, not the default, until a longer run shows a gain.
 PEG_HOLE_VIEW = {"hole_camera": {"fov": 0.6, "eye": [0.3, -0.1, 0.1], "target": [0.0, 0.3, 0.08]}}
 
 
@@ -252,9 +254,10 @@ TASKS: dict[str, TaskSpec] = {
         camera_views=PICK_CUBE_VIEW,
         proprio=("qpos", "tcp_pose"),  # no qvel, as PickCube (StackCube has no is_grasped / goal_pos)
         demo_source="expert",
-        # 6,000 steps: 65% held-out in a ~68-min run (session 14); 5,000 (the x0.1 decay at 3,333):
-        # 63% in 53 min from nothing (session 17), 47% (session 21); 10,000-10,427 on a ~2x faster
-        # machine: 76% (session 22, seed 0) and 71% in 37.7 min from nothing (session 23, seed 1)
+        # 6,000 steps: 65% held-out, ~68 min clean (benchmarks/results/correction-StackCube.json, bc); 5,000 (the
+        # x0.1 decay at 3,333): 63% in 53 min from nothing (bc-StackCube.json), 47% (correction-StackCube-default.json,
+        # bc); 10,000-10,427 on a ~2x faster machine: 76% (seed 0, correction-StackCube-default.json, bc_longer) and
+        # 71% in 37.7 min from nothing (seed 1, bc-StackCube-10000-seed1.json)
         # (docs/experiments/2026-12-25-behaviour-cloning-record.md, "StackCube with its recipe")
         train_steps=10000,
     ),
@@ -311,16 +314,18 @@ TASKS: dict[str, TaskSpec] = {
         camera_views=TWO_ROBOT_STACK_CUBE_VIEW,
         proprio=("qpos", "left_arm_tcp", "right_arm_tcp"),  # no qvel; the target is in the image
         demo_source="expert",  # ManiSkill has no motion-planning solution for any two-robot task
-        # 6,000 steps learnt the right arm's phase only: 5% held-out (session 12); 10,000 (the x0.1 decay at
-        # 6,667): 18%, the left arm's grasp 29% -> 56%, in 58.5 min from nothing at ~4.2 steps/s (session 23;
-        # docs/experiments/2026-12-25-behaviour-cloning-record.md, "Two arms"); 15,000 (session 24): 21%, within noise, for ~23 min more
+        # 6,000 steps learnt the right arm's phase only: 5% held-out (benchmarks/results/bc-TwoRobotStackCube.json);
+        # 10,000 (the x0.1 decay at 6,667): 18%, the left arm's grasp 29% -> 56%, in 58.5 min from nothing at ~4.2
+        # steps/s (bc-TwoRobotStackCube-10000.json); 15,000: 21%, within noise, for ~23 min more
+        # (bc-TwoRobotStackCube-15000.json; docs/experiments/2026-12-25-behaviour-cloning-record.md, "Two arms")
         train_steps=10000,
-        # 800 demos (session 25): 23% against 400's 18%, every subgoal up (green placed 53 -> 64%, blue grasped
-        # 56 -> 68%), 57.2 min from nothing (data 11.5: +4.7; the same 10,000 steps): more placing examples help
+        # 800 demos (bc-TwoRobotStackCube-800demos.json): 23% against 400's 18%, every subgoal up (green placed
+        # 53 -> 64%, blue grasped 56 -> 68%), 57.2 min from nothing (data 11.5: +4.7; the same 10,000 steps): more
+        # placing examples help
         num_demos=800,
-        # re-planning every 4 steps of the 8-step chunk (session 25, the 800-demo policy, the same 100 held-out
-        # seeds): 35% against 23% for whole chunks, the stack 23 -> 36%: the placing and stacking need feedback
-        # within a chunk (docs/experiments/2026-12-25-behaviour-cloning-record.md, "Two arms")
+        # re-planning every 4 steps of the 8-step chunk (the 800-demo policy, the same 100 held-out seeds): 35%
+        # against 23% for whole chunks, the stack 23 -> 36%: the placing and stacking need feedback within a chunk
+        # (docs/experiments/2026-12-25-behaviour-cloning-record.md, "Two arms")
         replan_interval=4,
     ),
 }
@@ -337,7 +342,7 @@ COLOR_RGBA = {
     "yellow": (1.0, 0.85, 0.0, 1.0),
 }
 assert tuple(COLOR_RGBA) == COLORS
-#: the colour tasks' ManiSkill version: v2 since session 19 (every cube shown, placed by the seed alone, so
+#: the colour tasks' ManiSkill version: v2 (every cube shown, placed by the seed alone, so
 #: one seed is one scene under every instruction); v1 drew three colours per task. Demo caches of a task
 #: whose id is not ``-v1`` are keyed by it, so v1's caches are never read for v2.
 COLOR_TASK_VERSION = "v2"
@@ -366,8 +371,8 @@ def color_tasks() -> dict[str, tuple[str, ...]]:
 
 
 def _color_tasks() -> dict[str, TaskSpec]:
-    # 150 demos each: the suite's default run trains on 900, i.e. 150 scenes under six instructions each (session 19;
-    # at 67 each, session 13, a policy rarely grasped anything)
+    # 150 demos each: the suite's default run trains on 900, i.e. 150 scenes under six instructions each; at 67 each
+    # a policy rarely grasped anything (docs/experiments/2026-12-25-instruction-suite-record.md)
     shared = dict(max_episode_steps=100, camera_views=PICK_CUBE_VIEW, proprio=COLOR_PROPRIO, demo_source="expert", num_demos=150)
     tasks = {}
     for name, named in color_tasks().items():  # one list of names, here and in crl/envs/color_cubes.py

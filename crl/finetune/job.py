@@ -9,7 +9,6 @@ and ``last/`` (the residual agent, with a copy of the frozen policy in ``last/po
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import tempfile
 import time
 from dataclasses import asdict, fields
@@ -23,7 +22,7 @@ from tqdm import tqdm
 from crl.finetune.agent import BASE_DIR, ResidualAgent
 from crl.finetune.env import SimulatorState, residual_env_factory, residual_sizes
 from crl.finetune.run import FinetuneConfig, evaluate_residual, residual_trainer
-from crl.io import save_figure, write_text_atomic
+from crl.io import save_figure, spawn_pool, write_text_atomic
 from crl.run_spec import RunSpec
 
 __all__ = ["finetune_config", "check_finetune_config", "finetune", "evaluate_finetuned", "load_finetuned", "plot_finetune"]
@@ -100,7 +99,7 @@ def evaluate_finetuned(agent: ResidualAgent, task: str, *, seeds, num_envs: int 
         if num_envs == 1:
             parts = [_eval_worker(jobs[0])]
         else:
-            with mp.get_context("spawn").Pool(num_envs) as pool:
+            with spawn_pool(num_envs) as pool:
                 parts = list(tqdm(pool.imap(_eval_worker, jobs), total=len(jobs), desc=f"evaluating on {task} in {num_envs} processes"))
     success = [s for p in parts for s in p["success_per_episode"]]
     flags = [f for p in parts for f in p["flags_per_episode"]]

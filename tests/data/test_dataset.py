@@ -237,7 +237,7 @@ class TestBuildDemoDataset:
     def test_an_added_cameras_view_is_named_whole_in_the_key(self):
         """A camera crl adds (PegInsertionSide's ``hole_camera``) keys its cache by its whole view: given or taken from
         the registry, the same view is the same key, and a field of it changed is another; no PegInsertionSide cache
-        that renders only the task's cameras changed its name (session 36's front-view and wrist-camera keys)."""
+        that renders only the task's cameras changed its name (the front-view and wrist-camera keys built before it)."""
         from crl.envs.tasks import PEG_HOLE_VIEW, PEG_INSERTION_VIEW
 
         peg = dict(task="PegInsertionSide", num_demos=400, image_size=128, frame_stride=4)
@@ -251,7 +251,8 @@ class TestBuildDemoDataset:
         assert wider.camera_views["hole_camera"] == {**PEG_HOLE_VIEW["hole_camera"], "fov": 0.9} and wider.key != spec.key
 
     def test_cache_keys_predate_sources(self):
-        """Adding data.source (and data.expert_noise, data.expert_detour) kept the name of every motion-planner cache built before it (here: session 5's)."""
+        """Adding data.source (and data.expert_noise, data.expert_detour) kept the name of every motion-planner cache built
+        before it (here: PickCube's, 400 demos at 64 px)."""
         spec = DemoDatasetSpec(task="PickCube", num_demos=400, image_size=64, frame_stride=4, source="planner")
         assert spec.source == "planner" and spec.key == "PickCube-400demos-64px-s4-" + spec.key.rsplit("-", 1)[1]
         fields = {k: v for k, v in __import__("dataclasses").asdict(spec).items() if k not in ("source", "expert_noise", "expert_detour")}

@@ -292,5 +292,5 @@ class TestVocabulary:
         from crl.modules.language import load_tokenizer
 
         ids = load_tokenizer(None)("stack the red cube on top of the green cube", add_special_tokens=False)["input_ids"]
-        # what sessions 1-7's policies were trained with (then learnt from the six registered instructions)
+        # learnt from the six registered instructions; the policies trained with it must keep loading
         assert len(load_tokenizer(None)) == 353 and ids == [308, 261, 278, 265, 283, 338, 336, 261, 305, 265]

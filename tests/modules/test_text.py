@@ -227,7 +227,7 @@ class TestPretrainedTextEncoder:
 
     def test_instruction_tokens_start_at_the_scale_of_the_llms_embeddings(self, tiny_bert):
         # unscaled, a MiniLM policy's instruction tokens were ~59x the other tokens of the sequence
-        # after training, and the policy fell to chance (session 38)
+        # after training, and the policy fell to chance (benchmarks/results/instruction_embeddings-colorpick-128px-s38.json)
         model = text_policy(tiny_bert).model
         texts = ["pick up the red cube", "lift the blue block", "move the green cube to the goal"]
         model.fit_instruction_standardisation(texts)
@@ -308,9 +308,9 @@ class TestWordLlama:
         assert torch.equal(AutoModel.from_pretrained(path).embed_tokens.weight, source.float())
 
     def test_its_one_token_colour_synonyms_are_nearest_their_own_colour(self):
-        # the README's reading of the WordLlama row (session 40): a token's vector is the same in every phrasing, and
-        # the held-out synonyms that are one token, "azure" and "golden", lie nearest their own colour's token
-        # (centred on the four colours' mean); MiniLM's contextual features put both nearest green
+        # the reading of the WordLlama row (docs/experiments/2026-12-25-instruction-suite-record.md): a token's vector
+        # is the same in every phrasing, and the held-out synonyms that are one token, "azure" and "golden", lie nearest
+        # their own colour's token (centred on the four colours' mean); MiniLM's contextual features put both nearest green
         policy = CompressorVLAPolicy(PolicyConfig(action_dim=4, proprio_dim=5, text_encoder={"pretrained": "wordllama-l2-256"}))
         model, colours = policy.model, ["red", "green", "blue", "yellow", "azure", "golden"]
         ids, mask = model.instructions([f"the {w} cube" for w in colours])
@@ -369,9 +369,9 @@ class TestMPNet:
         assert (config.model_type, config.num_hidden_layers, config.hidden_size) == ("mpnet", 12, 768)
 
     def test_a_colour_readout_carries_to_every_held_out_synonym(self):
-        # the reason to offer it (session 41): fitted on the pick tasks' training phrasings only, a linear colour
-        # readout of its standardised features names the colour of all four held-out synonyms in a training phrasing
-        # (MiniLM and WordLlama: 3 of 4, missing azure and emerald respectively)
+        # the reason to offer it (benchmarks/results/instruction_embeddings-colour-readout-s41.json): fitted on the pick
+        # tasks' training phrasings only, a linear colour readout of its standardised features names the colour of all
+        # four held-out synonyms in a training phrasing (MiniLM and WordLlama: 3 of 4, missing azure and emerald respectively)
         from crl.envs.tasks import COLORS
         from crl.modules.vla import CompressorVLA
         from tests.conftest import load_benchmark
@@ -398,7 +398,7 @@ class TestMiniLM:
 
     def test_standardised_the_colour_word_separates_the_instructions(self):
         # raw, the pick phrasings of four colours are nearly one direction (mean-pooled cosine 0.88; 0.99 once
-        # projected by session 38's trained policy);
+        # projected by a trained policy);
         # standardised by their own statistics they are apart, and a paraphrase stays nearest its own colour
         policy = CompressorVLAPolicy(PolicyConfig(action_dim=4, proprio_dim=5, text_encoder={"pretrained": "all-minilm-l6-v2"}))
         model = policy.model

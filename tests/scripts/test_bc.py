@@ -24,8 +24,10 @@ class TestBCScript:
     @pytest.mark.slow  # ~2 minutes: the script end to end twice; the loop's numbers are tests/test_golden.py's, in the fast tier
     def test_smoke_run_writes_a_loadable_checkpoint_and_resumes(self, smoke_cache, demo_root, tmp_path):
         run = tmp_path / "run"
-        result = bc("env=PickCube", "+experiment=smoke", f"data.dir={demo_root}", f"checkpoint_dir={run}")  # wandb, offline
+        # wandb, offline; the final evaluation in two spawned processes, which end without leaking semaphores
+        result = bc("env=PickCube", "+experiment=smoke", f"data.dir={demo_root}", f"checkpoint_dir={run}", "eval.num_envs=2")
         assert result.returncode == 0, result.stderr[-3000:]
+        assert "resource_tracker" not in result.stderr, result.stderr[-3000:]
         last = result.stdout.strip().splitlines()[-3:]  # the run's end is readable: its figures are the last lines
         assert last[0].startswith("success rate") and last[1].startswith("episodes reaching each subgoal")
         assert last[2] == f"checkpoint: {run}/last/policy"
@@ -185,8 +187,10 @@ def compose_bc(*overrides, name="bc", hydra_config=False):
 
 class TestColorpickExperiment:
     def test_is_the_measured_recipe(self, tmp_path):
-        """``+experiment=colorpick`` trains what session 43's ablation command measured (docs/experiments/2026-12-25-instruction-suite-record.md, "Language that
-        generalises"): the same env, data, model, compressor and train settings but those that only keep or check."""
+        """``+experiment=colorpick`` trains what the ablation command of the scheduled rows measured
+        (benchmarks/results/ablation-colorpick-128px-mpnet-dropout-qnorm-schedule.json;
+        docs/experiments/2026-12-25-instruction-suite-record.md, "Language that generalises"): the same env, data, model,
+        compressor and train settings but those that only keep or check."""
         import argparse
 
         from crl.pipeline import check_config
