@@ -22,13 +22,18 @@ demos' seeds excluded), success once per episode:
   fresh ``scripts/bc.py`` run (same demos, same schedule shape) of ``steps + correction time x the BC
   run's training steps/s`` steps, where the correction time is its rounds' measured collection and
   evaluation plus its training steps at its median logged rate (a quiet machine's time: another job on
-  the cores for a while, or a pause, does not enlarge it). It is sized from the correction arms, so it runs last.
+  the cores for a while, or a pause, does not enlarge it). It is sized from the correction arms, so it runs last;
+- ``finetune``: ``scripts/finetune.py env=<env> init=<the bc run> finetune.env_steps=N`` (``--finetune-steps``;
+  the residual SAC on the frozen BC policy, crl.finetune), read if it finished; ``--finetuned DIR`` reads a
+  finished run of that BC policy instead. Its split is collection / updates / validation + evaluation.
 
 Each arm lives in ``<runs>/<env>-<budget hash>/<arm>`` (the hash names the rounds, frames and steps per
 round, seed and the BC run), is read if it finished (``results.json``) and resumed by its script if it
 was interrupted, so rerunning the same command continues. Writes ``<out>.json`` and ``<out>.md``
 (atomically) after every arm, and copies each arm's curve beside them (``<out>-<arm>-curve.png`` for a
-correction run's rounds, ``<out>-<arm>-training_curve.png`` for a BC run's).
+correction run's rounds, ``<out>-<arm>-training_curve.png`` for a BC run's, ``<out>-<arm>-finetune_curve.png``
+for a fine-tuning run's); ``<out>.png`` plots every arm's held-out success against the wall minutes it added
+to the BC run, with the fine-tuning run's validation curve and the correction rounds on the same axes.
 """
 
 from __future__ import annotations
@@ -47,7 +52,7 @@ sys.path.insert(0, str(ROOT))
 
 from crl.io import with_extension, write_text_atomic  # noqa: E402
 
-ARMS = ("bc", "tokens", "images", "bc_continued", "bc_longer")
+ARMS = ("bc", "tokens", "images", "bc_continued", "bc_longer", "finetune")
 
 
 def budget_key(args, bc_run: Path) -> str:
@@ -114,7 +119,11 @@ def summarise(arm: str, results: dict) -> dict:
     row = {"arm": arm, "success_rate": results["success_rate"], "success": results["success"], "episodes": results["episodes"],
            "subgoal_rates": results["subgoal_rates"], "eval_seeds": results["eval_seeds"],
            "mean_episode_length": results["mean_episode_length"], "wall_s": wall, "checkpoint": results["checkpoint"]}
-    if "rounds" in results:  # a correction arm: its rounds, its buffer
+    if "validation" in results:  # a fine-tuning arm: its env steps, its validation curve
+        row.update(algo=results["algo"], env_steps=results["env_steps"], updates=results["updates"],
+                   env_steps_per_s=results.get("env_steps_per_s"), validation=results["validation"],
+                   added_wall_s=wall["total"] - wall.get("bc", 0.0) - wall.get("eval", 0.0), steps=results["updates"])
+    elif "rounds" in results:  # a correction arm: its rounds, its buffer
         row.update(replay=results["replay"], correction_wall_s=correction_wall_s(results),
                    correction_budget_s=correction_budget_s(results), rounds=[{k: r.get(k) for k in ("round", "success_rate", "buffer_corrections",
                                                                            "expert_share", "collect_s", "train_s", "eval_s", "wall_s")}
@@ -133,7 +142,11 @@ def markdown(rows: list[dict], budget: str) -> str:
     for r in rows:
         subgoals = ", ".join(f"{k} {100 * v:.0f}%" for k, v in r["subgoal_rates"].items() if k != "success")
         wall = r["wall_s"]
-        if "rounds" in r:
+        if "validation" in r:
+            split = (f"collect {wall['collect'] / 60:.1f} + update {wall['update'] / 60:.1f} + validation "
+                     f"{wall['validation'] / 60:.1f} + eval {wall['eval'] / 60:.1f}")
+            steps = f"{bc_steps} + {r['updates']} updates ({r['env_steps']} env steps)"
+        elif "rounds" in r:
             split = (f"correction {r['correction_wall_s'] / 60:.1f} (on a quiet machine {r['correction_budget_s'] / 60:.1f}) "
                      f"+ eval {wall['eval'] / 60:.1f}")
             steps = f"{bc_steps} + {r['steps']}"
@@ -147,7 +160,8 @@ def copy_curves(results: dict, out_path: Path, arm: str) -> list[Path]:
     """The arm's curves beside the results, named for it: ``<out>-<arm>-curve.png`` (a correction
     run's rounds) and ``<out>-<arm>-training_curve.png`` (a BC run's), each copied atomically."""
     run, copied = Path(results["checkpoint"]).parents[1], []  # <run>/last/policy
-    for name, suffix in (("correction_curve.png", "curve"), ("training_curve.png", "training_curve")):
+    for name, suffix in (("correction_curve.png", "curve"), ("training_curve.png", "training_curve"),
+                         ("finetune_curve.png", "finetune_curve")):
         if (run / name).is_file():
             target = with_extension(out_path, f"-{arm}-{suffix}.png")
             staging = target.with_name(f".{target.name}.tmp")
@@ -155,6 +169,50 @@ def copy_curves(results: dict, out_path: Path, arm: str) -> list[Path]:
             os.replace(staging, target)
             copied.append(target)
     return copied
+
+
+def added_wall_s(row: dict, bc: dict | None) -> float:
+    """Wall seconds an arm added to the BC run it started from (the figure's x): a correction arm's
+    correction phase, a fine-tuning arm's collection + updates + validations, ``bc_longer``'s extra
+    steps at its own rate; the BC run itself 0."""
+    if "correction_wall_s" in row:
+        return row["correction_wall_s"]
+    if "added_wall_s" in row:
+        return row["added_wall_s"]
+    if row["arm"].startswith("bc_longer") and bc is not None:
+        return (row["steps"] - bc["steps"]) / row["train_steps_per_s"]
+    return 0.0
+
+
+def plot(rows: list[dict], path: Path, budget: str) -> Path:
+    """Held-out success of every arm against the wall minutes it added to the BC run; the fine-tuning
+    run's validation curve (its own seeds) and the correction rounds' figures on the same axes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from crl.io import save_figure
+
+    bc = next((r for r in rows if r["arm"] == "bc"), None)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for i, r in enumerate(rows):
+        colour = f"C{i}"
+        if r.get("validation"):
+            curve = [p for p in r["validation"] if p.get("wall_s") is not None]
+            ax.plot([p["wall_s"] / 60 for p in curve], [100 * p["success_rate"] for p in curve], "--", color=colour, alpha=0.6,
+                    label=f"{r['arm']}: validation")
+        if r.get("rounds"):
+            ax.plot([x["wall_s"] / 60 for x in r["rounds"]], [100 * x["success_rate"] for x in r["rounds"]], ":", color=colour, alpha=0.6)
+        ax.scatter([added_wall_s(r, bc) / 60], [100 * r["success_rate"]], color=colour, s=60, zorder=3,
+                   label=f"{r['arm']}: {100 * r['success_rate']:.0f}% held-out")
+    ax.set_xlabel("wall minutes added to the BC run")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(-2, 102)
+    ax.set_title(budget, fontsize=7, wrap=True)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    return save_figure(fig, path)
 
 
 def read_corrected(args, bc_run: Path, parser) -> dict:
@@ -183,6 +241,19 @@ def read_corrected(args, bc_run: Path, parser) -> dict:
     return results
 
 
+def read_finetuned(run: Path, bc_run: Path, parser) -> dict:
+    """``--finetuned``'s results, refused unless that run fine-tuned ``bc_run``'s policy."""
+    from crl.pipeline import resolve_policy_dir
+
+    path = run / "results.json"
+    if not path.is_file():
+        parser.error(f"--finetuned {run}: no results.json (not a finished scripts/finetune.py run)")
+    results = json.loads(path.read_text())
+    if Path(results["init"]).resolve() != resolve_policy_dir(bc_run).resolve():
+        parser.error(f"--finetuned {run} fine-tuned {results['init']}, not the BC run {bc_run}")
+    return results
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--env", default="StackCube", help="a task with an expert (PickCube, StackCube, PushCube, the two-arm tasks)")
@@ -197,6 +268,9 @@ def main(argv=None) -> dict:
                         help="Hydra overrides given to every script (e.g. eval.episodes=50; part of the budget's hash)")
     parser.add_argument("--corrected", type=Path, default=None,
                         help="a finished scripts/correct.py run read as its replay mode's arm (it must have corrected --bc with this budget)")
+    parser.add_argument("--finetune-steps", type=int, default=80_000, help="the finetune arm's env steps (finetune.env_steps)")
+    parser.add_argument("--finetuned", type=Path, default=None,
+                        help="a finished scripts/finetune.py run read as the finetune arm (it must have fine-tuned --bc)")
     parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "correction")
     parser.add_argument("--out", type=Path, default=None, help="default: benchmarks/results/correction-<env>")
     args = parser.parse_args(argv)
@@ -207,7 +281,7 @@ def main(argv=None) -> dict:
     unknown = [a for a in args.arms if a not in ARMS]
     if unknown:
         parser.error(f"--arms {unknown}: expected some of {list(ARMS)}")
-    for name in ("rounds", "frames_per_round", "steps_per_round"):
+    for name in ("rounds", "frames_per_round", "steps_per_round", "finetune_steps"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
     bc_run = (args.bc or ROOT / "runs" / "bc" / f"{args.env}-stc_src-seed{args.seed}").resolve()
@@ -225,6 +299,7 @@ def main(argv=None) -> dict:
         write_text_atomic(with_extension(out_path, ".json"), json.dumps(out, indent=2))
         write_text_atomic(with_extension(out_path, ".md"), markdown(out["rows"], budget))
         copy_curves(results, out_path, arm)
+        plot(out["rows"], with_extension(out_path, ".png"), budget)
 
     # checked before the BC arm is read or made: a run read as an arm must have corrected that BC run
     corrected = read_corrected(args, bc_run, parser) if args.corrected else None
@@ -253,6 +328,12 @@ def main(argv=None) -> dict:
         run = runs / f"bc_longer-{steps}"
         record("bc_longer", run_script("bc.py", [*common, f"train.steps={steps}", f"checkpoint_dir={run}"], run / "results.json",
                                        f"bc_longer ({steps} steps: the BC run's plus {extra_s / 60:.1f} min at its rate)"))
+    if args.finetuned is not None or "finetune" in args.arms:
+        run = args.finetuned or runs / f"finetune-{args.finetune_steps}"
+        if args.finetuned is not None:
+            read_finetuned(args.finetuned, bc_run, parser)
+        record("finetune", run_script("finetune.py", [*common, f"init={bc_run}", f"finetune.env_steps={args.finetune_steps}",
+                                                      f"checkpoint_dir={run}"], run / "results.json", "finetune"))
     print(markdown(out["rows"], budget))
     print(f"wrote {with_extension(out_path, '.json')} and {with_extension(out_path, '.md')}")
     return out

@@ -515,17 +515,19 @@ class TestCorrectUnderTorchrun:
 
 
 class TestCorrectionBenchmark:
-    @pytest.mark.slow  # ~6 minutes: a smoke BC run, one token-replay round, the demos-only control, BC alone for as long
+    @pytest.mark.slow  # ~8 minutes: a smoke BC run, one token-replay round, the demos-only control, BC alone for as long, fine-tuning
     def test_arms_run_read_back_and_bc_longer_matches_the_correction_time(self, smoke_cache, demo_root, tmp_path):
         args = [sys.executable, str(ROOT / "benchmarks" / "correction.py"), "--env", "PickCube", "--bc", str(tmp_path / "bc"),
-                "--arms", "tokens", "bc_continued", "bc_longer", "--rounds", "1", "--frames-per-round", "12", "--steps-per-round", "5",
+                "--arms", "tokens", "bc_continued", "bc_longer", "finetune", "--finetune-steps", "40",
+                "--rounds", "1", "--frames-per-round", "12", "--steps-per-round", "5",
                 "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"),
                 "--round-episodes", "0", "--set", "+experiment=smoke", f"data.dir={demo_root}"]
         first = subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=ROOT)
         assert first.returncode == 0, first.stderr[-3000:]
         out = json.loads((tmp_path / "out.json").read_text())
         rows = {r["arm"]: r for r in out["rows"]}
-        assert list(rows) == ["bc", "tokens", "bc_continued", "bc_longer"]
+        assert list(rows) == ["bc", "tokens", "bc_continued", "bc_longer", "finetune"]
+        assert rows["finetune"]["env_steps"] == 40 and rows["finetune"]["algo"] == "sac" and rows["finetune"]["added_wall_s"] > 0
         assert rows["tokens"]["replay"] == "tokens" and rows["tokens"]["correction_rows"] == 12
         # the control: the same rounds and steps, no correction rows
         assert rows["bc_continued"]["correction_rows"] == 0 and rows["bc_continued"]["steps"] == rows["tokens"]["steps"] == 5
@@ -541,10 +543,12 @@ class TestCorrectionBenchmark:
         assert "| tokens |" in (tmp_path / "out.md").read_text()
         # each arm's curve beside the results: the rounds of the correction arms, the BC runs' training
         assert {p.name for p in tmp_path.glob("out-*.png")} == {"out-bc-training_curve.png", "out-tokens-curve.png",
-                                                                 "out-bc_continued-curve.png", "out-bc_longer-training_curve.png"}
+                                                                 "out-bc_continued-curve.png", "out-bc_longer-training_curve.png",
+                                                                 "out-finetune-training_curve.png", "out-finetune-finetune_curve.png"}
+        assert (tmp_path / "out.png").stat().st_size > 1000  # success against the wall minutes each arm added
 
         again = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=ROOT)
-        assert again.returncode == 0 and again.stdout.count("finished earlier") == 4  # every arm read, none retrained
+        assert again.returncode == 0 and again.stdout.count("finished earlier") == 5  # every arm read, none retrained
 
         # a correct.py run made elsewhere (e.g. from nothing) read as its arm, and refused for another budget
         tokens_run = next((tmp_path / "runs").glob("PickCube-*/tokens"))
