@@ -11,7 +11,7 @@ PYTEST_ARGS ?=
 # 2 cores against 6.7 in one process (2026-12-25; docs/experiments/2026-12-25-one-loop-refactor.md); PYTEST_WORKERS=0 runs it in one process
 PYTEST_WORKERS ?= 2
 
-.PHONY: setup text-mpnet bc test test-all bench clean-setup
+.PHONY: setup text-mpnet bc lint test test-all bench clean-setup
 
 setup: $(STAMP) $(VULKAN_STAMP)
 
@@ -46,7 +46,13 @@ $(VULKAN_STAMP): scripts/setup_vulkan.py
 bc: setup
 	$(PY) scripts/bc.py env=PickCube $(ARGS)
 
+# ruff's rules and exclusions: [tool.ruff] in pyproject.toml
+lint: setup
+	$(PY) -m ruff check .
+
+# the linter first (a second), so .ci/run fails on a lint error before the tests start
 test: setup
+	$(PY) -m ruff check .
 	$(PY) -m pytest -m "not slow" -n $(PYTEST_WORKERS) $(PYTEST_ARGS)
 
 test-all: setup

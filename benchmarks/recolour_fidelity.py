@@ -31,8 +31,6 @@ MISSED_GAP = 20
 
 def compare(recolour, frame, simulated, perm) -> dict:
     """Figures of one recoloured frame (3, H, W) against the simulator's (3, H, W)."""
-    import torch
-
     label = recolour.label(frame[None])[0]
     out = recolour.recolour(frame[None], perm[None])[0]
     moved = (label >= 0) & (perm[label.clamp_min(0)] != label)
@@ -80,7 +78,8 @@ def measure(task: str, scenes: int, seed: int, steps: list[int]) -> list[dict]:
     return rows
 
 
-def save_figure(rows: list[dict], path: Path) -> None:
+def plot_rows(rows: list[dict], path: Path) -> None:
+    """Each row's frame, recoloured frame and simulator frame side by side, written by :func:`crl.io.save_figure`."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -127,7 +126,7 @@ def main(argv: list[str] | None = None) -> dict:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(with_extension(args.out, ".json"), json.dumps(result, indent=1))
     if args.figure_rows:
-        save_figure(rows[: args.figure_rows], with_extension(args.out, ".png"))
+        plot_rows(rows[: args.figure_rows], with_extension(args.out, ".png"))
     return result
 
 

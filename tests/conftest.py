@@ -3,12 +3,12 @@ import os
 import warnings
 from pathlib import Path
 
+import pytest
+
 # offline everywhere: nothing in the tests may reach a model hub or wandb's servers
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("WANDB_MODE", "offline")
 warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
-
-import pytest
 
 if os.environ.get("PYTEST_XDIST_WORKER"):  # pytest -n 2: one torch thread per worker, so two workers share the two cores
     import torch

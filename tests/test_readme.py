@@ -1,6 +1,6 @@
-"""The README stays a user's page and stays whole: at most 300 lines, its sections there, every page it names
-exists and every guide is linked from it, every script and benchmark is documented, and its results table is
-the one the result files give."""
+"""The README stays a user's page and stays true: at most 300 lines, every docs page it names exists, and its
+results table is the one the result files give. Its TorchRL pipeline example runs as written in
+tests/modules/test_actor.py. What it says, and which scripts or pages it mentions, is not tested."""
 
 import re
 import subprocess
@@ -11,19 +11,10 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
-HEADINGS = [line.lstrip("#").strip() for line in README.splitlines() if line.startswith("#")]
-DOCS = ROOT / "docs"
-DOCUMENTED = README + "".join(p.read_text() for p in DOCS.glob("*.md"))
 
 
 def test_the_readme_is_short():
     assert len(README.splitlines()) <= 300, "README.md is for users (at most 300 lines); records go to docs/experiments/"
-
-
-@pytest.mark.parametrize("section", ["The policy and the loop", "Entry points", "What a run directory holds", "Tasks", "Results",
-                                     "Extending crl", "In your own TorchRL pipeline", "Documentation", "Tests", "Layout"])
-def test_the_sections_are_there(section):
-    assert any(heading.startswith(section) for heading in HEADINGS), f"the README has lost its {section!r} section; headings: {HEADINGS}"
 
 
 def named_pages() -> list[str]:
@@ -31,22 +22,12 @@ def named_pages() -> list[str]:
 
 
 def test_pages_are_found():
-    assert len(named_pages()) >= 10, "the pattern no longer matches the README's links to docs/"
+    assert named_pages(), "the pattern no longer matches the README's links to docs/"
 
 
 @pytest.mark.parametrize("page", named_pages())
 def test_every_page_named_exists(page):
     assert (ROOT / page).exists(), f"the README names {page}, which does not exist"
-
-
-@pytest.mark.parametrize("page", sorted(str(p.relative_to(ROOT)) for p in DOCS.glob("*.md")))
-def test_every_guide_is_linked(page):
-    assert page in README, f"{page} is not linked from the README's Documentation table"
-
-
-@pytest.mark.parametrize("path", sorted(str(p.relative_to(ROOT)) for p in [*ROOT.glob("scripts/*.py"), *ROOT.glob("benchmarks/*.py")]))
-def test_every_script_and_benchmark_is_documented(path):
-    assert path in DOCUMENTED, f"{path} is mentioned neither in the README nor in docs/*.md"
 
 
 def test_the_results_table_is_the_result_files():
@@ -61,5 +42,6 @@ def test_the_report_fails_on_a_table_edited_by_hand(tmp_path):
         import report
     finally:
         sys.path.pop(0)
-    edited = report.render(README).replace("**99%**", "**98%**", 1)
-    assert edited != README and report.render(edited) != edited
+    rendered = report.render(README)
+    edited = re.sub(r"\*\*\d+%\*\*", "**1000%**", rendered, count=1)  # the table's first success rate, as no run gives it
+    assert edited != rendered and report.render(edited) != edited

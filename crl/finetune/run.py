@@ -39,7 +39,7 @@ from tqdm import tqdm
 
 from crl import keys
 from crl.finetune.agent import BASE_ACTION_KEY, OBSERVATION_KEY, PRIVILEGED_KEY, ResidualAgent, ResidualConfig, ResidualPolicy
-from crl.finetune.env import REWARDS, residual_env_factory
+from crl.finetune.env import REWARDS
 from crl.training import Callback, Collection, TrainConfig, Trainer
 from crl.training.bc import Checkpoints
 

@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 
 from crl import keys
-from crl.data.dataset import META_FILE, DemoDatasetSpec, build_demo_dataset, find_larger_cache, load_demo_dataset
+from crl.data.dataset import META_FILE, DemoDataset, DemoDatasetSpec, build_demo_dataset, find_larger_cache, load_demo_dataset
 from tests.conftest import SMOKE_DEMOS
 
 PLANNER_DEMOS = {**SMOKE_DEMOS, "source": "planner"}  # SMOKE_DEMOS's PickCube takes its expert's demos by default
@@ -542,12 +542,12 @@ class TestTwoArmDemos:
         assert ds.instruction == "with both arms, bring the red cube to the goal"
 
 
-def _part(task: str, episodes: int, rows_per_episode: int, seed: int) -> "DemoDataset":
+def _part(task: str, episodes: int, rows_per_episode: int, seed: int) -> DemoDataset:
     """A dataset of random rows (as load_demo_dataset lays them out) with its own statistics."""
     from tensordict import TensorDict
 
     from crl import keys
-    from crl.data.dataset import DemoDataset, statistics
+    from crl.data.dataset import statistics
 
     g = torch.Generator().manual_seed(seed)
     n = episodes * rows_per_episode

@@ -307,7 +307,7 @@ class TestCheckConfig:
             batch_augment(compose_bc("env=ColorSuite", "env.tasks=[PickRedCube]", "curriculum.synonym_share=0.5"))
 
     def test_word_dropout_comes_last_and_keeps_every_colour_word(self):
-        from crl.data.instructions import Chain, InstructionSynonyms, WordDropout
+        from crl.data.instructions import InstructionSynonyms, WordDropout
         from crl.data.recolour import CubeRecolour
         from crl.envs.tasks import COLOR_TRAIN_SYNONYMS, COLORS
         from crl.pipeline import batch_augment
