@@ -34,7 +34,8 @@ finetune:
   init_std: 0.5           # the residual's pre-tanh standard deviation at step 0 (its mean starts at 0: the BC policy)
   entropy_init: 0.05      # SAC's temperature at the start
   collectors: 2           # simulator processes collecting (TorchRL MultiSyncCollector when > 1)
-  eval_every: 10000       # updates between evaluations on the validation seeds (from train.eval_seed)
+  eval_every: 20000       # updates between evaluations on the validation seeds (from train.eval_seed); 20 episodes
+                          # take ~2 min here (one process, beside idle collectors), and one at step 0 measures the frozen policy
   eval_episodes: 20
   checkpoint_every: 2500  # updates; each checkpoint holds the replay buffer: a killed run resumes with it
   log_every: 50

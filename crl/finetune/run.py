@@ -81,7 +81,7 @@ class FinetuneConfig:
     init_std: float = 0.5
     entropy_init: float = 0.05
     collectors: int = 2
-    eval_every: int = 10_000  # updates between evaluations on the validation seeds
+    eval_every: int = 20_000  # updates between evaluations on the validation seeds
     eval_episodes: int = 20
     checkpoint_every: int = 2_500  # updates
     log_every: int = 50
