@@ -19,8 +19,14 @@ data:
                          # data costs ~2.0 s per planned demo here (plan + convert + render); see docs/experiments/2026-12-25-behaviour-cloning-record.md
   frame_stride: 4        # render every 4th demo step: frames are the cost of RGB demos on a CPU
   source: null           # planner: ManiSkill's motion planner + conversion; expert: crl's scripted expert (crl/experts);
-                         # null: the task's (crl/envs/tasks.py: expert for PickCube, where it was measured better)
+                         # null: the task's (crl/envs/tasks.py: expert for PickCube, where it was measured better);
+                         # lerobot: read the LeRobot dataset (v3.0) in data.path instead (docs/datasets.md)
   demo_path: null        # your own ManiSkill .h5 trajectories (with env states) instead of planning
+  path: null             # data.source=lerobot: the LeRobot dataset directory (meta/info.json, data/chunk-000/file-000.parquet, ...)
+  lerobot:               # data.source=lerobot: the dataset's feature for each of crl's (docs/datasets.md)
+    state: observation.state
+    action: action
+    cameras: {}          # {camera: feature}, e.g. {base_camera: observation.images.front}; a camera not named: observation.images.<camera>
   expert_noise: 0.0      # data.source=expert: std of noise executed on the arms, the expert's own action recorded (DART)
   expert_detour: 0       # data.source=expert, colour suite: the first 0..N steps (from the seed) reach toward a cube the
                          # instruction does not name, the expert's action recorded; then the expert acts (only the instruction says where to)

@@ -21,7 +21,7 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 from crl import keys
-from crl.data.dataset import DemoDataset, DemoDatasetSpec, build_demo_dataset, combine_datasets, load_demo_dataset
+from crl.data.dataset import READ_SOURCES, DemoDataset, DemoDatasetSpec, build_demo_dataset, combine_datasets, load_demo_dataset
 from crl.data.demos import expert_seed_limit
 from crl.distributed import Distributed, resolve_device
 from crl.envs import get_task
@@ -142,6 +142,11 @@ def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
             get_task(name).phrasings(which)  # a task without held-out phrasings, named
     if cfg.data.num_procs < 1:
         raise ValueError(f"data.num_procs={cfg.data.num_procs} must be >= 1")
+    if spec.source in READ_SOURCES:  # every file read now, before training (and before Hydra writes its run directory)
+        check_lerobot(cfg, spec)
+    elif cfg.data.get("path"):
+        raise ValueError(f"data.path={cfg.data.path} names a dataset directory, which only data.source=lerobot reads "
+                         f"(here data.source={cfg.data.source})")
     action_dim = 4 * task.num_agents
     config = policy_config(cfg.model, cfg.compressor, action_dim=action_dim, cameras=list(spec.cameras))  # k, w, sizes
     if config.text_encoder.pretrained:  # a missing package or directory now, not after the demos are built
@@ -262,6 +267,9 @@ def demo_specs(cfg: DictConfig) -> list[DemoDatasetSpec]:
     evenly over them, rounded up; ``data.num_demos: null``: each task's own, ``TaskSpec.num_demos``).
     The tasks of one policy must render and act alike."""
     tasks = suite_tasks(cfg)
+    if len(tasks) > 1 and cfg.data.source in READ_SOURCES:
+        raise ValueError(f"data.source={cfg.data.source} with env={cfg.env.id}: one dataset directory is one task's demos; "
+                         "train a suite from each task's own demos")
     if len(tasks) > 1 and cfg.data.demo_path:
         raise ValueError(f"data.demo_path={cfg.data.demo_path} with env={cfg.env.id}: one trajectory file cannot be the "
                          f"demos of {len(tasks)} tasks; a suite's demos come from each task's source")
@@ -275,6 +283,34 @@ def demo_specs(cfg: DictConfig) -> list[DemoDatasetSpec]:
     return specs
 
 
+def lerobot_path(cfg: DictConfig) -> Path:
+    """``data.path`` (absolute), which ``data.source=lerobot`` needs."""
+    if not cfg.data.get("path"):
+        raise ValueError("data.source=lerobot reads a LeRobot dataset directory: set data.path=DIR (docs/datasets.md)")
+    return Path(hydra.utils.to_absolute_path(cfg.data.path))
+
+
+def lerobot_features(cfg: DictConfig):
+    """``data.lerobot`` as :class:`crl.data.lerobot.LeRobotFeatures`."""
+    from crl.data.lerobot import LeRobotFeatures
+
+    lerobot = cfg.data.get("lerobot")
+    return LeRobotFeatures.from_config(OmegaConf.to_container(lerobot, resolve=True) if lerobot is not None else None)
+
+
+def check_lerobot(cfg: DictConfig, spec: DemoDatasetSpec) -> None:
+    """The LeRobot dataset of ``data.path`` holds what this run reads (:func:`crl.data.lerobot.check_lerobot_dataset`):
+    the task's cameras at ``env.image_size``, its state entries, actions of its control mode's size, readable files;
+    and where crl exported it, the task, control mode, robot and views it was made with."""
+    from crl.data.lerobot import action_size, check_lerobot_dataset
+
+    run = RunSpec.resolve(spec.task, env=OmegaConf.to_container(cfg.env, resolve=True))
+    check_lerobot_dataset(lerobot_path(cfg), features=lerobot_features(cfg), cameras=list(spec.cameras), image_size=spec.image_size,
+                          action_dim=action_size(spec.control_mode, get_task(spec.task).num_agents), proprio=run.proprio,
+                          num_demos=cfg.data.num_demos, recorded_as={"task": spec.task, "control_mode": spec.control_mode,
+                                                                     "robot_uids": spec.robot_uids, "camera_views": spec.camera_views})
+
+
 def _demo_count(given: int | None, configured: int | None, task: str) -> int:
     """The first of ``given`` and ``data.num_demos`` that is set, else the task's own; 0 stays 0 (refused by the spec)."""
     for count in (given, configured):
@@ -286,10 +322,16 @@ def _demo_count(given: int | None, configured: int | None, task: str) -> int:
 def demo_spec(cfg: DictConfig, task: str | None = None, num_demos: int | None = None) -> DemoDatasetSpec:
     if task is None and is_suite(cfg.env.id):
         raise ValueError(f"env={cfg.env.id} is a suite: use demo_specs (one spec per task)")
+    frame_stride = cfg.data.frame_stride
+    if cfg.data.source in READ_SOURCES:  # the rows a LeRobot dataset holds: its episodes (or data.num_demos), its stride
+        from crl.data.lerobot import lerobot_summary
+
+        summary = lerobot_summary(lerobot_path(cfg))
+        frame_stride, num_demos = summary["frame_stride"], num_demos or cfg.data.num_demos or summary["episodes"]
     return DemoDatasetSpec(
         task=task or cfg.env.id, num_demos=_demo_count(num_demos, cfg.data.num_demos, task or cfg.env.id),
         image_size=cfg.env.image_size,
-        frame_stride=cfg.data.frame_stride,
+        frame_stride=frame_stride,
         control_mode=cfg.env.control_mode, cameras=cfg.env.cameras, robot_uids=cfg.env.robot_uids,
         camera_views=OmegaConf.to_container(cfg.env.camera_views) if cfg.env.camera_views is not None else None,
         demo_path=hydra.utils.to_absolute_path(cfg.data.demo_path) if cfg.data.demo_path else None,
@@ -304,6 +346,14 @@ def load_demos(cfg: DictConfig, dist: Distributed | None = None) -> tuple[DemoDa
     Under torchrun rank 0 builds the cache while the other ranks wait, then every rank loads it."""
     dist = dist or Distributed()
     specs = demo_specs(cfg)
+    if specs[0].source in READ_SOURCES:  # a LeRobot dataset: its rows made as a cache's (crl.data.dataset.demo_rows)
+        from crl.data.lerobot import load_lerobot_dataset
+
+        spec = specs[0]
+        proprio = RunSpec.resolve(spec.task, env=OmegaConf.to_container(cfg.env, resolve=True)).proprio
+        return spec, load_lerobot_dataset(lerobot_path(cfg), chunk_size=cfg.model.chunk_size, features=lerobot_features(cfg),
+                                          cameras=list(spec.cameras), proprio=list(proprio) if proprio is not None else None,
+                                          num_demos=spec.num_demos, task=spec.task)
     root = hydra.utils.to_absolute_path(cfg.data.dir)
     parts = []
     for spec in specs:

@@ -27,15 +27,16 @@ DAGGER = ["correct.rounds=2", "correct.frames_per_round=40", "correct.steps_per_
 OVERRIDES = ["env=PickCube", "+experiment=smoke", "train.log_every=1", "train.eval_episodes=0", "logger.backend=csv"]
 
 
-def smoke_history(data_dir: Path, run_dir: Path) -> list[dict]:
-    """The smoke run's logged rows, built as scripts/bc.py builds it (without its final evaluation)."""
+def smoke_history(data_dir: Path, run_dir: Path, overrides: list[str] = ()) -> list[dict]:
+    """The smoke run's logged rows, built as scripts/bc.py builds it (without its final evaluation); ``overrides``
+    on top of the smoke run's (e.g. another source of the same demos)."""
     from crl import keys
     from crl.modules.factory import policy_from_config
     from crl.pipeline import batch_augment, curriculum_config, load_demos, suite_tasks, train_config
     from crl.training import behaviour_cloning_trainer
 
     with initialize_config_dir(str(ROOT / "configs"), version_base="1.3"):
-        cfg = compose("bc", [*OVERRIDES, f"data.dir={data_dir}", f"checkpoint_dir={run_dir}"])
+        cfg = compose("bc", [*OVERRIDES, f"data.dir={data_dir}", f"checkpoint_dir={run_dir}", *overrides])
     torch.manual_seed(cfg.seed)
     spec, dataset = load_demos(cfg)
     policy = policy_from_config(cfg.model, cfg.compressor, action_dim=dataset.data[keys.ACTION_CHUNK_KEY].shape[-1],

@@ -33,9 +33,13 @@ from crl.data.demos import DEMO_SOURCES, convert_demos, demo_seeds, expert_demos
 from crl.envs.tasks import get_task
 from crl.io import spawn_pool
 
-__all__ = ["combine_datasets", "DemoDatasetSpec", "DemoDataset", "instruction_ids", "build_demo_dataset", "find_larger_cache", "load_demo_dataset"]
+__all__ = ["combine_datasets", "DemoDatasetSpec", "DemoDataset", "instruction_ids", "build_demo_dataset", "find_larger_cache", "load_demo_dataset",
+           "demo_rows", "READ_SOURCES"]
 
 META_FILE, FRAMES_DIR, EPISODES_DIR, TRAJECTORIES = "meta.json", "frames", "episodes", "trajectories.h5"
+#: ``data.source`` values whose demos are read from a dataset directory (``data.path``), not made: a LeRobot dataset
+#: (:mod:`crl.data.lerobot`); a spec of one describes the rows read (task, cameras, image size, stride) and names no cache
+READ_SOURCES = ("lerobot",)
 
 
 @dataclass(frozen=True)
@@ -70,8 +74,11 @@ class DemoDatasetSpec:
             raise ValueError(f"data.frame_stride={self.frame_stride} must be >= 1")
         if self.source is None:
             object.__setattr__(self, "source", self._default_source(task))
-        if self.source not in DEMO_SOURCES:
-            raise ValueError(f"data.source={self.source!r} is not a demo source; expected one of {list(DEMO_SOURCES)}")
+        if self.source not in (*DEMO_SOURCES, *READ_SOURCES):
+            raise ValueError(f"data.source={self.source!r} is not a demo source; expected one of {[*DEMO_SOURCES, *READ_SOURCES]}")
+        if self.source in READ_SOURCES and self.demo_path is not None:
+            raise ValueError(f"data.demo_path={self.demo_path} is a ManiSkill trajectory file, which data.source={self.source} "
+                             "does not read: leave data.demo_path unset and name the dataset directory with data.path")
         if self.expert_noise and (self.source != "expert" or not self.expert_noise > 0):
             raise ValueError(f"data.expert_noise={self.expert_noise}: a standard deviation >= 0 for data.source=expert "
                              f"(the scripted expert's demos; here data.source={self.source})")
@@ -214,6 +221,9 @@ def _combined_statistics(name: str, parts: Sequence[tuple[int, torch.Tensor, tor
 
 def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_procs: int = 2) -> Path:
     """The cache directory for ``spec`` under ``data_dir``, built if missing (with progress)."""
+    if spec.source in READ_SOURCES:
+        raise ValueError(f"data.source={spec.source}: the demos are read from their dataset (crl.data.lerobot.load_lerobot_dataset), "
+                         "not built into a cache")
     data_dir = Path(data_dir)
     final = data_dir / spec.key
     if (final / META_FILE).is_file():
@@ -434,21 +444,33 @@ def load_demo_dataset(cache: str | os.PathLike, chunk_size: int, proprio: Sequen
     cache holds all of them); ``None`` keeps all. ``num_demos`` keeps at most the cache's first
     demos (``None``: all), so a larger cache serves a smaller request (:func:`find_larger_cache`).
     """
-    from torchrl.envs.transforms import ActionChunkTransform
-
     cache = Path(cache)
     if not (cache / META_FILE).is_file():
         raise FileNotFoundError(f"no complete demo cache at {cache} (missing {META_FILE})")
     meta = json.loads((cache / META_FILE).read_text())
     frames = TensorDict.load_memmap(cache / FRAMES_DIR)
     episodes = TensorDict.load_memmap(cache / EPISODES_DIR)
+    return demo_rows(frames, episodes, meta, chunk_size, proprio=proprio, num_demos=num_demos, source=cache)
+
+
+def demo_rows(frames: TensorDict, episodes: TensorDict, meta: dict, chunk_size: int, proprio: Sequence[str] | None = None,
+              num_demos: int | None = None, source: str | os.PathLike = "the demos") -> DemoDataset:
+    """Training rows from demos in the cache's layout: ``frames`` ``[M]`` (``observation.image.<cam>``,
+    ``observation.state``, ``episode``, ``step``, optionally ``instruction_id``), ``episodes`` ``[E]`` (every step's
+    ``action`` ``[E, T, A]`` zero-padded, ``length``) and ``meta`` (``meta.json``'s entries: ``spec``, ``instruction``,
+    ``seeds``, ``num_steps``, optionally ``state_layout`` and ``instructions``), as :func:`load_demo_dataset` reads
+    them from a cache and :func:`crl.data.lerobot.load_lerobot_dataset` from a LeRobot dataset, so both make rows
+    alike: chunk targets and ``action_is_pad`` from TorchRL's ``ActionChunkTransform`` over each episode's actions.
+    ``source`` names the demos in errors."""
+    from torchrl.envs.transforms import ActionChunkTransform
+
     if num_demos is not None and num_demos < 1:
-        raise ValueError(f"num_demos={num_demos} must be >= 1 (or None for every demo of {cache})")
+        raise ValueError(f"num_demos={num_demos} must be >= 1 (or None for every demo of {source})")
     if num_demos is not None and num_demos < episodes.shape[0]:
         episodes, frames = episodes[:num_demos], frames[frames["episode"] < num_demos]
         meta = {**meta, "seeds": meta["seeds"][:num_demos], "num_frames": frames.shape[0],
-                "num_steps": int(episodes["length"].sum())}
-    kept, columns, state_columns = _state_columns(meta, proprio, cache)
+                "num_steps": int(episodes["length"].sum()), **({"num_demos": num_demos} if "num_demos" in meta else {})}
+    kept, columns, state_columns = _state_columns(meta, proprio, source)
     chunker = ActionChunkTransform(chunk_size)
     chunks, pads = [], []
     for i in range(episodes.shape[0]):
@@ -471,10 +493,11 @@ def load_demo_dataset(cache: str | os.PathLike, chunk_size: int, proprio: Sequen
     if kept is not None:  # the entry names the rows hold, for the policy config, and each name's columns of the state
         meta = {**meta, "proprio": list(state_columns), "state_columns": state_columns}
     meta = {**meta, "task": meta["spec"]["task"]}
-    return DemoDataset(data=data, instruction=meta["instruction"], stats=stats, seeds=meta["seeds"], meta=meta)
+    return DemoDataset(data=data, instruction=meta["instruction"], stats=stats, seeds=meta["seeds"], meta=meta,
+                       instructions=list(meta.get("instructions", [])))
 
 
-def _state_columns(meta: dict, proprio: Sequence[str] | None, cache: Path) -> tuple[list | None, list[int] | None, dict | None]:
+def _state_columns(meta: dict, proprio: Sequence[str] | None, cache) -> tuple[list | None, list[int] | None, dict | None]:
     """The cached state entries the ``proprio`` names select (``None`` for a cache without a
     layout), their column indices in the cached state (``None``: all columns), and each selected
     name's columns in the state the rows keep (a name of two arms, e.g. qpos of panda-0 and panda-1,
