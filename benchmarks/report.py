@@ -26,7 +26,7 @@ ROWS = [
     ("PushCube", "BC", "bc-PushCube-full-episodes-s27.json"),
     ("StackCube", "BC (10,000 steps)", "bc-StackCube-10000-seed1.json"),
     ("PegInsertionSide", "BC 128 px + 4 DAgger rounds", "correct-PegInsertionSide-128px-s34.json"),
-    ("TwoRobotStackCube", "BC (800 demos)", "bc-TwoRobotStackCube-800demos.json"),
+    ("TwoRobotStackCube", "BC (800 demos; whole chunks, where the default re-plans every 4 steps)", "bc-TwoRobotStackCube-800demos.json"),
 ]
 
 
