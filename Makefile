@@ -26,8 +26,8 @@ $(STAMP): pyproject.toml
 		echo "[setup] no GPU: installing the CPU build torch==2.13.0 first (so nothing pulls a CUDA build)"; \
 		$(PY) -m pip install -q torch==2.13.0; \
 	fi
-	@echo "[setup] installing crl and its dependencies (pip install -e .[test,text,serve,lerobot])"
-	@$(PY) -m pip install -q -e ".[test,text,serve,lerobot]"
+	@echo "[setup] installing crl and its dependencies (pip install -e .[test,text,serve,lerobot,rlds])"
+	@$(PY) -m pip install -q -e ".[test,text,serve,lerobot,rlds]"
 	@echo "[setup] installing WordLlama's static text embedding (--no-deps: it pins numpy>=2; crl reads its files only)"
 	@$(PY) -m pip install -q --no-deps wordllama==0.4.0.post1
 	@touch $@

@@ -20,13 +20,23 @@ data:
   frame_stride: 4        # render every 4th demo step: frames are the cost of RGB demos on a CPU
   source: null           # planner: ManiSkill's motion planner + conversion; expert: crl's scripted expert (crl/experts);
                          # null: the task's (crl/envs/tasks.py: expert for PickCube, where it was measured better);
-                         # lerobot: read the LeRobot dataset (v3.0) in data.path instead (docs/datasets.md)
+                         # lerobot: read the LeRobot dataset (v3.0) in data.path instead (docs/datasets.md);
+                         # rlds: read the RLDS / Open X-Embodiment dataset (a TFDS directory) in data.path instead
   demo_path: null        # your own ManiSkill .h5 trajectories (with env states) instead of planning
-  path: null             # data.source=lerobot: the LeRobot dataset directory (meta/info.json, data/chunk-000/file-000.parquet, ...)
+  path: null             # data.source=lerobot: the LeRobot dataset directory (meta/info.json, data/chunk-000/file-000.parquet, ...);
+                         # data.source=rlds: the TFDS version directory (dataset_info.json, features.json, <name>-train.tfrecord-*)
   lerobot:               # data.source=lerobot: the dataset's feature for each of crl's (docs/datasets.md)
     state: observation.state
     action: action
     cameras: {}          # {camera: feature}, e.g. {base_camera: observation.images.front}; a camera not named: observation.images.<camera>
+  rlds:                  # data.source=rlds: the dataset's step feature for each of crl's, as a step's paths (docs/datasets.md)
+    state: [observation/state]  # concatenated in order, each an entry named by its last part (observation/qpos: qpos),
+                                # which selects the policy's proprio: e.g. [observation/qpos, observation/tcp_pose, observation/goal_pos]
+    action: action
+    instruction: language_instruction  # null: every step gets the task's instruction
+    cameras:             # {camera: feature}; a camera not named reads observation/<camera>
+      base_camera: observation/image  # Open X-Embodiment's main camera; another: +data.rlds.cameras.hand_camera=observation/wrist_image
+    split: train         # the TFDS split read
   expert_noise: 0.0      # data.source=expert: std of noise executed on the arms, the expert's own action recorded (DART)
   expert_detour: 0       # data.source=expert, colour suite: the first 0..N steps (from the seed) reach toward a cube the
                          # instruction does not name, the expert's action recorded; then the expert acts (only the instruction says where to)

@@ -143,10 +143,10 @@ def check_config(cfg: DictConfig, *, script: str = "bc.py") -> None:
     if cfg.data.num_procs < 1:
         raise ValueError(f"data.num_procs={cfg.data.num_procs} must be >= 1")
     if spec.source in READ_SOURCES:  # every file read now, before training (and before Hydra writes its run directory)
-        check_lerobot(cfg, spec)
+        check_dataset(cfg, spec)
     elif cfg.data.get("path"):
-        raise ValueError(f"data.path={cfg.data.path} names a dataset directory, which only data.source=lerobot reads "
-                         f"(here data.source={cfg.data.source})")
+        raise ValueError(f"data.path={cfg.data.path} names a dataset directory, which only data.source="
+                         f"{' or '.join(READ_SOURCES)} reads (here data.source={cfg.data.source})")
     action_dim = 4 * task.num_agents
     config = policy_config(cfg.model, cfg.compressor, action_dim=action_dim, cameras=list(spec.cameras))  # k, w, sizes
     if config.text_encoder.pretrained:  # a missing package or directory now, not after the demos are built
@@ -283,32 +283,61 @@ def demo_specs(cfg: DictConfig) -> list[DemoDatasetSpec]:
     return specs
 
 
-def lerobot_path(cfg: DictConfig) -> Path:
-    """``data.path`` (absolute), which ``data.source=lerobot`` needs."""
+#: what each ``data.source`` of ``READ_SOURCES`` reads from ``data.path``
+DATASET_KINDS = {"lerobot": "a LeRobot dataset directory (meta/info.json, data/chunk-000/file-000.parquet, ...)",
+                 "rlds": "an RLDS dataset's TFDS version directory (dataset_info.json, features.json, <name>-train.tfrecord-*)"}
+
+
+def dataset_path(cfg: DictConfig) -> Path:
+    """``data.path`` (absolute), which a ``data.source`` of ``READ_SOURCES`` needs."""
     if not cfg.data.get("path"):
-        raise ValueError("data.source=lerobot reads a LeRobot dataset directory: set data.path=DIR (docs/datasets.md)")
+        raise ValueError(f"data.source={cfg.data.source} reads {DATASET_KINDS[cfg.data.source]}: set data.path=DIR "
+                         "(docs/datasets.md)")
     return Path(hydra.utils.to_absolute_path(cfg.data.path))
 
 
-def lerobot_features(cfg: DictConfig):
-    """``data.lerobot`` as :class:`crl.data.lerobot.LeRobotFeatures`."""
-    from crl.data.lerobot import LeRobotFeatures
+def dataset_features(cfg: DictConfig):
+    """``data.lerobot`` as :class:`crl.data.lerobot.LeRobotFeatures`, or ``data.rlds`` as :class:`crl.data.rlds.RLDSFeatures`:
+    the dataset's feature for each of crl's."""
+    if cfg.data.source == "rlds":
+        from crl.data.rlds import RLDSFeatures as Features
+    else:
+        from crl.data.lerobot import LeRobotFeatures as Features
+    given = cfg.data.get(cfg.data.source)
+    return Features.from_config(OmegaConf.to_container(given, resolve=True) if given is not None else None)
 
-    lerobot = cfg.data.get("lerobot")
-    return LeRobotFeatures.from_config(OmegaConf.to_container(lerobot, resolve=True) if lerobot is not None else None)
+
+def dataset_summary(cfg: DictConfig) -> dict:
+    """What the spec takes from the dataset of ``data.path``, cheaply: its ``episodes`` and ``frame_stride``."""
+    if cfg.data.source == "rlds":
+        from crl.data.rlds import rlds_summary
+
+        return rlds_summary(dataset_path(cfg), split=dataset_features(cfg).split)
+    from crl.data.lerobot import lerobot_summary
+
+    return lerobot_summary(dataset_path(cfg))
 
 
-def check_lerobot(cfg: DictConfig, spec: DemoDatasetSpec) -> None:
-    """The LeRobot dataset of ``data.path`` holds what this run reads (:func:`crl.data.lerobot.check_lerobot_dataset`):
-    the task's cameras at ``env.image_size``, its state entries, actions of its control mode's size, readable files;
-    and where crl exported it, the task, control mode, robot and views it was made with."""
-    from crl.data.lerobot import action_size, check_lerobot_dataset
+def check_dataset(cfg: DictConfig, spec: DemoDatasetSpec) -> None:
+    """The dataset of ``data.path`` holds what this run reads (:func:`crl.data.lerobot.check_lerobot_dataset`,
+    :func:`crl.data.rlds.check_rlds_dataset`): the task's cameras at ``env.image_size``, its state entries, actions of
+    its control mode's size, readable files; and for crl's LeRobot export, the task, control mode, robot and views it
+    was made with."""
+    from crl.data.lerobot import action_size
 
     run = RunSpec.resolve(spec.task, env=OmegaConf.to_container(cfg.env, resolve=True))
-    check_lerobot_dataset(lerobot_path(cfg), features=lerobot_features(cfg), cameras=list(spec.cameras), image_size=spec.image_size,
-                          action_dim=action_size(spec.control_mode, get_task(spec.task).num_agents), proprio=run.proprio,
-                          num_demos=cfg.data.num_demos, recorded_as={"task": spec.task, "control_mode": spec.control_mode,
-                                                                     "robot_uids": spec.robot_uids, "camera_views": spec.camera_views})
+    needs = dict(features=dataset_features(cfg), cameras=list(spec.cameras), image_size=spec.image_size,
+                 action_dim=action_size(spec.control_mode, get_task(spec.task).num_agents), proprio=run.proprio,
+                 num_demos=cfg.data.num_demos)
+    if spec.source == "rlds":
+        from crl.data.rlds import check_rlds_dataset
+
+        check_rlds_dataset(dataset_path(cfg), **needs)
+        return
+    from crl.data.lerobot import check_lerobot_dataset
+
+    check_lerobot_dataset(dataset_path(cfg), **needs, recorded_as={"task": spec.task, "control_mode": spec.control_mode,
+                                                                   "robot_uids": spec.robot_uids, "camera_views": spec.camera_views})
 
 
 def _demo_count(given: int | None, configured: int | None, task: str) -> int:
@@ -323,10 +352,8 @@ def demo_spec(cfg: DictConfig, task: str | None = None, num_demos: int | None = 
     if task is None and is_suite(cfg.env.id):
         raise ValueError(f"env={cfg.env.id} is a suite: use demo_specs (one spec per task)")
     frame_stride = cfg.data.frame_stride
-    if cfg.data.source in READ_SOURCES:  # the rows a LeRobot dataset holds: its episodes (or data.num_demos), its stride
-        from crl.data.lerobot import lerobot_summary
-
-        summary = lerobot_summary(lerobot_path(cfg))
+    if cfg.data.source in READ_SOURCES:  # the rows a dataset directory holds: its episodes (or data.num_demos), its stride
+        summary = dataset_summary(cfg)
         frame_stride, num_demos = summary["frame_stride"], num_demos or cfg.data.num_demos or summary["episodes"]
     return DemoDatasetSpec(
         task=task or cfg.env.id, num_demos=_demo_count(num_demos, cfg.data.num_demos, task or cfg.env.id),
@@ -346,14 +373,15 @@ def load_demos(cfg: DictConfig, dist: Distributed | None = None) -> tuple[DemoDa
     Under torchrun rank 0 builds the cache while the other ranks wait, then every rank loads it."""
     dist = dist or Distributed()
     specs = demo_specs(cfg)
-    if specs[0].source in READ_SOURCES:  # a LeRobot dataset: its rows made as a cache's (crl.data.dataset.demo_rows)
-        from crl.data.lerobot import load_lerobot_dataset
-
+    if specs[0].source in READ_SOURCES:  # a LeRobot or RLDS dataset: its rows made as a cache's (crl.data.dataset.demo_rows)
+        if specs[0].source == "rlds":
+            from crl.data.rlds import load_rlds_dataset as load
+        else:
+            from crl.data.lerobot import load_lerobot_dataset as load
         spec = specs[0]
         proprio = RunSpec.resolve(spec.task, env=OmegaConf.to_container(cfg.env, resolve=True)).proprio
-        return spec, load_lerobot_dataset(lerobot_path(cfg), chunk_size=cfg.model.chunk_size, features=lerobot_features(cfg),
-                                          cameras=list(spec.cameras), proprio=list(proprio) if proprio is not None else None,
-                                          num_demos=spec.num_demos, task=spec.task)
+        return spec, load(dataset_path(cfg), chunk_size=cfg.model.chunk_size, features=dataset_features(cfg), cameras=list(spec.cameras),
+                          proprio=list(proprio) if proprio is not None else None, num_demos=spec.num_demos, task=spec.task)
     root = hydra.utils.to_absolute_path(cfg.data.dir)
     parts = []
     for spec in specs:

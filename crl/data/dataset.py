@@ -38,8 +38,9 @@ __all__ = ["combine_datasets", "DemoDatasetSpec", "DemoDataset", "instruction_id
 
 META_FILE, FRAMES_DIR, EPISODES_DIR, TRAJECTORIES = "meta.json", "frames", "episodes", "trajectories.h5"
 #: ``data.source`` values whose demos are read from a dataset directory (``data.path``), not made: a LeRobot dataset
-#: (:mod:`crl.data.lerobot`); a spec of one describes the rows read (task, cameras, image size, stride) and names no cache
-READ_SOURCES = ("lerobot",)
+#: (:mod:`crl.data.lerobot`), an RLDS / Open X-Embodiment one (:mod:`crl.data.rlds`); a spec of one describes the rows
+#: read (task, cameras, image size, stride) and names no cache
+READ_SOURCES = ("lerobot", "rlds")
 
 
 @dataclass(frozen=True)
@@ -222,8 +223,8 @@ def _combined_statistics(name: str, parts: Sequence[tuple[int, torch.Tensor, tor
 def build_demo_dataset(spec: DemoDatasetSpec, data_dir: str | os.PathLike, num_procs: int = 2) -> Path:
     """The cache directory for ``spec`` under ``data_dir``, built if missing (with progress)."""
     if spec.source in READ_SOURCES:
-        raise ValueError(f"data.source={spec.source}: the demos are read from their dataset (crl.data.lerobot.load_lerobot_dataset), "
-                         "not built into a cache")
+        raise ValueError(f"data.source={spec.source}: the demos are read from their dataset "
+                         f"(crl.data.{spec.source}.load_{spec.source}_dataset), not built into a cache")
     data_dir = Path(data_dir)
     final = data_dir / spec.key
     if (final / META_FILE).is_file():
@@ -459,9 +460,10 @@ def demo_rows(frames: TensorDict, episodes: TensorDict, meta: dict, chunk_size: 
     ``observation.state``, ``episode``, ``step``, optionally ``instruction_id``), ``episodes`` ``[E]`` (every step's
     ``action`` ``[E, T, A]`` zero-padded, ``length``) and ``meta`` (``meta.json``'s entries: ``spec``, ``instruction``,
     ``seeds``, ``num_steps``, optionally ``state_layout`` and ``instructions``), as :func:`load_demo_dataset` reads
-    them from a cache and :func:`crl.data.lerobot.load_lerobot_dataset` from a LeRobot dataset, so both make rows
-    alike: chunk targets and ``action_is_pad`` from TorchRL's ``ActionChunkTransform`` over each episode's actions.
-    ``source`` names the demos in errors."""
+    them from a cache, :func:`crl.data.lerobot.load_lerobot_dataset` from a LeRobot dataset and
+    :func:`crl.data.rlds.load_rlds_dataset` from an RLDS one, so all make rows alike: chunk targets and
+    ``action_is_pad`` from TorchRL's ``ActionChunkTransform`` over each episode's actions. ``source`` names the demos
+    in errors."""
     from torchrl.envs.transforms import ActionChunkTransform
 
     if num_demos is not None and num_demos < 1:
