@@ -1,11 +1,12 @@
-"""The README's results table, from the canonical result files in ``benchmarks/results/`` (never by hand).
+"""The README's results tables, from the canonical result files in ``benchmarks/results/`` (never by hand).
 
-    python benchmarks/report.py            # rewrite the table between the README's results markers
-    python benchmarks/report.py --check    # exit 1 if the README's table differs from the files (a test runs this)
+    python benchmarks/report.py            # rewrite the tables between the README's markers
+    python benchmarks/report.py --check    # exit 1 if the README's tables differ from the files (a test runs this)
 
-Each row names one JSON a run wrote (``results.json`` of ``bc.py``, ``correct.py`` or ``finetune.py``,
-copied here under a descriptive name); the table shows its held-out success, episodes, and wall time split
-as the run recorded it. A new canonical result is one more line in :data:`ROWS`.
+The success table: each row names one JSON a run wrote (``results.json`` of ``bc.py``, ``correct.py`` or
+``finetune.py``, copied here under a descriptive name) and shows its held-out success, episodes, and wall time
+split as the run recorded it; a new canonical result is one more line in :data:`ROWS`. The compute table: each
+row one ``benchmarks/policy_latency.py`` JSON (:data:`LATENCY_ROWS`), ``stc_src`` against ``none``.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 README = ROOT / "README.md"
 START, END = "<!-- results:start (python benchmarks/report.py) -->", "<!-- results:end -->"
+LATENCY_START, LATENCY_END = "<!-- latency:start (python benchmarks/report.py) -->", "<!-- latency:end -->"
 
 #: (task, method, results file): the canonical figure of each task and method
 ROWS = [
@@ -27,6 +29,12 @@ ROWS = [
     ("StackCube", "BC (10,000 steps)", "bc-StackCube-10000-seed1.json"),
     ("PegInsertionSide", "BC 128 px + 4 DAgger rounds", "correct-PegInsertionSide-128px-s34.json"),
     ("TwoRobotStackCube", "BC (800 demos; whole chunks, where the default re-plans every 4 steps)", "bc-TwoRobotStackCube-800demos.json"),
+]
+
+
+#: (scale, results file): ``benchmarks/policy_latency.py`` runs, stc_src against none in one process
+LATENCY_ROWS = [
+    ("1.0B LLaMA, ViT-B/14 at 224 px, 2 cameras (`--model llama1b_vitb`)", "policy_latency-llama1b_vitb.json"),
 ]
 
 
@@ -49,12 +57,31 @@ def table() -> str:
     return "\n".join(head + [row(*r) for r in ROWS])
 
 
+def latency_row(scale: str, name: str) -> str:
+    data = json.loads((RESULTS / name).read_text())
+    by_variant = {r["variant"]: r for r in data["rows"]}
+    none, stc = by_variant["none"], by_variant["stc_src"]
+    return (f"| {scale} | {none['visual_tokens']} / {stc['visual_tokens']} | {data['stc_src_over_none_tokens']:.3f} "
+            f"| {data['stc_src_over_none_macs']:.3f} | {none['latency_ms'] / 1000:.2f} / {stc['latency_ms'] / 1000:.2f} "
+            f"| **{data['stc_src_over_none_latency']:.3f}** | [`{name}`](benchmarks/results/{name}) |")
+
+
+def latency_table() -> str:
+    head = ["| scale (random weights, fp32, CPU) | visual tokens none / stc_src | token ratio | counted MACs ratio "
+            "| s per chunk none / stc_src | latency ratio | results file |", "|---|---|---|---|---|---|---|"]
+    return "\n".join(head + [latency_row(*r) for r in LATENCY_ROWS])
+
+
+def _between(text: str, start: str, end: str, body: str) -> str:
+    if start not in text or end not in text:
+        raise ValueError(f"README.md has no markers {start!r} ... {end!r}")
+    before, rest = text.split(start, 1)
+    _, after = rest.split(end, 1)
+    return f"{before}{start}\n{body}\n{end}{after}"
+
+
 def render(readme: str) -> str:
-    if START not in readme or END not in readme:
-        raise ValueError(f"README.md has no results markers ({START!r} ... {END!r})")
-    before, rest = readme.split(START, 1)
-    _, after = rest.split(END, 1)
-    return f"{before}{START}\n{table()}\n{END}{after}"
+    return _between(_between(readme, START, END, table()), LATENCY_START, LATENCY_END, latency_table())
 
 
 def main() -> int:
@@ -70,7 +97,7 @@ def main() -> int:
         print("README.md's results table matches benchmarks/results")
         return 0
     README.write_text(updated)
-    print(table())
+    print(table(), latency_table(), sep="\n\n")
     return 0
 
 
