@@ -15,9 +15,10 @@ finetune:
   alpha: 0.25             # the residual's bound: a fraction of each action dimension's half-range
   reward: sparse          # sparse: -1 per step until success, terminating there; dense: ManiSkill's normalized_dense - 1
   critic_state: all       # simulator entries the critic reads (asymmetric): all, [] or actor / articulation names
-  env_steps: 80000        # env steps collected by the residual (the expert's demo episodes aside): ~1 hour here
+  env_steps: 80000        # env steps collected by the residual (the expert's demo episodes aside); 16,000 took 39 min here
+                          # with evaluations (benchmarks/results/finetune-StackCube-2026-12-25.json)
   frames_per_batch: 200   # env steps per collection, over all collectors
-  utd: 1                  # updates per env step (an update is ~15 ms here, overhead-bound: benchmarks/results/finetune-*.json)
+  utd: 1                  # updates per env step (an update took ~70 ms here with the loop's overheads: the JSON above)
   learning_starts: 2000   # env steps collected before the first update
   critic_warmup: 2000     # updates of the critics alone before the actor and temperature move
   batch_size: 256
@@ -31,7 +32,8 @@ finetune:
   hidden: 256
   layers: 2
   critics: 2
-  init_std: 0.5           # the residual's pre-tanh standard deviation at step 0 (its mean starts at 0: the BC policy)
+  init_std: 0.5           # the residual's pre-tanh standard deviation at step 0 (its mean starts at 0: the BC policy);
+                          # on StackCube it cut the collection's success from ~65% to 14% (docs/experiments/2026-12-25-residual-finetune.md)
   entropy_init: 0.05      # SAC's temperature at the start
   collectors: 2           # simulator processes collecting (TorchRL MultiSyncCollector when > 1)
   eval_every: 20000       # updates between evaluations on the validation seeds (from train.eval_seed); 20 episodes
