@@ -443,7 +443,7 @@ class TestPlannerDemos:
 
 class TestBadInput:
     def test_bad_source(self):
-        with pytest.raises(ValueError, match=r"data.source='teleop' is not a demo source; expected one of \['planner', 'expert', 'lerobot'\]"):
+        with pytest.raises(ValueError, match=r"data.source='teleop' is not a demo source; expected one of \['planner', 'expert', 'lerobot', 'rlds'\]"):
             DemoDatasetSpec(task="PickCube", num_demos=1, image_size=64, source="teleop")
         with pytest.raises(ValueError, match="data.source=expert: the PegInsertionSide-v1 expert acts in pd_ee_delta_pose, not control_mode=pd_ee_delta_pos"):
             DemoDatasetSpec(task="PegInsertionSide", num_demos=1, image_size=64, source="expert", control_mode="pd_ee_delta_pos")

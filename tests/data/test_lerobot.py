@@ -140,6 +140,7 @@ class TestExport:
 
 
 class TestTraining:
+    @pytest.mark.slow  # ~30 s; the rows it trains on are checked bit for bit in the fast tier (TestExport)
     def test_the_smoke_run_from_the_export_reproduces_the_caches_losses(self, exported, tmp_path):
         """``bc.py data.source=lerobot data.path=<export>`` trains exactly as from the cache: the golden smoke losses,
         to 1e-6 (tests/test_golden.py trains the same run from the cache)."""
