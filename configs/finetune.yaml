@@ -32,8 +32,9 @@ finetune:
   hidden: 256
   layers: 2
   critics: 2
-  init_std: 0.5           # the residual's pre-tanh standard deviation at step 0 (its mean starts at 0: the BC policy);
-                          # on StackCube it cut the collection's success from ~65% to 14% (docs/experiments/2026-12-25-residual-finetune.md)
+  init_std: 0.05          # the residual's pre-tanh standard deviation at step 0 (its mean starts at 0: the BC policy). The
+                          # collection's success on StackCube at 0.5 / 0.2 / 0.1 / 0.05 / 0.01: 20 / 51 / 65 / 78 / 79%
+                          # (python benchmarks/residual_exploration.py: benchmarks/results/residual_exploration-StackCube.json)
   entropy_init: 0.05      # SAC's temperature at the start
   collectors: 2           # simulator processes collecting (TorchRL MultiSyncCollector when > 1)
   eval_every: 20000       # updates between evaluations on the validation seeds (from train.eval_seed); 20 episodes

@@ -40,13 +40,22 @@ def policy_dir(tmp_path_factory):
     return policy.save_pretrained(tmp_path_factory.mktemp("init") / "policy")
 
 
+@pytest.fixture(scope="module")
+def residual(policy_dir):
+    """One residual env of that policy (re-planning every 4 steps, the critic reading the cube), shared by the
+    tests that only step it: building a rendering scene is most of each test's time."""
+    env = residual_env("PickCube", policy_dir, alpha=0.25, replan_interval=4, privileged=["cube"])
+    yield env
+    env.close()
+
+
 def small_agent(env, **overrides) -> ResidualAgent:
     sizes = residual_sizes(env)
     return ResidualAgent(ResidualConfig(**sizes, hidden=32, **overrides))
 
 
 class TestFrozenBasePolicy:
-    def test_zero_residual_is_the_bc_policy(self, policy_dir):
+    def test_zero_residual_is_the_bc_policy(self, policy_dir, residual):
         """With r = 0 the env steps exactly as the policy's own closed-loop actor makes it (same actions, states)."""
         from crl.modules import CompressorVLAPolicy
 
@@ -57,20 +66,18 @@ class TestFrozenBasePolicy:
         with torch.no_grad():
             reference = reference_env.rollout(10, make_closed_loop_actor(policy, 4))
         reference_env.close()
-        env = residual_env("PickCube", policy_dir, alpha=0.25, replan_interval=4)
-        agent = small_agent(env)
-        env.set_seed(5)
+        agent = small_agent(residual)
+        residual.set_seed(5)
         with torch.no_grad(), set_interaction_type(InteractionType.DETERMINISTIC):
-            out = env.rollout(10, ResidualPolicy(agent))  # a fresh agent: its deterministic residual is exactly 0
-        env.close()
+            out = residual.rollout(10, ResidualPolicy(agent))  # a fresh agent: its deterministic residual is exactly 0
         assert (out[keys.ACTION_KEY] == 0).all()
         torch.testing.assert_close(out[BASE_ACTION_KEY], reference[keys.ACTION_KEY], rtol=0, atol=0)
         torch.testing.assert_close(out["next", *keys.STATE_KEY], reference["next", *keys.STATE_KEY], rtol=0, atol=0)
         assert (*keys.IMAGE_KEY, "base_camera") not in out.keys(True)  # features travel, not frames
         assert out[OBSERVATION_KEY].shape == (10, agent.config.observation_dim)
 
-    def test_residual_moves_the_action_within_its_bound(self, policy_dir):
-        env = residual_env("PickCube", policy_dir, alpha=0.25, privileged=[])
+    def test_residual_moves_the_action_within_its_bound(self, residual):
+        env = residual
         spec = env.base_env.action_spec
         assert env.action_spec.space.low.eq(-1).all() and env.action_spec.space.high.eq(1).all()
         td = env.reset()
@@ -81,17 +88,16 @@ class TestFrozenBasePolicy:
         expected = torch.minimum(torch.maximum(base + 0.25 * td[keys.ACTION_KEY] * half, spec.space.low), spec.space.high)
         expected[3] = base[3]
         torch.testing.assert_close(applied, expected)
-        assert td[PRIVILEGED_KEY].numel() == 0
-        env.close()
 
-    def test_critic_state_names(self, policy_dir):
-        env = residual_env("PickCube", policy_dir, alpha=0.25, privileged=["cube"])
-        assert residual_sizes(env)["privileged_dim"] == 13  # the cube's pose and velocities
-        env.close()
-        env = residual_env("PickCube", policy_dir, alpha=0.25, privileged=["no_such_actor"])
+    def test_critic_state_names(self, residual):
+        from crl.finetune.env import privileged_entries
+
+        assert residual_sizes(residual)["privileged_dim"] == 13  # the cube's pose and velocities
+        assert residual.reset()[PRIVILEGED_KEY].shape == (13,)
+        assert privileged_entries(residual.base_env, []) == []
+        assert ("actors", "cube") in privileged_entries(residual.base_env, "all")
         with pytest.raises(ValueError, match="no_such_actor.*not in PickCube-v1's simulator state; it has .*cube"):
-            residual_sizes(env)
-        env.close()
+            privileged_entries(residual.base_env, ["no_such_actor"])
 
     def test_expert_through_the_residual_gets_the_sparse_reward(self, policy_dir):
         """The expert, with a bound wide enough to reach its actions, solves the task through the residual env:

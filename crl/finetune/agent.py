@@ -57,7 +57,7 @@ class ResidualConfig:
     hidden: int = 256
     layers: int = 2
     critics: int = 2  # Q-functions in the ensemble (SACLoss takes their minimum)
-    init_std: float = 0.5  # the pre-tanh standard deviation at initialisation (exploration at step 0)
+    init_std: float = 0.05  # the pre-tanh standard deviation at initialisation (exploration at step 0)
     gamma: float = 0.97
     entropy_init: float = 0.05  # SAC's temperature at the start (learnt towards -action_dim entropy)
     replan_interval: int | None = None  # the base policy's re-plan interval (the env's dynamics for the residual)
