@@ -21,7 +21,7 @@ from crl.envs.tasks import SUITES, get_suite, get_task
 from crl.io import spawn_pool
 from crl.modules.policy import CompressorVLAPolicy, make_closed_loop_actor, with_init_tracker
 
-__all__ = ["evaluate", "evaluate_suite", "validation", "with_task_success", "EpisodeRecording", "policy_env_kwargs", "subgoal_rates", "format_rates", "EVAL_SEED_BASE",
+__all__ = ["evaluate", "evaluate_suite", "validation", "with_task_success", "EpisodeRecording", "Outcomes", "policy_env_kwargs", "subgoal_rates", "format_rates", "EVAL_SEED_BASE",
            "VALIDATION_SEED_BASE"]
 
 #: the final (test) evaluation's seeds start here; demos use seeds from 0 up
@@ -126,7 +126,7 @@ def evaluate(
     latencies: list[float] = []
     timer = policy.register_forward_pre_hook(lambda *a: latencies.append(-time.perf_counter()))
     timer_end = policy.register_forward_hook(lambda *a: latencies.__setitem__(-1, latencies[-1] + time.perf_counter()))
-    success_once, success_end, lengths, recorded, flags = [], [], [], [], []
+    outcomes, recorded = Outcomes(), []
     was_training = policy.training
     policy.eval()
     try:
@@ -138,30 +138,14 @@ def evaluate(
                     recorded.append(episode)
                 else:
                     td = env.rollout(env.base_env.task.max_episode_steps, actor, break_when_any_done=True)
-            success = td["next", keys.SUCCESS_KEY].reshape(-1)
-            success_once.append(bool(success.any()))
-            success_end.append(bool(success[-1]))
-            lengths.append(int(td.shape[-1]))
-            flags.append(dict(getattr(env.base_env, "episode_flags", {})))
+            outcomes.add(td, env)
     finally:
         timer.remove()
         timer_end.remove()
         policy.train(was_training)
         if own_env:
             env.close()
-    n = max(len(seeds), 1)
-    return {
-        "success_rate": sum(success_once) / n,
-        "success_at_end": sum(success_end) / n,
-        "episodes": len(seeds),
-        "mean_episode_length": sum(lengths) / n,
-        "policy_latency_ms": 1e3 * sum(latencies) / max(len(latencies), 1),
-        "seeds": seeds,
-        "success_per_episode": success_once,
-        "subgoal_rates": subgoal_rates(flags),
-        "flags_per_episode": flags,
-        "recordings": recorded,
-    }
+    return {**outcomes.summary(seeds), "policy_latency_ms": 1e3 * sum(latencies) / max(len(latencies), 1), "recordings": recorded}
 
 
 def _recorded_rollout(env, actor, seed: int, cameras, human_view: bool):
@@ -184,6 +168,38 @@ def _recorded_rollout(env, actor, seed: int, cameras, human_view: bool):
         raise RuntimeError(f"recorded {len(flags)} frames of a {td.shape[-1]}-step episode: expected one per step and the reset")
     frames = {c: torch.cat([td[(*keys.IMAGE_KEY, c)][:1], td[("next", *keys.IMAGE_KEY, c)]]) for c in cameras}
     return td, EpisodeRecording(seed, frames, torch.stack(views) if views else None, flags, instruction=base.instruction)
+
+
+class Outcomes:
+    """What every evaluation loop keeps of its episodes (one ``env.rollout`` each) and reports from them.
+
+    Example:
+        >>> outcomes = Outcomes()
+        >>> outcomes.add(env.rollout(100, actor, break_when_any_done=True), env)
+        >>> outcomes.summary(seeds)["success_rate"]
+    """
+
+    def __init__(self):
+        self.success_once: list[bool] = []
+        self.success_end: list[bool] = []
+        self.lengths: list[int] = []
+        self.flags: list[dict[str, bool]] = []
+
+    def add(self, td, env) -> None:
+        """One episode's rollout ``td`` (``[T]``) on ``env`` (its base env's ``episode_flags``, where it has them)."""
+        success = td["next", keys.SUCCESS_KEY].reshape(-1)
+        self.success_once.append(bool(success.any()))
+        self.success_end.append(bool(success[-1]))
+        self.lengths.append(int(td.shape[-1]))
+        self.flags.append(dict(getattr(env.base_env, "episode_flags", {})))
+
+    def summary(self, seeds: Sequence[int]) -> dict:
+        """``success_rate`` (success once per episode), ``success_at_end``, ``episodes``, ``mean_episode_length``,
+        ``seeds``, ``success_per_episode``, ``subgoal_rates`` (:func:`subgoal_rates`), ``flags_per_episode``."""
+        n = max(len(self.lengths), 1)
+        return {"success_rate": sum(self.success_once) / n, "success_at_end": sum(self.success_end) / n, "episodes": len(self.lengths),
+                "mean_episode_length": sum(self.lengths) / n, "seeds": list(seeds), "success_per_episode": self.success_once,
+                "subgoal_rates": subgoal_rates(self.flags), "flags_per_episode": self.flags}
 
 
 def subgoal_rates(flags_per_episode: Sequence[dict[str, bool]]) -> dict[str, float]:

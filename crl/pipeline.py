@@ -23,6 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 from crl import keys
 from crl.data.dataset import READ_SOURCES, DemoDataset, DemoDatasetSpec, build_demo_dataset, combine_datasets, load_demo_dataset
 from crl.data.demos import expert_seed_limit
+from crl.data.sources import DATASET_SOURCES
 from crl.distributed import Distributed, resolve_device
 from crl.envs import get_task
 from crl.envs.tasks import INSTRUCTION_SETS, get_suite, is_suite
@@ -283,39 +284,23 @@ def demo_specs(cfg: DictConfig) -> list[DemoDatasetSpec]:
     return specs
 
 
-#: what each ``data.source`` of ``READ_SOURCES`` reads from ``data.path``
-DATASET_KINDS = {"lerobot": "a LeRobot dataset directory (meta/info.json, data/chunk-000/file-000.parquet, ...)",
-                 "rlds": "an RLDS dataset's TFDS version directory (dataset_info.json, features.json, <name>-train.tfrecord-*)"}
-
-
 def dataset_path(cfg: DictConfig) -> Path:
     """``data.path`` (absolute), which a ``data.source`` of ``READ_SOURCES`` needs."""
     if not cfg.data.get("path"):
-        raise ValueError(f"data.source={cfg.data.source} reads {DATASET_KINDS[cfg.data.source]}: set data.path=DIR "
+        raise ValueError(f"data.source={cfg.data.source} reads {DATASET_SOURCES[cfg.data.source].holds}: set data.path=DIR "
                          "(docs/datasets.md)")
     return Path(hydra.utils.to_absolute_path(cfg.data.path))
 
 
 def dataset_features(cfg: DictConfig):
-    """``data.lerobot`` as :class:`crl.data.lerobot.LeRobotFeatures`, or ``data.rlds`` as :class:`crl.data.rlds.RLDSFeatures`:
-    the dataset's feature for each of crl's."""
-    if cfg.data.source == "rlds":
-        from crl.data.rlds import RLDSFeatures as Features
-    else:
-        from crl.data.lerobot import LeRobotFeatures as Features
+    """``data.<source>`` (e.g. ``data.lerobot``: :class:`crl.data.lerobot.LeRobotFeatures`): the dataset's feature for each of crl's."""
     given = cfg.data.get(cfg.data.source)
-    return Features.from_config(OmegaConf.to_container(given, resolve=True) if given is not None else None)
+    return DATASET_SOURCES[cfg.data.source].features(OmegaConf.to_container(given, resolve=True) if given is not None else None)
 
 
 def dataset_summary(cfg: DictConfig) -> dict:
     """What the spec takes from the dataset of ``data.path``, cheaply: its ``episodes`` and ``frame_stride``."""
-    if cfg.data.source == "rlds":
-        from crl.data.rlds import rlds_summary
-
-        return rlds_summary(dataset_path(cfg), split=dataset_features(cfg).split)
-    from crl.data.lerobot import lerobot_summary
-
-    return lerobot_summary(dataset_path(cfg))
+    return DATASET_SOURCES[cfg.data.source].summary(dataset_path(cfg), dataset_features(cfg))
 
 
 def check_dataset(cfg: DictConfig, spec: DemoDatasetSpec) -> None:
@@ -326,18 +311,10 @@ def check_dataset(cfg: DictConfig, spec: DemoDatasetSpec) -> None:
     from crl.data.lerobot import action_size
 
     run = RunSpec.resolve(spec.task, env=OmegaConf.to_container(cfg.env, resolve=True))
-    needs = dict(features=dataset_features(cfg), cameras=list(spec.cameras), image_size=spec.image_size,
-                 action_dim=action_size(spec.control_mode, get_task(spec.task).num_agents), proprio=run.proprio,
-                 num_demos=cfg.data.num_demos)
-    if spec.source == "rlds":
-        from crl.data.rlds import check_rlds_dataset
-
-        check_rlds_dataset(dataset_path(cfg), **needs)
-        return
-    from crl.data.lerobot import check_lerobot_dataset
-
-    check_lerobot_dataset(dataset_path(cfg), **needs, recorded_as={"task": spec.task, "control_mode": spec.control_mode,
-                                                                   "robot_uids": spec.robot_uids, "camera_views": spec.camera_views})
+    needs = dict(cameras=list(spec.cameras), image_size=spec.image_size, action_dim=action_size(spec.control_mode, get_task(spec.task).num_agents),
+                 proprio=run.proprio, num_demos=cfg.data.num_demos)
+    recorded_as = {"task": spec.task, "control_mode": spec.control_mode, "robot_uids": spec.robot_uids, "camera_views": spec.camera_views}
+    DATASET_SOURCES[spec.source].check(dataset_path(cfg), dataset_features(cfg), needs, recorded_as)
 
 
 def _demo_count(given: int | None, configured: int | None, task: str) -> int:
@@ -373,14 +350,11 @@ def load_demos(cfg: DictConfig, dist: Distributed | None = None) -> tuple[DemoDa
     Under torchrun rank 0 builds the cache while the other ranks wait, then every rank loads it."""
     dist = dist or Distributed()
     specs = demo_specs(cfg)
-    if specs[0].source in READ_SOURCES:  # a LeRobot or RLDS dataset: its rows made as a cache's (crl.data.dataset.demo_rows)
-        if specs[0].source == "rlds":
-            from crl.data.rlds import load_rlds_dataset as load
-        else:
-            from crl.data.lerobot import load_lerobot_dataset as load
+    if specs[0].source in READ_SOURCES:  # a dataset directory: its rows made as a cache's (crl.data.dataset.demo_rows)
         spec = specs[0]
         proprio = RunSpec.resolve(spec.task, env=OmegaConf.to_container(cfg.env, resolve=True)).proprio
-        return spec, load(dataset_path(cfg), chunk_size=cfg.model.chunk_size, features=dataset_features(cfg), cameras=list(spec.cameras),
+        load = DATASET_SOURCES[spec.source].load
+        return spec, load(dataset_path(cfg), dataset_features(cfg), chunk_size=cfg.model.chunk_size, cameras=list(spec.cameras),
                           proprio=list(proprio) if proprio is not None else None, num_demos=spec.num_demos, task=spec.task)
     root = hydra.utils.to_absolute_path(cfg.data.dir)
     parts = []

@@ -40,7 +40,7 @@ META_FILE, FRAMES_DIR, EPISODES_DIR, TRAJECTORIES = "meta.json", "frames", "epis
 #: ``data.source`` values whose demos are read from a dataset directory (``data.path``), not made: a LeRobot dataset
 #: (:mod:`crl.data.lerobot`), an RLDS / Open X-Embodiment one (:mod:`crl.data.rlds`); a spec of one describes the rows
 #: read (task, cameras, image size, stride) and names no cache
-READ_SOURCES = ("lerobot", "rlds")
+READ_SOURCES = ("lerobot", "rlds")  # the keys of crl.data.sources.DATASET_SOURCES (tested equal)
 
 
 @dataclass(frozen=True)

@@ -78,7 +78,7 @@ class FinetuneConfig:
     hidden: int = 256
     layers: int = 2
     critics: int = 2
-    init_std: float = 0.5
+    init_std: float = 0.05  # benchmarks/results/residual_exploration-StackCube.json: 0.5 cut the collection to 20%
     entropy_init: float = 0.05
     collectors: int = 2
     eval_every: int = 20_000  # updates between evaluations on the validation seeds
@@ -365,20 +365,15 @@ class ResidualEvaluation(Callback):
 def evaluate_residual(agent: ResidualAgent, env, *, seeds, progress: bool = True) -> dict:
     """Episodes of the deterministic residual actor on ``env`` (a residual env of this process, terminating
     at success: success once per episode), one per seed: ``success_rate``, ``subgoal_rates``, lengths."""
-    from crl.evaluation import subgoal_rates
+    from crl.evaluation import Outcomes
 
-    success, lengths, flags = [], [], []
+    outcomes = Outcomes()
     policy = ResidualPolicy(agent).eval()
     with torch.no_grad(), set_interaction_type(InteractionType.DETERMINISTIC):
         for seed in tqdm(seeds, desc="evaluating the residual", disable=not progress, leave=False):
             env.set_seed(seed)
-            td = env.rollout(env.base_env.task.max_episode_steps, policy, break_when_any_done=True)
-            success.append(bool(td["next", keys.SUCCESS_KEY].any()))
-            lengths.append(td.shape[-1])
-            flags.append(dict(env.base_env.episode_flags))
-    n = max(len(seeds), 1)
-    return {"success_rate": sum(success) / n, "episodes": len(seeds), "mean_episode_length": sum(lengths) / n, "seeds": list(seeds),
-            "success_per_episode": success, "subgoal_rates": subgoal_rates(flags), "flags_per_episode": flags}
+            outcomes.add(env.rollout(env.base_env.task.max_episode_steps, policy, break_when_any_done=True), env)
+    return outcomes.summary(seeds)
 
 
 def make_collector(factory, actor, cfg: FinetuneConfig, seed: int):

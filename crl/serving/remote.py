@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from crl import keys
 from crl.envs import make_env
-from crl.evaluation import EVAL_SEED_BASE, subgoal_rates
+from crl.evaluation import EVAL_SEED_BASE, Outcomes
 from crl.modules.policy import with_init_tracker
 from crl.serving.client import Client
 from crl.serving.session import INIT_KEY
@@ -109,27 +109,11 @@ def remote_evaluate(client: Client, task: str, *, episodes: int, seed: int = EVA
         if env.action_spec.shape[-1] != served:
             raise ValueError(f"the server's policy predicts {served}-D actions; env {task} takes {env.action_spec.shape[-1]}-D actions")
         actor = RemoteActor(client)
-        success_once, success_end, lengths, flags = [], [], [], []
+        outcomes = Outcomes()
         for s in tqdm(seeds, desc=f"evaluating on {task} through the server", disable=not progress, leave=False):
             env.set_seed(s)  # as evaluate: one seeded reset per episode, the episode ending at done
             with torch.no_grad():
-                td = env.rollout(env.base_env.task.max_episode_steps, actor, break_when_any_done=True)
-            success = td["next", keys.SUCCESS_KEY].reshape(-1)
-            success_once.append(bool(success.any()))
-            success_end.append(bool(success[-1]))
-            lengths.append(int(td.shape[-1]))
-            flags.append(dict(getattr(env.base_env, "episode_flags", {})))
+                outcomes.add(env.rollout(env.base_env.task.max_episode_steps, actor, break_when_any_done=True), env)
     finally:
         env.close()
-    n = max(len(seeds), 1)
-    return {
-        "success_rate": sum(success_once) / n,
-        "success_at_end": sum(success_end) / n,
-        "episodes": len(seeds),
-        "mean_episode_length": sum(lengths) / n,
-        "request_latency_ms": latency_ms(actor.latencies),
-        "seeds": seeds,
-        "success_per_episode": success_once,
-        "subgoal_rates": subgoal_rates(flags),
-        "flags_per_episode": flags,
-    }
+    return {**outcomes.summary(seeds), "request_latency_ms": latency_ms(actor.latencies)}

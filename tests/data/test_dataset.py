@@ -450,6 +450,12 @@ class TestBadInput:
         with pytest.raises(ValueError, match="the PickCube-v1 expert acts in pd_ee_delta_pos, not control_mode=pd_joint_delta_pos"):
             DemoDatasetSpec(task="PickCube", num_demos=1, image_size=64, source="expert", control_mode="pd_joint_delta_pos")
 
+    def test_every_read_source_has_a_format(self):
+        from crl.data.dataset import READ_SOURCES
+        from crl.data.sources import DATASET_SOURCES
+
+        assert READ_SOURCES == tuple(DATASET_SOURCES)
+
     def test_unknown_task(self):
         with pytest.raises(ValueError, match="unknown task 'PickSphere'"):
             DemoDatasetSpec(task="PickSphere", num_demos=1, image_size=64)

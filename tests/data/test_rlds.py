@@ -142,6 +142,20 @@ class TestTraining:
         spec = demo_spec(cfg)
         assert spec.source == "rlds" and spec.num_demos == 4 and spec.frame_stride == 1
 
+    def test_load_demos_reads_the_same_rows_from_either_format(self):
+        """What ``bc.py`` trains on (``crl.pipeline.load_demos``, through ``crl.data.sources``): the same rows from
+        the dataset TFDS wrote and from the one lerobot wrote (the task's proprio entries selected)."""
+        from crl.pipeline import load_demos
+
+        loaded = []
+        for overrides in (OVERRIDES, ["data.source=lerobot", f"data.path={WRITTEN_BY_LEROBOT}"]):
+            with initialize_config_dir(str(ROOT / "configs"), version_base="1.3"):
+                loaded.append(load_demos(compose("bc", ["env=PickCube", "+experiment=smoke", *overrides]))[1].data)
+        rlds, lerobot = loaded
+        assert rlds.shape[0] == 14 and rlds[keys.STATE_KEY].shape[-1] == 20
+        for key in (keys.STATE_KEY, keys.ACTION_CHUNK_KEY, (*keys.IMAGE_KEY, "base_camera")):
+            torch.testing.assert_close(rlds[key], lerobot[key], rtol=0, atol=0)
+
     @pytest.mark.slow  # two smoke runs: 210 s on 2 busy CPU cores
     def test_the_smoke_run_from_it_is_the_run_from_what_lerobot_wrote(self, tmp_path):
         """The same demos, written by TFDS and by lerobot, train the smoke run to the same losses (to 1e-6)."""
