@@ -18,6 +18,9 @@ demos' seeds excluded), success once per episode:
   checkpoint trained as many steps on the demos alone, at the correction's rate and schedule, evaluated as
   often. The correction arms' baseline: continuing from BC's final iterate can lose ground by itself
   (StackCube: 65% -> 53% after 1,000 such steps), and that is not correction's doing;
+- ``self_imitation``: the same rounds with ``correct.labels=self correct.beta=0``: the policy collects alone, without
+  the expert, and trains on the demos plus its own successful episodes (each step's target the chunk it executed):
+  filtered self-imitation, which asks whether the expert's labels or merely more on-policy successes help;
 - ``bc_longer``: behaviour cloning alone given the same total wall time as the slower correction arm: a
   fresh ``scripts/bc.py`` run (same demos, same schedule shape) of ``steps + correction time x the BC
   run's training steps/s`` steps, where the correction time is its rounds' measured collection and
@@ -52,7 +55,7 @@ sys.path.insert(0, str(ROOT))
 
 from crl.io import with_extension, write_text_atomic  # noqa: E402
 
-ARMS = ("bc", "tokens", "images", "bc_continued", "bc_longer", "finetune")
+ARMS = ("bc", "tokens", "images", "bc_continued", "self_imitation", "bc_longer", "finetune")
 
 
 def budget_key(args, bc_run: Path) -> str:
@@ -306,8 +309,9 @@ def main(argv=None) -> dict:
     # the BC run is every other arm's starting point (and bc_longer's yardstick): always read or made
     record("bc", run_script("bc.py", [*common, f"checkpoint_dir={bc_run}"], bc_run / "results.json", "bc"))
     # an arm finished in an earlier invocation is read too (bc_longer matches the correction arms)
-    for arm, mode, frames in (("tokens", "tokens", args.frames_per_round), ("images", "images", args.frames_per_round),
-                              ("bc_continued", "images", 0)):
+    for arm, mode, frames, extra in (("tokens", "tokens", args.frames_per_round, []), ("images", "images", args.frames_per_round, []),
+                                     ("bc_continued", "images", 0, []),
+                                     ("self_imitation", "images", args.frames_per_round, ["correct.labels=self", "correct.beta=0"])):
         if corrected is not None and corrected["replay"] == arm:
             print(f"[correction] {arm}: read from {args.corrected}", flush=True)
             record(arm, corrected)
@@ -317,7 +321,7 @@ def main(argv=None) -> dict:
             record(arm, run_script("correct.py", [*common, f"init={bc_run}", f"replay={mode}", f"correct.rounds={args.rounds}",
                                                   f"correct.frames_per_round={frames}",
                                                   f"correct.steps_per_round={args.steps_per_round}",
-                                                  f"correct.eval_episodes={args.round_episodes}", f"checkpoint_dir={run}"],
+                                                  f"correct.eval_episodes={args.round_episodes}", f"checkpoint_dir={run}", *extra],
                                    run / "results.json", arm))
     if "bc_longer" in args.arms:
         corrected = [arms[m] for m in ("tokens", "images") if m in arms]

@@ -18,6 +18,8 @@ correct:
   steps_per_round: 1000   # training steps on demos + corrections after each collection
   beta: 0.5               # probability that a chunk is the expert's in round 0, x beta_decay per round
   beta_decay: 0.5
+  labels: expert          # expert: the expert's chunk for every collected state (DAgger); self: the policy's own executed
+                          # chunks from its successful episodes alone (filtered self-imitation, the control; needs beta=0)
   eval_episodes: 20       # held-out episodes after each round, on the validation seeds (from train.eval_seed)
   lr: 1e-4                # constant during correction (after the warm-up)
   warmup_steps: 0         # linear from 10% of lr over round 1's first steps (a fresh optimizer); 0: none

@@ -15,6 +15,11 @@ One round:
    the trainer also keeps a moving average of the weights: the rounds evaluate and publish the
    average, while the iterate trains and collects the next round.
 
+With ``labels="self"`` (``correct.labels=self``) the same rounds are *filtered self-imitation*, the control that
+asks whether the expert's labels are what helps: the policy acts alone (beta 0), the env has no expert,
+and only the episodes that ended in success within a round's batch become rows, each step's target the
+chunk of actions the policy executed from there (:func:`self_imitation_rows`).
+
 Every round ends in one atomic checkpoint (policy, optimizer, scheduler, RNG, the correction
 buffer and the round reached), so an interrupted run resumes at the last completed round with
 every row collected in completed rounds (a round cut short is collected and trained again).
@@ -64,16 +69,17 @@ from crl.envs.tasks import get_suite
 from crl.evaluation import format_rates, policy_env_kwargs
 from crl.experts import ExpertLabels, ExpertMixer
 from crl.io import save_figure
-from crl.modules.policy import instruction_list
+from crl.modules.policy import instruction_list, make_closed_loop_actor
 from crl.objectives import ChunkBCLoss
 from crl.training import Callback, Collection, DemoRows, Diagnostics, TrainConfig, Trainer
 
-__all__ = ["CorrectionConfig", "DemoAndCorrectionReplay", "correction_rows", "row_instructions", "collection_phrasings", "encode_rows", "make_correction_env",
+__all__ = ["CorrectionConfig", "DemoAndCorrectionReplay", "correction_rows", "self_imitation_rows", "row_instructions", "collection_phrasings", "encode_rows", "make_correction_env",
            "correction_env_factory", "make_correction_collector", "DAgger",
            "REPLAY_MODES"]
 
 ROUND_FILE, BUFFER_DIR, TOKEN_DIR = "correction.json", "corrections", "token_buffer"
 REPLAY_MODES = ("images", "tokens")
+LABELS = ("expert", "self")  # the targets of collected rows: the expert's chunk (DAgger), or the policy's own (self-imitation)
 COLLECTOR_BACKENDS = ("local", "distributed")
 LAUNCHERS = ("mp", "submitit")
 WORKER_SEED_STRIDE = 100_000  # a distributed collector's worker i collects from seeds seed + i x this
@@ -110,6 +116,8 @@ class CorrectionConfig:
     # None: every batch uniform over demo and correction rows (the corrections' share grows with the buffer);
     # a number in [0, 1]: that share of every batch from the corrections once there are any (RLPD's 0.5, fixed)
     correction_share: float | None = None
+    labels: str = "expert"  # expert: the expert's chunk at every collected state; self: the policy's own executed chunks,
+    # from its successful episodes alone (filtered self-imitation: beta must be 0)
 
     def __post_init__(self):
         for name in ("rounds", "steps_per_round", "capacity", "collectors"):
@@ -140,6 +148,11 @@ class CorrectionConfig:
             raise ValueError(f"correct.ema_decay={self.ema_decay} must be in [0, 1) (e.g. 0.999; 0 turns the average off)")
         if self.frames_per_round % self.collectors:
             raise ValueError(f"correct.frames_per_round={self.frames_per_round} must be divisible by correct.collectors={self.collectors}")
+        if self.labels not in LABELS:
+            raise ValueError(f"correct.labels={self.labels!r}; expected one of {list(LABELS)}")
+        if self.labels == "self" and self.beta != 0:
+            raise ValueError(f"correct.labels=self is the policy imitating its own successes: the expert never acts, so "
+                             f"correct.beta must be 0 (got {self.beta})")
         if self.correction_share is not None and not 0.0 <= self.correction_share <= 1.0:
             raise ValueError(f"correct.correction_share={self.correction_share} must be in [0, 1] (the share of every batch drawn "
                              "from the corrections), or null (uniform over all rows)")
@@ -248,10 +261,46 @@ def correction_rows(batch: TensorDictBase, cameras, instructions: Sequence[str] 
     ``instructions`` (the dataset's list), each row also gets the id of the instruction it was
     collected under (``instruction_id``), as the demo rows carry it."""
     batch = batch.reshape(-1)
-    rows = {(*keys.IMAGE_KEY, c): batch.get((*keys.IMAGE_KEY, c)) for c in cameras}
-    rows[keys.STATE_KEY] = batch.get(keys.STATE_KEY)
+    rows = _observation_rows(batch, cameras, instructions)
     rows[keys.ACTION_CHUNK_KEY] = batch.get(keys.EXPERT_CHUNK_KEY)
     rows[keys.ACTION_IS_PAD_KEY] = batch.get(keys.EXPERT_IS_PAD_KEY)
+    return rows
+
+
+def self_imitation_rows(batch: TensorDictBase, cameras, chunk_size: int, instructions: Sequence[str] | None = None) -> TensorDictBase:
+    """The steps of the episodes that ended in success within ``batch`` (a collector's ``[T]`` or ``[workers, T]``) as
+    training rows in the demo layout, each step's target the chunk of actions the policy executed from there on
+    (TorchRL's ``ActionChunkTransform`` over the episode's steps, padded past its end as demo rows are). Steps of
+    episodes that failed, or that are still running at the batch's end, give no rows; an episode that began in the
+    previous batch gives the steps this batch holds."""
+    from torchrl.envs.transforms import ActionChunkTransform
+
+    if batch.ndim == 1:
+        batch = batch.unsqueeze(0)
+    chunker = ActionChunkTransform(chunk_size)
+    parts = []
+    for worker in batch.unbind(0):  # one worker's steps in time order: each episode a contiguous run of traj_ids
+        actions = worker.get(keys.ACTION_KEY)
+        chunk = torch.zeros(*actions.shape[:1], chunk_size, *actions.shape[1:], dtype=actions.dtype)
+        is_pad = torch.ones(actions.shape[0], chunk_size, dtype=torch.bool)
+        keep = torch.zeros(actions.shape[0], dtype=torch.bool)
+        trajectory = worker.get(("collector", "traj_ids")).reshape(-1)
+        ended = (worker.get(("next", keys.DONE_KEY)) & worker.get(("next", keys.SUCCESS_KEY))).reshape(-1)
+        for t in torch.unique(trajectory).tolist():
+            steps = (trajectory == t).nonzero().squeeze(-1)
+            if not ended[steps[-1]]:
+                continue
+            chunked = chunker(TensorDict({keys.ACTION_KEY: actions[steps]}, batch_size=[steps.numel()]))
+            chunk[steps], is_pad[steps], keep[steps] = chunked[keys.ACTION_CHUNK_KEY], chunked[keys.ACTION_IS_PAD_KEY], True
+        rows = _observation_rows(worker, cameras, instructions)
+        rows[keys.ACTION_CHUNK_KEY], rows[keys.ACTION_IS_PAD_KEY] = chunk, is_pad
+        parts.append(rows[keep])
+    return torch.cat(parts)
+
+
+def _observation_rows(batch: TensorDictBase, cameras, instructions: Sequence[str] | None) -> TensorDict:
+    rows = {(*keys.IMAGE_KEY, c): batch.get((*keys.IMAGE_KEY, c)) for c in cameras}
+    rows[keys.STATE_KEY] = batch.get(keys.STATE_KEY)
     if instructions is not None:
         rows[keys.INSTRUCTION_ID_KEY] = instruction_ids(row_instructions(batch), instructions)
     return TensorDict(rows, batch_size=batch.batch_size)
@@ -310,17 +359,19 @@ def make_correction_env(task: str, policy, env_kwargs: dict | None = None, *, in
 
 
 def correction_env_factory(task: str, policy, env_kwargs: dict | None = None, *, seed: int | None = None,
-                           instructions: Sequence[str] | None = None) -> partial:
+                           instructions: Sequence[str] | None = None, expert: bool = True) -> partial:
     """A picklable ``() -> env`` of :func:`make_correction_env`: what a collector worker process builds
-    (seeded with ``seed`` when given, before its first reset)."""
+    (seeded with ``seed`` when given, before its first reset); ``expert=False``: without the expert's labels
+    (self-imitation's env: no labeller simulator)."""
     kwargs = dict(image_size=policy.config.vision.image_size, cameras=list(policy.config.cameras), **policy_env_kwargs(policy, env_kwargs))
     if instructions is not None:
         kwargs["instruction"] = list(instructions)
-    return partial(_correction_env, task, policy.config.chunk_size, kwargs, seed)
+    return partial(_correction_env, task, policy.config.chunk_size if expert else 0, kwargs, seed)
 
 
 def _correction_env(task: str, chunk_size: int, kwargs: dict, seed: int | None = None) -> TransformedEnv:
-    env = TransformedEnv(ManiSkillEnv(task, **kwargs), Compose(InitTracker(), ExpertLabels(chunk_size)))
+    """``chunk_size`` 0: no expert labels."""
+    env = TransformedEnv(ManiSkillEnv(task, **kwargs), Compose(InitTracker(), *([ExpertLabels(chunk_size)] if chunk_size else [])))
     if seed is not None:
         env.set_seed(seed)
     return env
@@ -328,7 +379,8 @@ def _correction_env(task: str, chunk_size: int, kwargs: dict, seed: int | None =
 
 def make_correction_collector(task: str, policy, actor, env_kwargs: dict | None = None, *, frames_per_batch: int,
                               total_frames: int, collectors: int = 1, seed: int = 0, backend: str = "local",
-                              launcher: str = "mp", slurm: dict | None = None, instructions: Sequence[str] | None = None):
+                              launcher: str = "mp", slurm: dict | None = None, instructions: Sequence[str] | None = None,
+                              expert: bool = True):
     """TorchRL's ``Collector`` over one correction env, or its ``MultiSyncCollector`` over
     ``collectors`` of them, one simulator (and labeller) per spawned process; with
     ``backend="distributed"``, TorchRL's ``DistributedCollector`` over ``collectors`` workers.
@@ -350,12 +402,13 @@ def make_correction_collector(task: str, policy, actor, env_kwargs: dict | None 
     It first runs one batch in this process to learn the layout (TorchRL builds its receive buffer
     so), then closes that env.
 
-    ``instructions``: the phrasings the envs' episodes take in turn (``None``: the task's instruction).
+    ``instructions``: the phrasings the envs' episodes take in turn (``None``: the task's instruction);
+    ``expert=False``: envs without the expert's labels (self-imitation).
     """
     if backend == "distributed" and instructions is not None and len(instructions) > 1:
         raise ValueError(DISTRIBUTED_ONE_INSTRUCTION.format(task=task, instructions=list(instructions)))
     if collectors == 1 and backend == "local":
-        env = make_correction_env(task, policy, env_kwargs, instructions=instructions)
+        env = correction_env_factory(task, policy, env_kwargs, instructions=instructions, expert=expert)()
         env.set_seed(seed)
         return Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=total_frames)
     # Tensors (the actor) reach the spawned workers through shared memory. With torch's default
@@ -368,8 +421,8 @@ def make_correction_collector(task: str, policy, actor, env_kwargs: dict | None 
         from torchrl.collectors.distributed import DistributedCollector
 
         # each worker's env seeded where it is built, before its collector's first reset, from its own block of seeds
-        factories = [correction_env_factory(task, policy, env_kwargs, seed=seed + WORKER_SEED_STRIDE * i, instructions=instructions)
-                     for i in range(collectors)]
+        factories = [correction_env_factory(task, policy, env_kwargs, seed=seed + WORKER_SEED_STRIDE * i, instructions=instructions,
+                                            expert=expert) for i in range(collectors)]
         return DistributedCollector(factories, actor, frames_per_batch=frames_per_batch, total_frames=total_frames, sync=True,
                                     launcher=launcher, backend="gloo", slurm_kwargs=slurm or None)
     # atomic=True (TorchRL 0.16's default, given now: 0.15 warns without it): each worker keeps its own copy of the
@@ -379,7 +432,8 @@ def make_correction_collector(task: str, policy, actor, env_kwargs: dict | None 
     # use_buffers=False: every batch travels whole. With TorchRL's shared buffers (the default for static specs) only
     # the tensors are refreshed after the first batch, and each row's instruction, a Python string, kept the first
     # batch's: wrong from the second batch on once episodes take several phrasings in turn
-    collector = MultiSyncCollector([correction_env_factory(task, policy, env_kwargs, instructions=instructions)] * collectors, actor,
+    collector = MultiSyncCollector([correction_env_factory(task, policy, env_kwargs, instructions=instructions, expert=expert)] * collectors,
+                                   actor,
                                    frames_per_batch=frames_per_batch, total_frames=total_frames, cat_results="stack",
                                    num_threads=torch.get_num_threads(), num_sub_threads=1,  # keep the trainer's threads
                                    use_buffers=False, weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
@@ -495,8 +549,11 @@ class DAgger:
             return self.rounds
         rank, world = self.dist.rank, self.dist.world_size
         # this round's beta from the start: the workers of a multi-process collector get the actor as it is now
-        self._mixer = ExpertMixer(self.cfg.beta_at(self.round), seed=self.cfg.seed + self.round + 1000 * rank)
-        actor = ExpertMixer.chunked_actor(self.policy, self._mixer, self.trainer.cfg.replan_interval)
+        if self.cfg.labels == "self":  # the policy alone, re-planning as it is evaluated
+            actor = make_closed_loop_actor(self.policy, self.trainer.cfg.replan_interval)
+        else:
+            self._mixer = ExpertMixer(self.cfg.beta_at(self.round), seed=self.cfg.seed + self.round + 1000 * rank)
+            actor = ExpertMixer.chunked_actor(self.policy, self._mixer, self.trainer.cfg.replan_interval)
         # correction seeds: from 0 up, far below the evaluation's; each rank starts its own sequence; a suite's
         # tasks the same one
         shares = self.cfg.task_shares(world, len(self.tasks))
@@ -506,7 +563,8 @@ class DAgger:
                                                       total_frames=share * (self.cfg.rounds - self.round),
                                                       collectors=self.cfg.collectors, backend=self.cfg.collector,
                                                       launcher=self.cfg.launcher, slurm=self.cfg.slurm,
-                                                      seed=self.cfg.seed + 1000 * self.round + rank, instructions=self.phrasings[name])
+                                                      seed=self.cfg.seed + 1000 * self.round + rank, instructions=self.phrasings[name],
+                                                      expert=self.cfg.labels == "expert")
                             for name, share in zip(self.tasks, shares)] if self.cfg.frames_per_round else []
         try:
             self._iterators = [iter(collector) for collector in self._collectors]
@@ -519,7 +577,8 @@ class DAgger:
 
     def _collect(self) -> None:
         """A round's collection: every task's share through its collector, labelled, into the buffer."""
-        self._mixer.beta = self.cfg.beta_at(self.round)
+        if self._mixer is not None:
+            self._mixer.beta = self.cfg.beta_at(self.round)
         self.policy.eval()
         start = time.perf_counter()
         collected, expert_share = 0, 0.0
@@ -528,14 +587,20 @@ class DAgger:
                 for collector in self._collectors:
                     collector.update_policy_weights_()
             batches = [next(iterator) for iterator in self._iterators]  # each task's share, in turn
-            rows = torch.cat([correction_rows(batch, self.policy.config.cameras, self.instructions) for batch in batches])
-            if self.mode == "tokens":
+            if self.cfg.labels == "self":
+                rows = torch.cat([self_imitation_rows(batch, self.policy.config.cameras, self.policy.config.chunk_size, self.instructions)
+                                  for batch in batches])
+            else:
+                rows = torch.cat([correction_rows(batch, self.policy.config.cameras, self.instructions) for batch in batches])
+            if self.mode == "tokens" and rows.shape[0]:
                 rows = encode_rows(self.policy, rows, self.instructions)
             rows = self.dist.gather(rows)  # every rank's share, in rank order, on every rank
-            self.replay.extend(rows)
+            if rows.shape[0]:  # self-imitation: a round without a success adds nothing
+                self.replay.extend(rows)
             collected = rows.shape[0]
-            acted = torch.cat([batch.get(keys.EXPERT_ACTED_KEY).reshape(-1).float() for batch in batches])
-            expert_share = self.dist.mean(float(acted.mean()))
+            if self.cfg.labels == "expert":
+                acted = torch.cat([batch.get(keys.EXPERT_ACTED_KEY).reshape(-1).float() for batch in batches])
+                expert_share = self.dist.mean(float(acted.mean()))
         self._round_info = dict(collected=collected, expert_share=expert_share, collect_s=time.perf_counter() - start,
                                 train_start=time.perf_counter())
         self.round += 1

@@ -227,7 +227,7 @@ class Distributed:
 
         parts = [None] * self.world_size
         dist.all_gather_object(parts, rows)
-        return torch.cat(parts)
+        return torch.cat([part for part in parts if part.shape[0]] or parts[:1])  # a rank with no rows (self-imitation) adds none
 
     def barrier(self) -> None:
         if self.enabled:

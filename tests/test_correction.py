@@ -339,6 +339,47 @@ class TestDAgger:
         if importlib.util.find_spec("submitit") is None:
             with pytest.raises(ModuleNotFoundError, match="pip install submitit"):
                 CorrectionConfig(collector="distributed", launcher="submitit")
+        with pytest.raises(ValueError, match=r"correct.labels='teacher'; expected one of \['expert', 'self'\]"):
+            CorrectionConfig(labels="teacher")
+        with pytest.raises(ValueError, match=r"correct.labels=self .* correct.beta must be 0 \(got 0.5\)"):
+            CorrectionConfig(labels="self")
+
+
+class TestSelfImitation:
+    def test_rows_are_the_successful_episodes_with_their_own_chunks(self):
+        """Two workers' steps: an episode that succeeded, one still running, one that failed, one that succeeded
+        having begun in an earlier batch. Only the successes' steps become rows, each step's target the actions
+        executed from it on, the chunk padded with the last action past the episode's end."""
+        from crl.correction import self_imitation_rows
+
+        T, A = 6, 2
+        actions = torch.arange(2 * T * A, dtype=torch.float32).reshape(2, T, A)
+        done = torch.tensor([[0, 0, 1, 0, 0, 0], [0, 1, 0, 0, 0, 1]], dtype=torch.bool).unsqueeze(-1)
+        success = torch.tensor([[0, 0, 1, 0, 0, 0], [0, 0, 0, 0, 0, 1]], dtype=torch.bool).unsqueeze(-1)
+        batch = TensorDict({keys.ACTION_KEY: actions, ("collector", "traj_ids"): torch.tensor([[0, 0, 0, 1, 1, 1], [2, 2, 3, 3, 3, 3]]),
+                            ("next", keys.DONE_KEY): done, ("next", keys.SUCCESS_KEY): success,
+                            (*keys.IMAGE_KEY, "base_camera"): torch.arange(2 * T).reshape(2, T, 1, 1, 1).expand(2, T, 3, 4, 4).to(torch.uint8),
+                            keys.STATE_KEY: torch.arange(2 * T, dtype=torch.float32).reshape(2, T, 1)}, batch_size=[2, T])
+        rows = self_imitation_rows(batch, ["base_camera"], chunk_size=3)
+        assert rows[keys.STATE_KEY].flatten().tolist() == [0, 1, 2, 8, 9, 10, 11]  # worker 0's steps 0-2, worker 1's 2-5
+        a = actions[0]
+        torch.testing.assert_close(rows[keys.ACTION_CHUNK_KEY][0], a[[0, 1, 2]])
+        torch.testing.assert_close(rows[keys.ACTION_CHUNK_KEY][2], a[[2, 2, 2]])
+        assert rows[keys.ACTION_IS_PAD_KEY][:3].tolist() == [[False] * 3, [False, False, True], [False, True, True]]
+        torch.testing.assert_close(rows[keys.ACTION_CHUNK_KEY][3], actions[1, [2, 3, 4]])
+        assert rows[(*keys.IMAGE_KEY, "base_camera")][:, 0, 0, 0].tolist() == [0, 1, 2, 8, 9, 10, 11]
+        assert self_imitation_rows(batch[:, :2], ["base_camera"], chunk_size=3).shape == (0,)  # no success ended in it
+
+    @pytest.mark.slow  # ~40 s: a round's collection through the real collector and env
+    def test_a_round_collects_without_the_expert_and_keeps_only_successes(self, dataset, tmp_path):
+        """``correct.labels=self``: the env has no expert labels; the smoke policy (random weights) never succeeds on
+        PickCube, so the round adds no rows and trains on the demos alone."""
+        cfg = CorrectionConfig(rounds=1, frames_per_round=20, steps_per_round=2, eval_episodes=0, capacity=100, labels="self", beta=0.0)
+        dagger = DAgger(smoke_policy(dataset), dataset, cfg, TrainConfig(batch_size=4, log_every=1), run_dir=tmp_path, task="PickCube",
+                        evaluate=None)
+        rounds = dagger.run()
+        assert [(r["round"], r["collected"], r["expert_share"]) for r in rounds] == [(1, 0, 0.0)]
+        assert len(dagger.replay.corrections) == 0 and dagger.trainer.step == 2
 
 
 SUITE_TASKS = ("PickBlueCube", "PickRedCube")
