@@ -21,6 +21,9 @@ finetune:
   utd: 1                  # updates per env step (an update took ~70 ms here with the loop's overheads: the JSON above)
   learning_starts: 2000   # env steps collected before the first update
   critic_warmup: 2000     # updates of the critics alone before the actor and temperature move
+  bc_weight: 0.0          # > 0: TD3+BC's anchor on the actor: its residual pulled towards each row's own (the behaviour's
+                          # on online rows, the expert's on demo rows), its SAC term normalised by its mean |value| ...
+  q_weight: 2.5           # ... times this (TD3+BC's alpha)
   batch_size: 256
   lr: 3e-4
   gamma: 0.97

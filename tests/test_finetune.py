@@ -123,6 +123,7 @@ class TestConfig:
         (dict(utd=0.3, frames_per_batch=5, collectors=1), "frames_per_batch x utd = 1.5 must be a whole number"),
         (dict(frames_per_batch=201, collectors=2), "divisible by finetune.collectors=2"),
         (dict(reward="shaped"), "finetune.reward='shaped'"),
+        (dict(bc_weight=-1.0), "finetune.bc_weight=-1.0 must be >= 0"),
     ])
     def test_refused(self, bad, message):
         with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(".", r"\.")):
@@ -137,6 +138,33 @@ class TestConfig:
         cfg = OmegaConf.create({"env": {"id": "ColorSuite"}, "init": None, "finetune": {}})
         with pytest.raises(ValueError, match="ColorSuite is a suite"):
             check_finetune_config(cfg)
+
+
+class TestResidualLoss:
+    def test_warm_up_then_td3_bc_anchor(self):
+        """While warming only the critics' loss; then SAC's three, and with ``bc_weight`` the actor's SAC term scaled
+        to ``q_weight`` and ``loss_residual_bc`` = ``bc_weight * |tanh(loc) - a|^2`` (a fresh actor's loc is 0)."""
+        from crl.finetune.run import ResidualLoss
+
+        torch.manual_seed(0)
+        agent = ResidualAgent(ResidualConfig(observation_dim=6, action_dim=2, privileged_dim=3, hidden=16))
+        B = 8
+        batch = TensorDict({OBSERVATION_KEY: torch.randn(B, 6), PRIVILEGED_KEY: torch.randn(B, 3), keys.ACTION_KEY: torch.rand(B, 2) * 2 - 1,
+                            ("next", *OBSERVATION_KEY): torch.randn(B, 6), ("next", *PRIVILEGED_KEY): torch.randn(B, 3),
+                            ("next", keys.REWARD_KEY): -torch.ones(B, 1), ("next", keys.DONE_KEY): torch.zeros(B, 1, dtype=torch.bool),
+                            ("next", keys.TERMINATED_KEY): torch.zeros(B, 1, dtype=torch.bool)}, [B])
+        loss = ResidualLoss(agent.loss, actor_params=agent.actor.module[0], bc_weight=0.5, q_weight=2.0)
+        assert set(k for k in loss(batch).keys() if k.startswith("loss_")) == {"loss_qvalue"}
+        loss.warming = False
+        out = loss(batch)
+        assert set(k for k in out.keys() if k.startswith("loss_")) == {"loss_actor", "loss_qvalue", "loss_alpha", "loss_residual_bc"}
+        assert float(out["loss_actor"].abs()) == pytest.approx(2.0)
+        assert float(out["loss_residual_bc"]) == pytest.approx(0.5 * float(batch[keys.ACTION_KEY].pow(2).sum(-1).mean()))
+        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+        assert agent.actor.module[0].module[0][-1].weight.grad.abs().sum() > 0
+        assert ResidualLoss(agent.loss).bc_weight == 0  # the default: SAC alone
+        with pytest.raises(ValueError, match="needs the actor's loc / scale module"):
+            ResidualLoss(agent.loss, bc_weight=1.0)
 
 
 class TestReplay:

@@ -4,8 +4,9 @@
 
 - the :class:`~crl.finetune.ResidualPolicy` it trains and publishes (actor + critics + entropy
   coefficient in one :class:`~crl.finetune.ResidualAgent`), and its loss, TorchRL's ``SACLoss`` behind
-  :class:`CriticWarmup` (the actor and temperature wait ``critic_warmup`` updates while the critics learn
-  the values of the initial residual: the base policy with the actor's exploration noise);
+  :class:`ResidualLoss` (the actor and temperature wait ``critic_warmup`` updates while the critics learn
+  the values of the initial residual: the base policy with the actor's exploration noise; optionally
+  TD3+BC's anchor on the actor, ``bc_weight``);
 - :class:`ResidualReplay`: online rows in a TorchRL buffer (features, not frames: a row is ~1.5 KB) and,
   optionally, rows of the expert acting through the same env (``demo_episodes``), a fixed share of every
   batch (``demo_share``, RLPD's 50/50 by default where there are demos);
@@ -43,7 +44,7 @@ from crl.finetune.env import REWARDS
 from crl.training import Callback, Collection, TrainConfig, Trainer
 from crl.training.bc import Checkpoints
 
-__all__ = ["FinetuneConfig", "ResidualReplay", "ResidualCollection", "CriticWarmup", "TargetUpdate", "ResidualEvaluation",
+__all__ = ["FinetuneConfig", "ResidualReplay", "ResidualCollection", "ResidualLoss", "TargetUpdate", "ResidualEvaluation",
            "ExpertResidual", "residual_trainer", "evaluate_residual", "ALGOS", "ROW_KEYS"]
 
 ALGOS = ("sac", "ppo")  # sac: the residual (the default); ppo: chunk-level PPO on the VLA itself (crl.finetune.ppo)
@@ -67,6 +68,8 @@ class FinetuneConfig:
     utd: float = 1.0  # updates per env step
     learning_starts: int = 2_000  # env steps collected before the first update (part of env_steps)
     critic_warmup: int = 2_000  # updates of the critics alone before the actor and temperature move
+    bc_weight: float = 0.0  # > 0: TD3+BC's anchor on the actor (ResidualLoss): its residual pulled towards the rows'
+    q_weight: float = 2.5  # ... and its SAC term normalised by its mean |value| times this (TD3+BC's alpha)
     batch_size: int = 256
     lr: float = 3e-4
     gamma: float = 0.97
@@ -114,6 +117,8 @@ class FinetuneConfig:
                              "number >= 1 (the updates between two collections)")
         if self.learning_starts < 0 or self.critic_warmup < 0 or self.demo_episodes < 0 or self.eval_episodes < 0:
             raise ValueError("finetune.learning_starts, critic_warmup, demo_episodes and eval_episodes must be >= 0")
+        if self.bc_weight < 0 or not self.q_weight > 0:
+            raise ValueError(f"finetune.bc_weight={self.bc_weight} must be >= 0 and finetune.q_weight={self.q_weight} > 0")
         if not 0.0 <= self.demo_share < 1.0:
             raise ValueError(f"finetune.demo_share={self.demo_share} must be in [0, 1)")
         if not 0.0 < self.tau <= 1.0 or not 0.0 < self.gamma < 1.0 or not self.lr > 0:
@@ -227,24 +232,49 @@ class ExpertResidual(TensorDictModuleBase):
         return tensordict.set(keys.ACTION_KEY, residual.clamp(-1, 1))
 
 
-class CriticWarmup(torch.nn.Module):
+class ResidualLoss(torch.nn.Module):
     """The SAC loss, with ``loss_actor`` and ``loss_alpha`` left out while ``warming`` (the first
-    ``critic_warmup`` updates: :class:`TargetUpdate` sets it from the loop's step)."""
+    ``critic_warmup`` updates: :class:`TargetUpdate` sets it from the loop's step), and optionally
+    TD3+BC's anchor on the actor (Fujimoto & Gu, 2021):
 
-    def __init__(self, loss):
+    with ``bc_weight > 0`` the actor's SAC term is divided by its batch's mean absolute value and scaled by
+    ``q_weight`` (so that the critics' scale does not set the step), and ``loss_residual_bc`` adds
+    ``bc_weight * |tanh(loc) - a|^2``: the deterministic residual pulled towards the rows' own residual,
+    the behaviour's (about the actor's own recent mean) on online rows and the expert's on demo rows. It
+    keeps the actor where the critics have data, which their extrapolation alone does not.
+    """
+
+    def __init__(self, loss, *, actor_params=None, bc_weight: float = 0.0, q_weight: float = 2.5):
         super().__init__()
+        if bc_weight < 0 or not q_weight > 0:
+            raise ValueError(f"finetune.bc_weight={bc_weight} must be >= 0 and finetune.q_weight={q_weight} > 0")
+        if bc_weight and actor_params is None:
+            raise ValueError("ResidualLoss(bc_weight > 0) needs the actor's loc / scale module (actor_params)")
         self.loss, self.warming = loss, True
+        self.bc_weight, self.q_weight = bc_weight, q_weight
+        self.stats: dict[str, float] = {}  # the last batch's entropy, mean |residual| and scale: TargetUpdate logs them
+        self._actor_params = [actor_params]  # a list: the module is the agent's, registered there, not here
 
     def forward(self, batch: TensorDictBase):
         out = self.loss(batch)
-        return out.exclude("loss_actor", "loss_alpha") if self.warming else out
+        self.stats = {"entropy": float(out.get("entropy").detach())} if "entropy" in out.keys() else {}
+        if self.warming:
+            return out.exclude("loss_actor", "loss_alpha")
+        if self._actor_params[0] is not None:
+            params = self._actor_params[0](batch.select(*self._actor_params[0].in_keys).copy())
+            residual = params.get("loc").tanh()  # the deterministic residual
+            self.stats.update(residual_abs=float(residual.detach().abs().mean()), residual_scale=float(params.get("scale").detach().mean()))
+            if self.bc_weight:
+                out.set("loss_actor", self.q_weight * out.get("loss_actor") / out.get("loss_actor").detach().abs().clamp_min(1e-6))
+                out.set("loss_residual_bc", self.bc_weight * (residual - batch.get(keys.ACTION_KEY)).pow(2).sum(-1).mean())
+        return out
 
 
 class TargetUpdate(Callback):
     """After every update: the target critics' soft update, the end of the critic warm-up, and the
     SAC entries (temperature, entropy) in the next log row."""
 
-    def __init__(self, loss: CriticWarmup, tau: float, critic_warmup: int):
+    def __init__(self, loss: ResidualLoss, tau: float, critic_warmup: int):
         self.loss, self.critic_warmup = loss, critic_warmup
         self.updater = SoftUpdate(loss.loss, tau=tau)
 
@@ -253,6 +283,7 @@ class TargetUpdate(Callback):
         self.loss.warming = trainer.step < self.critic_warmup
         if trainer.logs_now:
             trainer.row["entropy_coef"] = float(self.loss.loss.log_alpha.detach().exp())
+            trainer.row.update(self.loss.stats)
 
     def on_resume(self, trainer: Trainer) -> None:
         self.loss.warming = trainer.step < self.critic_warmup
@@ -401,7 +432,7 @@ def residual_trainer(agent: ResidualAgent, cfg: FinetuneConfig, *, factory, run_
     multistep = MultiStep(gamma=cfg.gamma, n_steps=cfg.n_step) if cfg.n_step > 1 else None
     policy = ResidualPolicy(agent)
     collection = ResidualCollection(partial(make_collector, factory, agent.actor, cfg), replay, cfg, multistep)
-    loss = CriticWarmup(agent.loss)
+    loss = ResidualLoss(agent.loss, actor_params=agent.actor.module[0], bc_weight=cfg.bc_weight, q_weight=cfg.q_weight)
     evaluation = ResidualEvaluation(evaluate, cfg.eval_every, cfg.eval_episodes if evaluate is not None else 0, collection)
     callbacks = [TargetUpdate(loss, cfg.tau, cfg.critic_warmup), collection, evaluation, Checkpoints(cfg.checkpoint_every)]
     trainer = Trainer(policy, cfg.train_config(), sampler=replay, losses=[loss], collect=collection, callbacks=callbacks,
