@@ -38,6 +38,7 @@ finetune:
   init_std: 0.05          # the residual's pre-tanh standard deviation at step 0 (its mean starts at 0: the BC policy). The
                           # collection's success on StackCube at 0.5 / 0.2 / 0.1 / 0.05 / 0.01: 20 / 51 / 65 / 78 / 79%
                           # (python benchmarks/residual_exploration.py: benchmarks/results/residual_exploration-StackCube.json)
+  learn_std: true         # false: the exploration stays init_std (the actor learns its mean alone)
   entropy_init: 0.05      # SAC's temperature at the start
   collectors: 2           # simulator processes collecting (TorchRL MultiSyncCollector when > 1)
   eval_every: 20000       # updates between evaluations on the validation seeds (from train.eval_seed); 20 episodes

@@ -167,6 +167,35 @@ class TestResidualLoss:
             ResidualLoss(agent.loss, bc_weight=1.0)
 
 
+    @pytest.mark.slow  # ~40 s alone: 400 SAC updates (TorchRL's SACLoss costs ~0.1 s a call here)
+    def test_the_anchor_keeps_the_residual_where_the_rows_are(self):
+        """SAC on a critic that sees no success (every reward -1) moves the residual's mean off the rows' own within
+        a few hundred updates, and a learnt scale grows; TD3+BC's anchor and a fixed scale keep both (the measured
+        runs: docs/experiments/2026-12-25-residual-finetune.md)."""
+        from crl.finetune.run import ResidualLoss
+
+        def train(bc_weight: float, learn_std: bool) -> dict:
+            torch.manual_seed(0)
+            agent = ResidualAgent(ResidualConfig(observation_dim=8, action_dim=2, hidden=32, init_std=0.05, learn_std=learn_std))
+            loss = ResidualLoss(agent.loss, actor_params=agent.actor.module[0], bc_weight=bc_weight)
+            loss.warming = False
+            optimizer = torch.optim.AdamW(agent.parameters(), lr=3e-4, weight_decay=0.0)
+            obs, actions = torch.randn(512, 8), 0.05 * torch.randn(512, 2)  # rows of the initial residual's exploration
+            for _ in range(200):
+                i = torch.randint(0, 512, (64,))
+                batch = TensorDict({OBSERVATION_KEY: obs[i], keys.ACTION_KEY: actions[i], ("next", *OBSERVATION_KEY): obs[i],
+                                    ("next", keys.REWARD_KEY): -torch.ones(64, 1), ("next", keys.DONE_KEY): torch.zeros(64, 1, dtype=torch.bool),
+                                    ("next", keys.TERMINATED_KEY): torch.zeros(64, 1, dtype=torch.bool)}, [64])
+                optimizer.zero_grad()
+                sum(v for k, v in loss(batch).items() if k.startswith("loss_")).backward()
+                optimizer.step()
+            return loss.stats
+
+        sac, anchored = train(0.0, True), train(1.0, False)
+        assert sac["residual_abs"] > 0.1 and sac["residual_scale"] > 0.1, sac
+        assert anchored["residual_abs"] < 0.05 and anchored["residual_scale"] == pytest.approx(0.05), anchored
+
+
 class TestReplay:
     def test_demo_share_and_round_trip(self, tmp_path):
         replay = ResidualReplay(capacity=50, batch_size=200, demo_share=0.5, seed=0)

@@ -58,6 +58,7 @@ class ResidualConfig:
     layers: int = 2
     critics: int = 2  # Q-functions in the ensemble (SACLoss takes their minimum)
     init_std: float = 0.05  # the pre-tanh standard deviation at initialisation (exploration at step 0)
+    learn_std: bool = True  # False: the standard deviation stays init_std (the actor learns its mean alone)
     gamma: float = 0.97
     entropy_init: float = 0.05  # SAC's temperature at the start (learnt towards -action_dim entropy)
     replan_interval: int | None = None  # the base policy's re-plan interval (the env's dynamics for the residual)
@@ -104,6 +105,17 @@ class _Concat(nn.Module):
         return self.net(torch.cat(inputs, dim=-1))
 
 
+class FixedScale(nn.Module):
+    """``loc -> (loc, std)``: a Normal's parameters with a constant standard deviation (``learn_std=False``)."""
+
+    def __init__(self, std: float):
+        super().__init__()
+        self.std = std
+
+    def forward(self, loc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return loc, torch.full_like(loc, self.std)
+
+
 class ResidualAgent(nn.Module):
     """The residual actor and its SAC learner (see the module docstring).
 
@@ -116,10 +128,11 @@ class ResidualAgent(nn.Module):
         super().__init__()
         self.config = config
         A = config.action_dim
-        net = mlp(config.observation_dim, 2 * A, config.hidden, config.layers, layer_norm=True)
+        net = mlp(config.observation_dim, (2 if config.learn_std else 1) * A, config.hidden, config.layers, layer_norm=True)
         nn.init.zeros_(net[-1].weight)  # mean 0 (tanh(0) = 0: the base action) and std init_std at step 0
         nn.init.zeros_(net[-1].bias)
-        params = nn.Sequential(net, NormalParamExtractor(scale_mapping=f"biased_softplus_{config.init_std}"))
+        scale = NormalParamExtractor(scale_mapping=f"biased_softplus_{config.init_std}") if config.learn_std else FixedScale(config.init_std)
+        params = nn.Sequential(net, scale)
         spec = Bounded(-torch.ones(A), torch.ones(A), shape=(A,))
         self.actor = ProbabilisticActor(
             TensorDictModule(params, in_keys=[OBSERVATION_KEY], out_keys=["loc", "scale"]), in_keys=["loc", "scale"],

@@ -82,6 +82,7 @@ class FinetuneConfig:
     layers: int = 2
     critics: int = 2
     init_std: float = 0.05  # benchmarks/results/residual_exploration-StackCube.json: 0.5 cut the collection to 20%
+    learn_std: bool = True  # False: the exploration stays init_std (the actor learns its mean alone)
     entropy_init: float = 0.05
     collectors: int = 2
     eval_every: int = 20_000  # updates between evaluations on the validation seeds
@@ -151,7 +152,7 @@ class FinetuneConfig:
 
     def residual_config(self, sizes: dict, *, replan_interval: int | None, privileged: list[str], base: str) -> ResidualConfig:
         return ResidualConfig(**sizes, alpha=self.alpha, hidden=self.hidden, layers=self.layers, critics=self.critics,
-                              init_std=self.init_std, gamma=self.gamma, entropy_init=self.entropy_init,
+                              init_std=self.init_std, learn_std=self.learn_std, gamma=self.gamma, entropy_init=self.entropy_init,
                               replan_interval=replan_interval, privileged=privileged, base=base)
 
 
