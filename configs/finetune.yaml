@@ -21,7 +21,7 @@ finetune:
   utd: 1                  # updates per env step (an update took ~70 ms here with the loop's overheads: the JSON above)
   learning_starts: 2000   # env steps collected before the first update
   critic_warmup: 2000     # updates of the critics alone before the actor and temperature move
-  bc_weight: 0.0          # > 0: TD3+BC's anchor on the actor: its residual pulled towards each row's own (the behaviour's
+  bc_weight: 1.0          # > 0: TD3+BC's anchor on the actor: its residual pulled towards each row's own (the behaviour's
                           # on online rows, the expert's on demo rows), its SAC term normalised by its mean |value| ...
   q_weight: 2.5           # ... times this (TD3+BC's alpha)
   batch_size: 256
@@ -30,7 +30,8 @@ finetune:
   n_step: 3               # n-step returns (TorchRL's MultiStep)
   tau: 0.005              # target critics' soft-update rate
   capacity: 200000        # online rows kept (features, not frames: ~1.5 KB each)
-  demo_episodes: 0        # episodes of the expert acting through the residual env (its action clipped to the bound)
+  demo_episodes: 40       # episodes of the expert acting through the residual env (its action clipped to the bound);
+                          # 40 on StackCube: all solved, 1,785 rows, ~7 min here
   demo_share: 0.5         # the share of every batch from those rows, where there are any
   hidden: 256
   layers: 2
@@ -38,8 +39,10 @@ finetune:
   init_std: 0.05          # the residual's pre-tanh standard deviation at step 0 (its mean starts at 0: the BC policy). The
                           # collection's success on StackCube at 0.5 / 0.2 / 0.1 / 0.05 / 0.01: 20 / 51 / 65 / 78 / 79%
                           # (python benchmarks/residual_exploration.py: benchmarks/results/residual_exploration-StackCube.json)
-  learn_std: true         # false: the exploration stays init_std (the actor learns its mean alone)
-  entropy_init: 0.05      # SAC's temperature at the start
+  learn_std: false        # false: the exploration stays init_std (the actor learns its mean alone); true: SAC's learnt
+                          # scale, which grew 0.05 -> 1.2 in 500 updates on StackCube and collapsed the collection
+                          # (docs/experiments/2026-12-25-residual-finetune.md)
+  entropy_init: 0.001     # SAC's temperature at the start (0.05 drove the learnt scale up)
   collectors: 2           # simulator processes collecting (TorchRL MultiSyncCollector when > 1)
   eval_every: 20000       # updates between evaluations on the validation seeds (from train.eval_seed); 20 episodes
                           # take ~2 min here (one process, beside idle collectors), and one at step 0 measures the frozen policy

@@ -29,6 +29,7 @@ finetune:
   utd: 0.5
   learning_starts: 20
   critic_warmup: 10
+  demo_episodes: 0
   batch_size: 16
   hidden: 32
   collectors: 1

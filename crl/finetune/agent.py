@@ -58,7 +58,8 @@ class ResidualConfig:
     layers: int = 2
     critics: int = 2  # Q-functions in the ensemble (SACLoss takes their minimum)
     init_std: float = 0.05  # the pre-tanh standard deviation at initialisation (exploration at step 0)
-    learn_std: bool = True  # False: the standard deviation stays init_std (the actor learns its mean alone)
+    learn_std: bool = True  # False: the standard deviation stays init_std (the actor learns its mean alone); True here
+    # because checkpoints written before the setting existed learnt it (finetune.learn_std sets it for new runs)
     gamma: float = 0.97
     entropy_init: float = 0.05  # SAC's temperature at the start (learnt towards -action_dim entropy)
     replan_interval: int | None = None  # the base policy's re-plan interval (the env's dynamics for the residual)

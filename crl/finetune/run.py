@@ -68,7 +68,7 @@ class FinetuneConfig:
     utd: float = 1.0  # updates per env step
     learning_starts: int = 2_000  # env steps collected before the first update (part of env_steps)
     critic_warmup: int = 2_000  # updates of the critics alone before the actor and temperature move
-    bc_weight: float = 0.0  # > 0: TD3+BC's anchor on the actor (ResidualLoss): its residual pulled towards the rows'
+    bc_weight: float = 1.0  # > 0: TD3+BC's anchor on the actor (ResidualLoss): its residual pulled towards the rows'
     q_weight: float = 2.5  # ... and its SAC term normalised by its mean |value| times this (TD3+BC's alpha)
     batch_size: int = 256
     lr: float = 3e-4
@@ -76,14 +76,14 @@ class FinetuneConfig:
     n_step: int = 3
     tau: float = 0.005  # the target critics' soft-update rate
     capacity: int = 200_000
-    demo_episodes: int = 0  # episodes of the expert acting through the residual env (its action projected into the bound)
+    demo_episodes: int = 40  # episodes of the expert acting through the residual env (its action projected into the bound)
     demo_share: float = 0.5  # the share of every batch from those rows, where there are any
     hidden: int = 256
     layers: int = 2
     critics: int = 2
     init_std: float = 0.05  # benchmarks/results/residual_exploration-StackCube.json: 0.5 cut the collection to 20%
-    learn_std: bool = True  # False: the exploration stays init_std (the actor learns its mean alone)
-    entropy_init: float = 0.05
+    learn_std: bool = False  # True: SAC's learnt scale (it grew 0.05 -> 1.2 in 500 updates: docs/experiments/2026-12-25-residual-finetune.md)
+    entropy_init: float = 0.001
     collectors: int = 2
     eval_every: int = 20_000  # updates between evaluations on the validation seeds
     eval_episodes: int = 20
