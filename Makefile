@@ -8,8 +8,11 @@ STAMP := $(VENV)/.crl-installed
 VULKAN_STAMP := .vulkan/.checked
 PYTEST_ARGS ?=
 # the fast tier in two pytest-xdist workers (one per core, one torch thread each: tests/conftest.py), 3.5 min on
-# 2 cores against 6.7 in one process (2026-12-25; docs/experiments/2026-12-25-one-loop-refactor.md); PYTEST_WORKERS=0 runs it in one process
+# 2 cores against 6.7 in one process (2026-12-25; docs/experiments/2026-12-25-one-loop-refactor.md); PYTEST_WORKERS=0 runs it in one process.
+# --dist loadfile keeps each test file on one worker, so a module's fixtures (a saved policy, a rendering scene: the
+# first render in a process costs ~13 s here) are built once: 265 s against 303-329 s with --dist load (2026-12-25, same machine)
 PYTEST_WORKERS ?= 2
+PYTEST_DIST ?= loadfile
 
 .PHONY: setup text-mpnet bc lint test test-all bench clean-setup
 
@@ -53,7 +56,7 @@ lint: setup
 # the linter first (a second), so .ci/run fails on a lint error before the tests start
 test: setup
 	$(PY) -m ruff check .
-	$(PY) -m pytest -m "not slow" -n $(PYTEST_WORKERS) $(PYTEST_ARGS)
+	$(PY) -m pytest -m "not slow" -n $(PYTEST_WORKERS) --dist $(PYTEST_DIST) $(PYTEST_ARGS)
 
 test-all: setup
 	$(PY) -m pytest $(PYTEST_ARGS)
