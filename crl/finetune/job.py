@@ -51,6 +51,19 @@ def check_finetune_config(cfg: DictConfig) -> None:
         resolve_policy_dir(hydra.utils.to_absolute_path(cfg.init))
 
 
+def check_policy_for_task(policy, task: str, control_mode: str, init) -> None:
+    """``policy``'s action size against what ``task`` takes in ``control_mode``, before any env is built (an env built
+    for the policy would refuse its proprio entries first, naming neither the policy nor the task)."""
+    from crl.data.lerobot import action_size
+    from crl.envs import get_task
+
+    spec = get_task(task)
+    expected = action_size(control_mode, spec.num_agents)
+    if expected is not None and policy.config.action_dim != expected:
+        raise ValueError(f"init={init} is a policy for {policy.config.action_dim}-D actions; {spec.env_id} takes {expected}-D actions "
+                         f"in {control_mode}: was it trained on another task?")
+
+
 def check_policy_for_env(policy, env, init) -> None:
     """``policy`` (the frozen one) must act in ``env``: its action size, proprio size and cameras."""
     action_dim = env.base_env.action_spec.shape[-1]
@@ -147,6 +160,7 @@ def finetune(cfg: DictConfig, run_dir: Path, started: float | None = None) -> di
     policy = CompressorVLAPolicy.from_pretrained(init)
     replan = RunSpec.from_config(cfg, chunk_size=policy.config.chunk_size).replan_interval
     env_kwargs = eval_env_kwargs(demo_spec(cfg))
+    check_policy_for_task(policy, cfg.env.id, env_kwargs["control_mode"], init)
     common = dict(alpha=ft.alpha, replan_interval=replan, reward=ft.reward, env_kwargs=env_kwargs)
     factory = residual_env_factory(cfg.env.id, str(init), privileged=ft.critic_state, **common)
 
