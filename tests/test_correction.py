@@ -224,43 +224,42 @@ class TestDAgger:
         again.run()
         assert again.round == 3 and len(again.replay.corrections) == 36 and again.trainer.step == 6
 
-    def test_token_replay_encodes_the_demos_and_trains_the_decoder_only(self, dataset, tmp_path):
-        """The fast half of the next test (no collector): the demos stored as tokens, the decoder alone trained."""
-        cfg = CorrectionConfig(rounds=1, frames_per_round=0, steps_per_round=3, eval_episodes=0, capacity=100)
+    @staticmethod
+    def token_round(dataset, tmp_path, frames: int):
+        """One DAgger round with ``replay="tokens"``: every buffer holds tokens, not frames, and the decoder alone
+        (its embeddings aside) trained. Returns the run and its config."""
+        cfg = CorrectionConfig(rounds=1, frames_per_round=frames, steps_per_round=3, eval_episodes=0, capacity=100)
         policy = smoke_policy(dataset)
         before = {n: p.detach().clone() for n, p in policy.model.named_parameters()}
         dagger = DAgger(policy, dataset, cfg, TrainConfig(batch_size=4, log_every=1), run_dir=tmp_path, task="PickCube",
                         evaluate=None, replay="tokens")
         dagger.run()
-        stored = dagger.replay.demos.storage[:]
-        assert keys.IMAGE_KEY not in stored.keys(True) and len(stored) == len(dataset.data)
-        assert stored[keys.VISUAL_TOKENS_KEY].shape[1:] == (32, 128) and stored[keys.VISUAL_TOKENS_KEY].dtype == torch.float32
-        changed = {n for n, p in policy.model.named_parameters() if not torch.equal(p, before[n])}
-        decoder = {n for n, p in policy.model.named_parameters() if any(p is q for q in policy.decoder.parameters())}
-        assert changed and changed <= decoder and "action_head.net.1.weight" in changed
-
-    @pytest.mark.slow  # ~30 s: a collector round into the memory-mapped token buffer, then two resumes
-    def test_token_replay_stores_tokens_on_disk_and_trains_the_decoder_only(self, dataset, tmp_path):
-        cfg = CorrectionConfig(rounds=1, frames_per_round=12, steps_per_round=3, eval_episodes=0, capacity=100)
-        policy = smoke_policy(dataset)
-        before = {n: p.detach().clone() for n, p in policy.model.named_parameters()}
-        dagger = DAgger(policy, dataset, cfg, TrainConfig(batch_size=4, log_every=1), run_dir=tmp_path, task="PickCube",
-                        evaluate=None, replay="tokens")
-        dagger.run()
-        for buffer, rows in ((dagger.replay.demos, len(dataset.data)), (dagger.replay.corrections, 12)):
+        for buffer, rows in ((dagger.replay.demos, len(dataset.data)), (dagger.replay.corrections, frames)):
+            if not rows:
+                continue
             stored = buffer.storage[:]
             assert keys.IMAGE_KEY not in stored.keys(True) and len(stored) == rows
             assert stored[keys.VISUAL_TOKENS_KEY].shape[1:] == (32, 128) and stored[keys.VISUAL_TOKENS_KEY].dtype == torch.float32
-        assert isinstance(dagger.replay.corrections.storage, LazyMemmapStorage)
-        assert list((tmp_path / "token_buffer").rglob("*.memmap"))  # on disk, under the run directory
-        # tokens, the chunk (8 x 4 float), its padding mask (8 bool), the state, the instruction id (int64)
-        assert dagger.bytes_per_row == 32 * 128 * 4 + 8 * 4 * 4 + 8 + dataset.data[keys.STATE_KEY].shape[-1] * 4 + 8
         changed = {n for n, p in policy.model.named_parameters() if not torch.equal(p, before[n])}
         decoder = {n for n, p in policy.model.named_parameters() if any(p is q for q in policy.decoder.parameters())}
         encoder_only = {n for n, p in policy.model.named_parameters() if not any(p is q for q in policy.decoder.parameters())}
         embeddings = {n for n in decoder if "embed_tokens" in n}
         assert changed and changed <= decoder - embeddings and not changed & encoder_only
         assert "action_head.net.1.weight" in changed
+        return dagger, cfg
+
+    def test_token_replay_encodes_the_demos_and_trains_the_decoder_only(self, dataset, tmp_path):
+        """The fast half of the next test (no collector): the demos stored as tokens, the decoder alone trained."""
+        self.token_round(dataset, tmp_path, frames=0)
+
+    @pytest.mark.slow  # ~30 s: a collector round into the memory-mapped token buffer, then two resumes
+    def test_token_replay_stores_tokens_on_disk_and_trains_the_decoder_only(self, dataset, tmp_path):
+        dagger, cfg = self.token_round(dataset, tmp_path, frames=12)
+        policy = dagger.policy
+        assert isinstance(dagger.replay.corrections.storage, LazyMemmapStorage)
+        assert list((tmp_path / "token_buffer").rglob("*.memmap"))  # on disk, under the run directory
+        # tokens, the chunk (8 x 4 float), its padding mask (8 bool), the state, the instruction id (int64)
+        assert dagger.bytes_per_row == 32 * 128 * 4 + 8 * 4 * 4 + 8 + dataset.data[keys.STATE_KEY].shape[-1] * 4 + 8
 
         resumed = DAgger(smoke_policy(dataset), dataset, cfg, TrainConfig(batch_size=4), run_dir=tmp_path, task="PickCube",
                          evaluate=None, replay="tokens")  # over the memory-mapped files the first run left

@@ -262,7 +262,8 @@ class ResidualLoss(torch.nn.Module):
         if self.warming:
             return out.exclude("loss_actor", "loss_alpha")
         if self._actor_params[0] is not None:
-            params = self._actor_params[0](batch.select(*self._actor_params[0].in_keys).copy())
+            with torch.set_grad_enabled(torch.is_grad_enabled() and bool(self.bc_weight)):  # for the statistics alone: no graph
+                params = self._actor_params[0](batch.select(*self._actor_params[0].in_keys).copy())
             residual = params.get("loc").tanh()  # the deterministic residual
             self.stats.update(residual_abs=float(residual.detach().abs().mean()), residual_scale=float(params.get("scale").detach().mean()))
             if self.bc_weight:
