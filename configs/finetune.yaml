@@ -42,7 +42,8 @@ finetune:
   learn_std: false        # false: the exploration stays init_std (the actor learns its mean alone); true: SAC's learnt
                           # scale, which grew 0.05 -> 1.2 in 500 updates on StackCube and collapsed the collection
                           # (docs/experiments/2026-12-25-residual-finetune.md)
-  entropy_init: 0.001     # SAC's temperature at the start (0.05 drove the learnt scale up)
+  entropy_init: 0.001     # SAC's temperature at the start (0.05 drove the learnt scale up); fixed there while learn_std
+                          # is false (a fixed scale cannot reach SAC's entropy target: a learnt one grew 0.001 -> 0.037)
   collectors: 2           # simulator processes collecting (TorchRL MultiSyncCollector when > 1)
   eval_every: 20000       # updates between evaluations on the validation seeds (from train.eval_seed); 20 episodes
                           # take ~2 min here (one process, beside idle collectors), and one at step 0 measures the frozen policy

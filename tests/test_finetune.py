@@ -166,6 +166,28 @@ class TestResidualLoss:
         with pytest.raises(ValueError, match="needs the actor's loc / scale module"):
             ResidualLoss(agent.loss, bc_weight=1.0)
 
+    def test_a_fixed_scale_fixes_the_temperature(self):
+        """With ``learn_std`` false the temperature is no parameter and no loss: the fixed scale's entropy is below
+        SAC's target (-action_dim), so a learnt temperature would grow without bound."""
+        from crl.finetune.run import ResidualLoss
+
+        fixed = ResidualAgent(ResidualConfig(observation_dim=6, action_dim=2, hidden=16, init_std=0.05, learn_std=False, entropy_init=0.001))
+        learnt = ResidualAgent(ResidualConfig(observation_dim=6, action_dim=2, hidden=16, init_std=0.05, learn_std=True, entropy_init=0.001))
+        assert "loss.log_alpha" in dict(learnt.named_parameters()) and "loss.log_alpha" not in dict(fixed.named_parameters())
+        assert "loss.log_alpha" in fixed.state_dict()  # still saved: a checkpoint loads either way
+        assert float(fixed.loss.log_alpha.exp()) == pytest.approx(0.001)
+        B = 8
+        batch = TensorDict({OBSERVATION_KEY: torch.randn(B, 6), keys.ACTION_KEY: torch.rand(B, 2) * 2 - 1,
+                            ("next", *OBSERVATION_KEY): torch.randn(B, 6), ("next", keys.REWARD_KEY): -torch.ones(B, 1),
+                            ("next", keys.DONE_KEY): torch.zeros(B, 1, dtype=torch.bool),
+                            ("next", keys.TERMINATED_KEY): torch.zeros(B, 1, dtype=torch.bool)}, [B])
+        loss = ResidualLoss(fixed.loss, actor_params=fixed.actor.module[0], bc_weight=1.0)
+        loss.warming = False
+        assert "loss_alpha" not in loss(batch).keys()
+        learning = ResidualLoss(learnt.loss, actor_params=learnt.actor.module[0], bc_weight=1.0)
+        learning.warming = False
+        assert "loss_alpha" in learning(batch).keys()
+
 
     @pytest.mark.slow  # ~40 s alone: 400 SAC updates (TorchRL's SACLoss costs ~0.1 s a call here)
     def test_the_anchor_keeps_the_residual_where_the_rows_are(self):
@@ -255,7 +277,8 @@ class TestOnTheLoop:
             trainer.run()
         finally:
             collection.shutdown()
-        assert {"loss_actor", "loss_qvalue", "loss_alpha"} <= set(trainer.history[-1])
+        # the defaults: TD3+BC's anchor, and a fixed scale with a fixed temperature (no loss_alpha)
+        assert {"loss_actor", "loss_qvalue", "loss_residual_bc"} <= set(trainer.history[-1]) and "loss_alpha" not in trainer.history[-1]
         assert any(not torch.equal(v, actor_before[k]) for k, v in agent.actor.state_dict().items())
         assert collection.env_steps == 60 and len(collection.replay.online) == 60
         assert [row["env_steps"] for row in trainer.history if "env_steps" in row] == [20, 40, 60]  # the rows after each collection

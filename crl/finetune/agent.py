@@ -61,7 +61,9 @@ class ResidualConfig:
     learn_std: bool = True  # False: the standard deviation stays init_std (the actor learns its mean alone); True here
     # because checkpoints written before the setting existed learnt it (finetune.learn_std sets it for new runs)
     gamma: float = 0.97
-    entropy_init: float = 0.05  # SAC's temperature at the start (learnt towards -action_dim entropy)
+    entropy_init: float = 0.05  # SAC's temperature at the start (learnt towards -action_dim entropy); with learn_std
+    # false it stays there: a fixed scale of init_std < e^-1.42 ~ 0.24 has less entropy than that target, so a learnt
+    # temperature grows without bound (0.001 -> 0.037 in 12,000 updates: docs/experiments/2026-12-25-residual-finetune.md)
     replan_interval: int | None = None  # the base policy's re-plan interval (the env's dynamics for the residual)
     privileged: list[str] = field(default_factory=list)  # the simulator entries the critic reads
     base: str = ""  # provenance: where the frozen policy came from (a copy is saved beside the weights)
@@ -143,7 +145,8 @@ class ResidualAgent(nn.Module):
         critics = [ValueOperator(_Concat(mlp(critic_in, 1, config.hidden, config.layers, layer_norm=True)), in_keys=critic_keys)
                    for _ in range(config.critics)]
         self.loss = SACLoss(actor_network=self.actor, qvalue_network=critics, num_qvalue_nets=config.critics,
-                            alpha_init=config.entropy_init, delay_qvalue=True, target_entropy="auto", action_spec=spec)
+                            alpha_init=config.entropy_init, fixed_alpha=not config.learn_std, delay_qvalue=True,
+                            target_entropy="auto", action_spec=spec)
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
         _ = self.loss.target_entropy  # registers the buffer SACLoss creates on first use, so every agent's state_dict has it
 

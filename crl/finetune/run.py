@@ -259,6 +259,8 @@ class ResidualLoss(torch.nn.Module):
     def forward(self, batch: TensorDictBase):
         out = self.loss(batch)
         self.stats = {"entropy": float(out.get("entropy").detach())} if "entropy" in out.keys() else {}
+        if self.loss.fixed_alpha:  # a fixed temperature (learn_std false): nothing to learn, nothing to log
+            out = out.exclude("loss_alpha")
         if self.warming:
             return out.exclude("loss_actor", "loss_alpha")
         if self._actor_params[0] is not None:
