@@ -21,7 +21,7 @@ from crl.envs import get_task, make_env
 from crl.finetune import FinetuneConfig, ResidualAgent, ResidualConfig, ResidualPolicy, residual_env, residual_trainer
 from crl.finetune.agent import BASE_ACTION_KEY, OBSERVATION_KEY, PRIVILEGED_KEY
 from crl.finetune.env import residual_env_factory, residual_sizes
-from crl.finetune.run import ROW_KEYS, ExpertResidual, ResidualReplay, transitions
+from crl.finetune.run import DEMO_ROW_KEY, ROW_KEYS, ExpertResidual, ResidualReplay, transitions
 from crl.modules import make_closed_loop_actor
 from crl.modules.factory import load_config_group, policy_from_config
 from crl.modules.policy import with_init_tracker
@@ -155,9 +155,12 @@ class TestResidualLoss:
                             ("next", keys.TERMINATED_KEY): torch.zeros(B, 1, dtype=torch.bool)}, [B])
         loss = ResidualLoss(agent.loss, actor_params=agent.actor.module[0], bc_weight=0.5, q_weight=2.0)
         assert set(k for k in loss(batch).keys() if k.startswith("loss_")) == {"loss_qvalue"}
+        assert set(loss.stats) == {"entropy", "q_online"}  # no demo_row mask: every row counts as online
+        batch.set(DEMO_ROW_KEY, torch.arange(B) >= B - 2)
         loss.warming = False
         out = loss(batch)
         assert set(k for k in out.keys() if k.startswith("loss_")) == {"loss_actor", "loss_qvalue", "loss_alpha", "loss_residual_bc"}
+        assert {"q_online", "q_demo", "residual_abs", "residual_scale"} <= set(loss.stats)
         assert float(out["loss_actor"].abs()) == pytest.approx(2.0)
         assert float(out["loss_residual_bc"]) == pytest.approx(0.5 * float(batch[keys.ACTION_KEY].pow(2).sum(-1).mean()))
         sum(v for k, v in out.items() if k.startswith("loss_")).backward()
@@ -224,8 +227,10 @@ class TestReplay:
         rows = lambda n, v: TensorDict({"x": torch.full((n, 1), float(v))}, [n])  # noqa: E731
         replay.online.extend(rows(80, 1.0))  # past capacity: the writer wraps
         replay.demos.extend(rows(10, 2.0))
-        share = float((replay.sample()["x"] == 2.0).float().mean())
+        batch = replay.sample()
+        share = float((batch["x"] == 2.0).float().mean())
         assert 0.35 < share < 0.65
+        assert torch.equal(batch[DEMO_ROW_KEY], batch["x"].squeeze(-1) == 2.0)  # the mask the critics' statistics split by
         replay.dumps(tmp_path)
         again = ResidualReplay(capacity=50, batch_size=8)
         again.loads(tmp_path)

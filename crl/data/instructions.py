@@ -6,13 +6,13 @@ colour word they never trained on: ``benchmarks/instruction_following.py --templ
 MiniLM policy, 40 held-out scenes, first-chunk top-1 (chance 25%): "pick up the {colour} cube and move it
 to the goal" 97%, "grab the {colour} block and bring it to the target" 94% (verbs and noun changed),
 "pick up the {synonym} cube and move it to the goal" 42% (the colour word alone changed: crimson,
-emerald, azure, golden; ``benchmarks/results/instruction_following-words-colorpick-128px-s39.json``).
+emerald, azure, golden; ``benchmarks/results/instruction_following-words-colorpick-128px.json``).
 :class:`InstructionSynonyms` trains on several words per colour (``crl.envs.tasks.COLOR_TRAIN_SYNONYMS``,
 disjoint from the held-out ones), so the policy learns what the colour words share rather than four tokens.
 :class:`WordDropout` drops the other words, so the policy cannot key on a training phrasing's exact words: a
 static-embedding policy trained with ``curriculum.word_dropout=0.3`` followed every phrasing that keeps the
 palette word as well as the training one, 96% first-chunk top-1, against 54-97% without
-(``benchmarks/results/instruction_following-words-colorpick-128px-wordllama{,-dropout}-s40.json``).
+(``benchmarks/results/instruction_following-words-colorpick-128px-wordllama{,-dropout}.json``).
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ class WordDropout:
     tasks apart). A static-embedding policy trained without it followed "grab the {colour} cube and bring it
     to the goal" on 97% of new scenes and "grab the {colour} block and bring it to the target" on 54%: it had
     learnt the phrasings, not the colour word
-    (``benchmarks/results/instruction_following-words-colorpick-128px-wordllama-s40.json``). Words are split on
+    (``benchmarks/results/instruction_following-words-colorpick-128px-wordllama.json``). Words are split on
     whitespace (punctuation stays with its word, "goal," is the word "goal"); a row whose words would all go keeps
     its instruction.
 

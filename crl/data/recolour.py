@@ -18,7 +18,7 @@ of 0.14) has a chroma as near one of them. A pixel is a cube's if its chroma (th
 largest channel) lies within :attr:`tolerance` of that colour's; it is redrawn as the new colour's
 chroma times its brightness (what the model misses: ~5 units of 255 of ambient light on a lit
 face's dark channels). Checked against the simulator's render of the same state with the cubes
-moved to each other's poses (``tests/data/test_recolour.py``, ``benchmarks/recolour_fidelity.py``:
+moved to each other's poses (``tests/data/test_recolour.py``, ``experiments/recolour_fidelity.py``:
 at most 6 of 255 on a recoloured pixel).
 
 Measured (docs/experiments/2026-12-25-instruction-suite-record.md): from the first step it does not teach the rule.
@@ -73,7 +73,7 @@ class CubeRecolour:
         tolerance: the largest per-channel gap between a pixel's chroma and a colour's for the
             pixel to be that colour's cube. The cubes' pixels lie within 0.03 of their colour's; the
             arm's hand shows a few green pixels at ~0.14 from the cubes' green (``(30, 220, 30)``),
-            which 0.15 recoloured (``benchmarks/recolour_fidelity.py``: a gap of 190 on one pixel).
+            which 0.15 recoloured (``experiments/recolour_fidelity.py``: a gap of 190 on one pixel).
         min_level: darker pixels (largest channel below this, of 255) are left alone: their chroma
             is too coarse to say whose they are.
     """

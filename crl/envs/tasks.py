@@ -70,13 +70,13 @@ PEG_INSERTION_VIEW = {"base_camera": {"fov": 1.15, "eye": [0.6, -0.03, 0.55], "t
 #: A second, static camera crl adds to PegInsertionSide's scene (``env.cameras=[base_camera, hole_camera]``): low
 #: (at the hole's height, so the hand above the peg projects above the hole, not onto it), beside the peg's path,
 #: aimed at the box's spawn area (x -0.05..0.05, y 0.2..0.4, yaw 90 +- 22.5 degrees) with a narrow field of view.
-#: The hole's opening at 128 px over 100 held-out scenes (``benchmarks/peg_hole_view.py``, geometry at reset):
+#: The hole's opening at 128 px over 100 held-out scenes (``experiments/peg_hole_view.py``, geometry at reset):
 #: median 14.4 px across (10% of scenes under 10.3), in frame in all; the front view PEG_INSERTION_VIEW 2.0
 #: (under 0.1 in 10%: edge-on or hidden); a candidate from higher up (0.45, -0.05, 0.2) 9.8 (4.9)
 #: (``benchmarks/results/peg_hole_view.{json,md}``).
 #: It costs 70 against 54 ms per env step at 128 px (``benchmarks/camera_cost.py --task PegInsertionSide``).
 #: Trained on beside the front view (128 px, 4,000 steps): 2% held-out, grasped 32%, pre-inserted 4%, level with the
-#: wrist camera's 2 / 38 / 5% (``benchmarks/results/bc-PegInsertionSide-128px-{hole-4000-s38,wrist-4000-s36}.json``):
+#: wrist camera's 2 / 38 / 5% (``benchmarks/results/bc-PegInsertionSide-128px-{hole,wrist}-4000.json``):
 #: opt-in, not the default, until a longer run shows a gain.
 PEG_HOLE_VIEW = {"hole_camera": {"fov": 0.6, "eye": [0.3, -0.1, 0.1], "target": [0.0, 0.3, 0.08]}}
 

@@ -156,6 +156,9 @@ class FinetuneConfig:
                               replan_interval=replan_interval, privileged=privileged, base=base)
 
 
+DEMO_ROW_KEY = "demo_row"  # set on every sampled batch: True on the rows drawn from the demos
+
+
 class ResidualReplay:
     """Online rows (a TorchRL buffer, oldest evicted first) and demo rows (kept), a fixed ``demo_share``
     of every batch from the demos where there are any."""
@@ -176,7 +179,10 @@ class ResidualReplay:
         if len(self.demos) and self.demo_share:
             n_demo = int(torch.binomial(torch.tensor(float(self.batch_size)), torch.tensor(self.demo_share), generator=self.generator))
         parts = [self.online.sample(self.batch_size - n_demo)] + ([self.demos.sample(n_demo)] if n_demo else [])
-        return torch.cat(parts) if len(parts) > 1 else parts[0]
+        batch = torch.cat(parts) if len(parts) > 1 else parts[0]
+        demo = torch.zeros(batch.shape[0], dtype=torch.bool)
+        demo[batch.shape[0] - n_demo:] = True
+        return batch.set(DEMO_ROW_KEY, demo)  # which rows are the demos' (the losses ignore it; their statistics split by it)
 
     def dumps(self, path: Path) -> None:
         """The rows held (not the whole pre-allocated storage) as memory-mapped tensors, and each writer's cursor."""
@@ -259,6 +265,7 @@ class ResidualLoss(torch.nn.Module):
     def forward(self, batch: TensorDictBase):
         out = self.loss(batch)
         self.stats = {"entropy": float(out.get("entropy").detach())} if "entropy" in out.keys() else {}
+        self.stats.update(self.values(batch))
         if self.loss.fixed_alpha:  # a fixed temperature (learn_std false): nothing to learn, nothing to log
             out = out.exclude("loss_alpha")
         if self.warming:
@@ -272,6 +279,23 @@ class ResidualLoss(torch.nn.Module):
                 out.set("loss_actor", self.q_weight * out.get("loss_actor") / out.get("loss_actor").detach().abs().clamp_min(1e-6))
                 out.set("loss_residual_bc", self.bc_weight * (residual - batch.get(keys.ACTION_KEY)).pow(2).sum(-1).mean())
         return out
+
+    @torch.no_grad()
+    def values(self, batch: TensorDictBase) -> dict[str, float]:
+        """The critics' value (their minimum) of the rows' own actions, averaged over the online rows (``q_online``)
+        and over the demo rows (``q_demo``, where the batch has any): whether the critics tell the expert's success
+        from the policy's rows, which a -1-per-step reward leaves them to learn."""
+        loss, rows = self.loss, batch.select(*self.loss.qvalue_network.in_keys).copy()
+        values = []
+        for params in loss.qvalue_network_params.unbind(0):
+            with params.to_module(loss.qvalue_network):
+                values.append(loss.qvalue_network(rows.copy()).get("state_action_value").squeeze(-1))
+        value = torch.stack(values).min(0).values
+        demo = batch.get(DEMO_ROW_KEY, None)
+        if demo is None:
+            return {"q_online": float(value.mean())}
+        return {"q_online": float(value[~demo].mean()) if (~demo).any() else float("nan"),
+                **({"q_demo": float(value[demo].mean())} if demo.any() else {})}
 
 
 class TargetUpdate(Callback):

@@ -18,7 +18,7 @@ transformers' ``AutoModel`` as ``crl_static_embedding``) goes through the same p
 similarity, 32,000 x 256) is one: ``text_encoder.pretrained=wordllama-l2-256`` converts the weights
 and tokenizer the ``wordllama`` wheel ships into a model directory once (:func:`wordllama_model_dir`).
 A colour readout fitted on the pick tasks' training phrasings carries to 3 of the 4 held-out synonym
-phrasings through it against 1 of 4 through MiniLM (``benchmarks/instruction_embeddings.py``), yet a
+phrasings through it against 1 of 4 through MiniLM (``experiments/instruction_embeddings.py``), yet a
 policy trained on it followed the held-out phrasings less than MiniLM's (35% against 48%,
 ``benchmarks/results/ablation-colorpick-128px-{wordllama,minilm-standardised}.md``): context-free vectors leave
 it keyed on the training phrasings' exact words.
@@ -261,8 +261,8 @@ class PretrainedTextEncoder(nn.Module):
     state and actions), and the projector starts at the LLM's embedding scale (``init_std``). Raw,
     the features carry a large component every token shares: after 6,000 training steps on the colour
     suite the projected tokens were 59x the norm of the LLM's embedding rows and ``L_pooled`` of the
-    different tasks' phrasings had mean cosine 0.97 (``benchmarks/instruction_embeddings.py``:
-    ``benchmarks/results/instruction_embeddings-colorpick-128px-s38.json``),
+    different tasks' phrasings had mean cosine 0.97 (``experiments/instruction_embeddings.py``:
+    ``benchmarks/results/instruction_embeddings-colorpick-128px.json``),
     so the colour word was a rounding error of the compressor's guidance and the policy fell to chance.
 
     Args:
