@@ -164,6 +164,7 @@ def main(argv: list[str] | None = None) -> dict:
                         help="steps of the loop as it runs, log steps included (default: train.log_every, one log step)")
     parser.add_argument("--eval-episodes", type=int, default=2)
     parser.add_argument("--compressor", default="stc_src")
+    parser.add_argument("--no-fused", dest="fused", action="store_false", help="the per-tensor AdamW loop, not the fused kernel")
     parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/train_step.json"))
     args = parser.parse_args(argv)
     if args.steps < 1 or args.demos < 1 or args.eval_episodes < 0 or (args.loop_steps is not None and args.loop_steps < 1):
@@ -186,7 +187,7 @@ def main(argv: list[str] | None = None) -> dict:
                                     action_dim=dataset.data[keys.ACTION_CHUNK_KEY].shape[-1],
                                     proprio_dim=dataset.data[keys.STATE_KEY].shape[-1], proprio=dataset.meta.get("proprio"))
         cfg = TrainConfig(steps=10**6, batch_size=bc.optim.batch_size, lr=bc.optim.lr, random_shift=bc.train.random_shift,
-                          log_every=bc.train.log_every, warmup_steps=bc.train.warmup_steps)
+                          log_every=bc.train.log_every, warmup_steps=bc.train.warmup_steps, fused=args.fused)
         trainer = behaviour_cloning_trainer(policy, dataset, cfg, run_dir=Path(tmp) / "run", task=args.task,
                                             curriculum=None)
         trainer.train_mode()
@@ -249,6 +250,7 @@ def main(argv: list[str] | None = None) -> dict:
     result = {
         "task": args.task, "compressor": args.compressor, "batch_size": bc.optim.batch_size, "image_size": model_cfg["vision"]["image_size"],
         "steps": args.steps, "threads": torch.get_num_threads(), "interop_threads": torch.get_num_interop_threads(),
+        "fused_adamw": trainer.updater.fused,
         "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
         "parts": rows,
         "step_s": step_s, "loop_step_s": loop_s, "loop_steps_per_s": 1 / loop_s,

@@ -49,6 +49,7 @@ optim:
   batch_size: 64
   grad_clip: 1.0
   backbone_lr: null      # the pretrained vision tower's and LLM's rate (LoRA adapters); null: optim.lr
+  fused: true            # fused AdamW where this torch has it (a warning and the per-tensor loop where not)
 
 train:
   steps: null            # null: the task's (crl/envs/tasks.py TaskSpec.train_steps: 6000, StackCube and TwoRobotStackCube 10000)

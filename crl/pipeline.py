@@ -186,6 +186,11 @@ def check_seed_blocks(cfg: DictConfig, specs: Sequence[DemoDatasetSpec]) -> None
                          "(the defaults: 2000000 and 1000000)")
 
 
+def runtime_settings(trainer) -> dict:
+    """What this process ran with that changes speed, not results: torch's threads and the optimizer's kernel."""
+    return {"threads": torch.get_num_threads(), "interop_threads": torch.get_num_interop_threads(), "fused_adamw": trainer.updater.fused}
+
+
 def train_config(cfg: DictConfig) -> TrainConfig:
     """``train.*`` and ``optim.*`` as a :class:`TrainConfig`; ``train.steps: null`` and ``train.replan_interval:
     null`` take the run's (:class:`~crl.run_spec.RunSpec`: the task's, a suite's longest training)."""
@@ -193,7 +198,8 @@ def train_config(cfg: DictConfig) -> TrainConfig:
     run = RunSpec.from_config(cfg)  # train.replan_interval checked against model.chunk_size there
     train["steps"], train["replan_interval"] = run.train_steps, run.replan_interval
     return TrainConfig(**train, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay,
-                       batch_size=cfg.optim.batch_size, grad_clip=cfg.optim.grad_clip, backbone_lr=cfg.optim.get("backbone_lr"))
+                       batch_size=cfg.optim.batch_size, grad_clip=cfg.optim.grad_clip, backbone_lr=cfg.optim.get("backbone_lr"),
+                       fused=cfg.optim.get("fused", True))
 
 
 def curriculum_config(cfg: DictConfig, steps: int | None = None) -> CurriculumConfig:
@@ -470,7 +476,7 @@ def behaviour_cloning(cfg: DictConfig, run_dir: Path, dist: Distributed | None =
         "mean_episode_length": final["mean_episode_length"], "policy_latency_ms": final["policy_latency_ms"],
         "eval_seeds": [final["seeds"][0], final["seeds"][-1]], "num_demos": dataset.meta.get("num_demos", len(dataset.seeds)), "data_source": spec.source,
         "train_frames": dataset.data.shape[0], "steps": trainer.step, "device": str(device), "processes": dist.world_size,
-        "strategy": train_cfg.strategy if dist.enabled else None,
+        "strategy": train_cfg.strategy if dist.enabled else None, "runtime": runtime_settings(trainer),
         "wall_s": {"data": data_done - started, "train": train_done - data_done, "eval": time.perf_counter() - train_done,
                    "total": time.perf_counter() - started},
         "checkpoint": str(trainer.last_checkpoint / "policy"), "config": OmegaConf.to_container(cfg, resolve=True),
@@ -550,7 +556,7 @@ def correct(cfg: DictConfig, run_dir: Path, correct_cfg, train_cfg: TrainConfig,
         "subgoal_rates": final["subgoal_rates"], "mean_episode_length": final["mean_episode_length"],
         "eval_seeds": [final["seeds"][0], final["seeds"][-1]], "rounds": rounds,
         "correction_rows": len(dagger.replay.corrections), "demo_rows": len(dagger.replay.demos),
-        "bytes_per_row": dagger.bytes_per_row,
+        "bytes_per_row": dagger.bytes_per_row, "runtime": runtime_settings(dagger.trainer),
         "wall_s": {"bc": bc_done - started, "correct": correct_done - bc_done, "eval": time.perf_counter() - correct_done,
                    "total": time.perf_counter() - started},
         "checkpoint": str(dagger.trainer.last_checkpoint / "policy"), "config": OmegaConf.to_container(cfg, resolve=True),

@@ -33,6 +33,7 @@ class TrainConfig:
     replan_interval: int | None = None
     precision: str = "fp32"  # or "bf16": autocast for the forward and loss (the 7B config's)
     backbone_lr: float | None = None  # the pretrained vision tower's and LLM's rate (under LoRA); None: lr
+    fused: bool = True  # fused AdamW where available (crl.training.updater.adamw); False: the per-tensor loop
     strategy: str = "ddp"  # under torchrun: ddp (whole policy per rank) or fsdp (sharded; crl.distributed)
     checkpoint_format: str = "full"  # under fsdp: full (gathered to rank 0) or sharded (each rank's shards, DCP)
     ema_decay: float = 0.0  # > 0: evaluate and publish an exponential moving average of the weights; 0: the last iterate

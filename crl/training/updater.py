@@ -3,11 +3,13 @@ gradient clipping and an optional moving average of the weights, as one object w
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 
 from crl.training.config import TrainConfig
 
-__all__ = ["Updater", "paper_schedule", "parameter_groups", "NO_DECAY", "BACKBONES"]
+__all__ = ["Updater", "adamw", "paper_schedule", "parameter_groups", "NO_DECAY", "BACKBONES"]
 
 
 def paper_schedule(optimizer: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
@@ -51,6 +53,20 @@ def parameter_groups(model: torch.nn.Module, *, lr: float, weight_decay: float, 
             for name, params in groups.items() if params]
 
 
+def adamw(groups: list[dict], *, lr: float, weight_decay: float, fused: bool = True) -> tuple[torch.optim.AdamW, bool]:
+    """AdamW over ``groups``, and whether it is the fused one. ``fused``: one kernel over every tensor where this
+    build of torch has it for these parameters (the CPU default's 89 tensors: 4.5 against 24-32 ms a step for the
+    per-tensor loop, 2026-12-25, benchmarks/results/train_step-PickCube.json's optimizer row); sharded (FSDP's
+    DTensor) parameters and a build without it take the loop, the latter with one warning."""
+    params = [p for group in groups for p in group["params"]]
+    if fused and not any(type(p).__name__ == "DTensor" for p in params):
+        try:
+            return torch.optim.AdamW(groups, lr=lr, weight_decay=weight_decay, fused=True), True
+        except (RuntimeError, TypeError, ValueError) as error:  # no fused kernel for these parameters here
+            warnings.warn(f"optim.fused=true: fused AdamW is not available here ({error}); using the per-tensor AdamW", stacklevel=2)
+    return torch.optim.AdamW(groups, lr=lr, weight_decay=weight_decay), False
+
+
 class Updater:
     """Owns the optimizer, its schedule, the clipping and the moving average of ``model``'s weights.
 
@@ -70,7 +86,7 @@ class Updater:
     def __init__(self, model: torch.nn.Module, cfg: TrainConfig):
         self.model, self.cfg = model, cfg
         groups = parameter_groups(model, lr=cfg.lr, weight_decay=cfg.weight_decay, backbone_lr=cfg.backbone_lr)
-        self.optimizer = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.optimizer, self.fused = adamw(groups, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=cfg.fused)
         self.scheduler = paper_schedule(self.optimizer, cfg)
         self.ema = None
         if cfg.ema_decay:
