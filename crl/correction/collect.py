@@ -32,12 +32,13 @@ def correction_env_factory(task: str, policy, env_kwargs: dict | None = None, *,
     kwargs = dict(image_size=policy.config.vision.image_size, cameras=list(policy.config.cameras), **policy_env_kwargs(policy, env_kwargs))
     if instructions is not None:
         kwargs["instruction"] = list(instructions)
-    return partial(_correction_env, task, policy.config.chunk_size if expert else 0, kwargs, seed)
+    return partial(_correction_env, task, kwargs, seed, expert_chunk=policy.config.chunk_size if expert else None)
 
 
-def _correction_env(task: str, chunk_size: int, kwargs: dict, seed: int | None = None) -> TransformedEnv:
-    """``chunk_size`` 0: no expert labels."""
-    env = TransformedEnv(ManiSkillEnv(task, **kwargs), Compose(InitTracker(), *([ExpertLabels(chunk_size)] if chunk_size else [])))
+def _correction_env(task: str, kwargs: dict, seed: int | None = None, *, expert_chunk: int | None) -> TransformedEnv:
+    """``expert_chunk``: the length of the expert's labelled chunks; ``None``: no expert labels."""
+    labels = [ExpertLabels(expert_chunk)] if expert_chunk is not None else []
+    env = TransformedEnv(ManiSkillEnv(task, **kwargs), Compose(InitTracker(), *labels))
     if seed is not None:
         env.set_seed(seed)
     return env
