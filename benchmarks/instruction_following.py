@@ -26,7 +26,7 @@ held-out synonym (``COLOR_SYNONYMS``). Changing one word of a held-out paraphras
 word the policy fails to read (e.g. the colour synonym, against the verb or the noun).
 
 Works for every compressor variant (``none`` and ``no_guidance`` too), unlike the attention maps of
-``benchmarks/attention_named.py``. Writes JSON.
+``experiments/attention_named.py``. Writes JSON.
 """
 
 from __future__ import annotations

@@ -24,14 +24,14 @@ LATENCY_START, LATENCY_END = "<!-- latency:start (python benchmarks/report.py) -
 
 #: (task, method, results file): the canonical figure of each task and method
 ROWS = [
-    ("PickCube", "BC (6,000 steps)", "bc-PickCube-s24.json"),
-    ("PushCube", "BC", "bc-PushCube-full-episodes-s27.json"),
+    ("PickCube", "BC (6,000 steps)", "bc-PickCube-6000.json"),
+    ("PushCube", "BC", "bc-PushCube-full-episodes.json"),
     ("StackCube", "BC (10,000 steps)", "bc-StackCube-10000-seed1.json"),
     ("StackCube", "BC (10,000 steps), the run fine-tuned below", "bc-StackCube-2026-12-25.json"),
     ("StackCube", "+ residual SAC, 16,000 env steps, its first defaults (wall: fine-tuning only)", "finetune-StackCube-2026-12-25.json"),
     ("StackCube", "+ residual SAC, 16,000 env steps, the current defaults (TD3+BC anchor, fixed exploration, 40 expert episodes)",
      "finetune-StackCube-2026-12-25-anchor.json"),
-    ("PegInsertionSide", "BC 128 px + 4 DAgger rounds", "correct-PegInsertionSide-128px-s34.json"),
+    ("PegInsertionSide", "BC 128 px + 4 DAgger rounds", "correct-PegInsertionSide-128px.json"),
     ("TwoRobotStackCube", "BC (800 demos; whole chunks, where the default re-plans every 4 steps)", "bc-TwoRobotStackCube-800demos.json"),
 ]
 

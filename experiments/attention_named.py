@@ -1,6 +1,6 @@
 """Does the compressor look at the cube the instruction names? Attention mass on each cube, per instruction.
 
-    python benchmarks/attention_named.py --checkpoint runs/bc/ColorSuite-stc_src-seed0 [more runs ...]
+    python experiments/attention_named.py --checkpoint runs/bc/ColorSuite-stc_src-seed0 [more runs ...]
         [--scenes 40] [--instructions train|heldout] [--output outputs/benchmarks/attention_named.json]
 
 Scenes are the colour suite's pick tasks at reset (four cubes on the table since the v2 scenes, three

@@ -7,7 +7,7 @@ on the live simulator and, at every step, compares the expert's ``holding`` with
 ``agent.is_grasping`` (contact forces, valid in the live env). Reports the steps where only one of
 them says "held", and for those the cube's offset in the TCP's frame and the gripper's opening.
 
-    python benchmarks/expert_holding.py --env StackCube --policy runs/bc/StackCube-stc_src-seed0 [--episodes 12] [--first-seed 500]
+    python experiments/expert_holding.py --env StackCube --policy runs/bc/StackCube-stc_src-seed0 [--episodes 12] [--first-seed 500]
                                         [--output outputs/benchmarks/expert_holding.json]
 
 Pick tasks (``cube``) and StackCube (``cubeA``, the one carried) are supported.

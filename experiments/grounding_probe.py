@@ -1,8 +1,8 @@
 """Can the policy learn to follow the instruction at all? Behaviour cloning on the colour suite's first frames only.
 
-    python benchmarks/grounding_probe.py [--steps 1500] [--first-steps 1] [--set compressor=none ...]
+    python experiments/grounding_probe.py [--steps 1500] [--first-steps 1] [--set compressor=none ...]
         [--scenes 40] [--measure-every N] [--output outputs/benchmarks/grounding_probe.json]
-    python benchmarks/grounding_probe.py --checkpoint runs/bc/<run> [--set data.num_demos=2400]   # measure a trained policy
+    python experiments/grounding_probe.py --checkpoint runs/bc/<run> [--set data.num_demos=2400]   # measure a trained policy
 
 In a whole demo the instruction matters only until the arm's heading shows which cube it is going to
 (a few frames of ~8), so a policy trained on whole demos can fit most rows while ignoring it (the suite's
@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))  # benchmarks/instruction_following.py
 
 import torch  # noqa: E402
 from hydra import compose, initialize_config_dir  # noqa: E402

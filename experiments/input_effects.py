@@ -1,6 +1,6 @@
 """Which proprio entries does a trained policy read? The trainer's ``state_effects`` on a demo cache's rows.
 
-    python benchmarks/input_effects.py --checkpoint runs/ablation/budget-b9e46f6f/stc_src-k16-w4 [more runs ...]
+    python experiments/input_effects.py --checkpoint runs/ablation/budget-b9e46f6f/stc_src-k16-w4 [more runs ...]
         --cache data/PickRedCube-600demos-128px-s4-dfb4fbc7ae [--steps 16 40] [--rows 48]
         [--output outputs/benchmarks/input_effects.json]
 
@@ -11,7 +11,7 @@ goal_pos, ...), and the mean absolute change of the normalised action chunk is p
 (:func:`crl.training.state_effects`, the measure training logs as ``state_effect.<entry>``). ~0: the
 policy ignores the entry. On the colour suite's pick tasks a seed that grasps the named cube and never
 carries it to the goal reads goal_pos at 0.005, two that carry it at 0.53 and 0.58
-(``benchmarks/results/input_effects-colorpick-128px-mpnet-s43.json``).
+(``benchmarks/results/input_effects-colorpick-128px-mpnet.json``).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Does a held-out paraphrase land near its own task's instructions? ``L_pooled`` of each encoder, side by side.
 
-    python benchmarks/instruction_embeddings.py [--suite ColorSuite] [--checkpoint runs/bc/ColorSuite-stc_src-seed0/policy ...]
+    python experiments/instruction_embeddings.py [--suite ColorSuite] [--checkpoint runs/bc/ColorSuite-stc_src-seed0/policy ...]
         [--output outputs/benchmarks/instruction_embeddings.json]
 
 For every task of the suite, each held-out paraphrase's ``L_pooled`` (the instruction vector the
@@ -17,7 +17,7 @@ actually learnt). This is a property of the embeddings, not a success rate: a po
 ignore a well-placed vector, or act well from a poorly placed one.
 
 Colour readout (the suite's held-out gap is its colour synonyms:
-``benchmarks/results/instruction_following-words-colorpick-128px-s39.json``; :func:`readout_probe`):
+``benchmarks/results/instruction_following-words-colorpick-128px.json``; :func:`readout_probe`):
 for each ``--text-encoder``, a linear colour readout of the standardised, mean-pooled features fitted
 on the pick tasks' training phrasings (and once more with the training-only synonym rewrites added),
 scored on each held-out phrasing and on unseen colour words in a training phrasing.

@@ -9,8 +9,8 @@ hole's centre is in frame (within 0.9 of the half field of view). Occlusion by t
 renders the expert's episodes from the task's base camera and ``hole_camera`` or the last ``--view`` (rows: seeds;
 columns: every 15th step and the last).
 
-    python benchmarks/peg_hole_view.py --frames benchmarks/results/peg-hole-camera-frames-s37.png
-    python benchmarks/peg_hole_view.py --view '{"fov": 0.6, "eye": [0.3, 0.0, 0.1], "target": [0.0, 0.3, 0.08]}' \\
+    python experiments/peg_hole_view.py --frames benchmarks/results/peg-hole-camera-frames.png
+    python experiments/peg_hole_view.py --view '{"fov": 0.6, "eye": [0.3, 0.0, 0.1], "target": [0.0, 0.3, 0.08]}' \\
         --frames /tmp/candidate.png --out /tmp/candidate
 
 Writes JSON and a markdown table (atomically).
@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> dict:
     holes = hole_poses(seeds)
     rows = [{"name": name, "view": view, **opening_pixels(view, holes, args.image_size)} for name, view in views.items()]
     result = {"image_size": args.image_size, "scenes": args.scenes, "first_seed": args.first_seed, "views": rows,
-              "command": "python benchmarks/peg_hole_view.py " + " ".join(sys.argv[1:] if argv is None else argv)}
+              "command": "python experiments/peg_hole_view.py " + " ".join(sys.argv[1:] if argv is None else argv)}
     if args.frames is not None:
         demo_frames(rows[-1]["view"], seeds[: args.frame_seeds], args.image_size, args.frames)
         result["frames"] = str(args.frames)

@@ -1,7 +1,7 @@
 """How exact is recolouring (``curriculum.recolour_share``)? A recoloured frame against the simulator's own.
 
-    python benchmarks/recolour_fidelity.py                       # 8 held-out scenes, at reset and along the expert's episode
-    python benchmarks/recolour_fidelity.py --scenes 20 --steps 0 10 20 30
+    python experiments/recolour_fidelity.py                       # 8 held-out scenes, at reset and along the expert's episode
+    python experiments/recolour_fidelity.py --scenes 20 --steps 0 10 20 30
 
 For each scene (a colour-suite seed) and each step of the scripted expert's episode (the arm at rest,
 reaching, grasping, carrying), one random permutation ``pi`` of the cube colours: the frame recoloured
@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> dict:
               f"gap max {row['max_gap']} mean {row['mean_gap']:.2f}, frame {row['frame_mean_gap']:.3f}, missed {row['missed']}")
     print(f"{summary['frames']} frames: largest gap {summary['max_gap']} of 255, mean {summary['mean_gap']:.2f} on recoloured "
           f"pixels, {summary['frame_mean_gap']:.3f} over the frame; {summary['missed']} changed pixels missed")
-    result = {"command": " ".join(["python", "benchmarks/recolour_fidelity.py", *(argv if argv is not None else sys.argv[1:])]),
+    result = {"command": " ".join(["python", "experiments/recolour_fidelity.py", *(argv if argv is not None else sys.argv[1:])]),
               "task": args.task, "seeds": [args.seed, args.seed + args.scenes - 1], "steps": sorted(set(args.steps)),
               "summary": summary, "rows": [{k: v for k, v in r.items() if k != "images"} for r in rows]}
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -16,14 +16,20 @@ if os.environ.get("PYTEST_XDIST_WORKER"):  # pytest -n 2: one torch thread per w
     torch.set_num_threads(1)
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 
 
-def load_benchmark(name: str):
+def load_benchmark(name: str, folder: Path = BENCHMARKS):
     """``benchmarks/<name>.py`` as a module (the benchmarks are scripts, not a package)."""
-    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    spec = importlib.util.spec_from_file_location(name, folder / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def load_experiment(name: str):
+    """``experiments/<name>.py`` (a one-off research probe, a script like the benchmarks) as a module."""
+    return load_benchmark(name, EXPERIMENTS)
 
 
 SMOKE_DEMOS = dict(task="PickCube", num_demos=4, image_size=64, frame_stride=8)  # = configs/experiment/smoke.yaml (expert demos)

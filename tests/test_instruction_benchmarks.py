@@ -1,25 +1,26 @@
-"""benchmarks/instruction_embeddings.py, attention_named.py and instruction_following.py: their measures on
-known inputs, and the cube positions they read off the simulator."""
+"""experiments/instruction_embeddings.py, attention_named.py, grounding_probe.py, input_effects.py and
+benchmarks/instruction_following.py: their measures on known inputs, and the cube positions they read off the
+simulator."""
 
 import pytest
 import torch
 
-from tests.conftest import load_benchmark
+from tests.conftest import load_benchmark, load_experiment
 
 
 @pytest.fixture(scope="module")
 def embeddings():
-    return load_benchmark("instruction_embeddings")
+    return load_experiment("instruction_embeddings")
 
 
 @pytest.fixture(scope="module")
 def attention():
-    return load_benchmark("attention_named")
+    return load_experiment("attention_named")
 
 
 @pytest.fixture(scope="module")
 def probe():
-    return load_benchmark("grounding_probe")
+    return load_experiment("grounding_probe")
 
 
 @pytest.fixture(scope="module")
@@ -88,13 +89,13 @@ class TestTokenReliance:
 
 class TestInputEffects:
     def test_rows_of_the_step_range_with_the_state_columns(self, smoke_cache):
-        """benchmarks/input_effects.py reads the demo rows of a step range, with each proprio entry's columns, and
+        """experiments/input_effects.py reads the demo rows of a step range, with each proprio entry's columns, and
         measures every entry on them; a range without two rows is refused naming it."""
         from crl import keys
         from crl.modules.factory import load_config_group, policy_from_config
         from crl.training import state_effects
 
-        effects = load_benchmark("input_effects")
+        effects = load_experiment("input_effects")
         torch.manual_seed(0)
         policy = policy_from_config(load_config_group("model", "cpu"), load_config_group("compressor", "stc_src"), action_dim=4,
                                     proprio_dim=20, proprio=["qpos", "is_grasped", "tcp_pose", "goal_pos"]).eval()

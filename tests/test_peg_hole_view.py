@@ -1,16 +1,16 @@
-"""benchmarks/peg_hole_view.py: the hole's apparent size from geometry (checked on holes placed by hand)."""
+"""experiments/peg_hole_view.py: the hole's apparent size from geometry (checked on holes placed by hand)."""
 
 import math
 
 import pytest
 import torch
 
-from tests.conftest import load_benchmark
+from tests.conftest import load_experiment
 
 
 @pytest.fixture(scope="module")
 def benchmark():
-    return load_benchmark("peg_hole_view")
+    return load_experiment("peg_hole_view")
 
 
 def test_a_hole_seen_along_its_axis_spans_its_diameter_and_one_seen_edge_on_nothing(benchmark):

@@ -1,15 +1,15 @@
-"""benchmarks/recolour_fidelity.py: recoloured frames against the simulator's, on the real simulator."""
+"""experiments/recolour_fidelity.py: recoloured frames against the simulator's, on the real simulator."""
 
 import json
 
 import pytest
 
-from tests.conftest import load_benchmark
+from tests.conftest import load_experiment
 
 
 @pytest.fixture(scope="module")
 def benchmark():
-    return load_benchmark("recolour_fidelity")
+    return load_experiment("recolour_fidelity")
 
 
 def test_bad_settings_are_refused_before_any_simulator(benchmark):

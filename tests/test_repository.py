@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # built in two parts, so this file's own text does not match it
 RUNNING_NUMBER = "sess" + r"ions? [0-9]"
 # the record (docs/experiments/) and measured results (benchmarks/results/) keep their history as written
-CHECKED = ["crl", "configs", "scripts", "tests", ":(glob)benchmarks/*.py", "README.md", ":(glob)docs/*.md"]
+CHECKED = ["crl", "configs", "scripts", "tests", ":(glob)benchmarks/*.py", ":(glob)experiments/*", "README.md", ":(glob)docs/*.md"]
 
 
 def git_grep(pattern: str, *pathspecs: str) -> subprocess.CompletedProcess:

@@ -227,7 +227,7 @@ class TestPretrainedTextEncoder:
 
     def test_instruction_tokens_start_at_the_scale_of_the_llms_embeddings(self, tiny_bert):
         # unscaled, a MiniLM policy's instruction tokens were ~59x the other tokens of the sequence
-        # after training, and the policy fell to chance (benchmarks/results/instruction_embeddings-colorpick-128px-s38.json)
+        # after training, and the policy fell to chance (benchmarks/results/instruction_embeddings-colorpick-128px.json)
         model = text_policy(tiny_bert).model
         texts = ["pick up the red cube", "lift the blue block", "move the green cube to the goal"]
         model.fit_instruction_standardisation(texts)
@@ -369,14 +369,14 @@ class TestMPNet:
         assert (config.model_type, config.num_hidden_layers, config.hidden_size) == ("mpnet", 12, 768)
 
     def test_a_colour_readout_carries_to_every_held_out_synonym(self):
-        # the reason to offer it (benchmarks/results/instruction_embeddings-colour-readout-s41.json): fitted on the pick
+        # the reason to offer it (benchmarks/results/instruction_embeddings-colour-readout-minilm-wordllama-mpnet.json): fitted on the pick
         # tasks' training phrasings only, a linear colour readout of its standardised features names the colour of all
         # four held-out synonyms in a training phrasing (MiniLM and WordLlama: 3 of 4, missing azure and emerald respectively)
         from crl.envs.tasks import COLORS
         from crl.modules.vla import CompressorVLA
-        from tests.conftest import load_benchmark
+        from tests.conftest import load_experiment
 
-        probe = load_benchmark("instruction_embeddings").readout_probe
+        probe = load_experiment("instruction_embeddings").readout_probe
         result = probe(CompressorVLA(PolicyConfig(text_encoder={"pretrained": "all-mpnet-base-v2"})),
                        [f"Pick{c.title()}Cube" for c in COLORS])
         assert result["accuracy"]["held-out synonym in a training phrasing"] == 1.0
