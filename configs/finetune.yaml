@@ -33,6 +33,8 @@ finetune:
   demo_episodes: 40       # episodes of the expert acting through the residual env (its action clipped to the bound);
                           # 40 on StackCube: all solved, 1,785 rows, ~7 min here
   demo_share: 0.5         # the share of every batch from those rows, where there are any
+  demo_cache: true        # keep those rows in data.dir/residual_demos/<task>-<n>ep-<hash of the policy and settings>
+                          # and load them in the next run of the same settings (seconds, not minutes)
   hidden: 256
   layers: 2
   critics: 2

@@ -116,6 +116,48 @@ class TestFrozenBasePolicy:
         assert set(ROW_KEYS) <= set(rows.keys(True, True)) and rows.shape[0] == episode.shape[0]
 
 
+    def test_the_demo_cache_is_named_by_what_the_rows_depend_on(self, policy_dir, tmp_path):
+        from crl.finetune.job import demo_cache_dir
+
+        def name(init=policy_dir, replan=4, **overrides):
+            cfg = FinetuneConfig(**{"alpha": 2.0, "demo_episodes": 1, "n_step": 1, **overrides})
+            return demo_cache_dir(tmp_path, "PickCube", init, cfg, replan_interval=replan, env_kwargs={})
+
+        assert name().name.startswith("PickCube-1ep-") and name() == name()
+        other = tmp_path / "other"
+        other.mkdir()
+        weights = bytearray((Path(policy_dir) / "model.safetensors").read_bytes())
+        weights[-1] ^= 1  # one bit of one weight
+        (other / "model.safetensors").write_bytes(bytes(weights))
+        assert len({name(), name(alpha=1.0), name(n_step=3), name(reward="dense"), name(replan=8), name(seed=1), name(init=other)}) == 7
+
+    @pytest.mark.slow  # ~25 s: a rendering scene, the frozen policy and the expert's simulator for one episode
+    def test_the_experts_rows_are_kept_and_reused(self, policy_dir, tmp_path):
+        """``collect_demos`` with a cache writes the expert's rows there; the next run of the same settings loads
+        them without building an env."""
+        from crl.finetune.job import demo_cache_dir
+        from crl.finetune.run import collect_demos
+
+        cfg = FinetuneConfig(alpha=2.0, demo_episodes=1, n_step=1)
+        cache = demo_cache_dir(tmp_path, "PickCube", policy_dir, cfg, replan_interval=4, env_kwargs={})
+        factory = residual_env_factory("PickCube", str(policy_dir), alpha=2.0, replan_interval=4, privileged=[], expert=True)
+        first = ResidualReplay(capacity=500, batch_size=8)
+        summary = collect_demos(factory, first, cfg, None, cache=cache)
+        assert summary["success_rate"] == 1.0 and summary["rows"] == len(first.demos) > 0 and "cached" not in summary
+        rewards = first.demos.storage[: len(first.demos)]["next", keys.REWARD_KEY].flatten()
+        assert rewards[:-1].eq(-1).all() and rewards[-1] == 0  # -1 per step, 0 at the success that ends the episode
+
+        def no_env():
+            raise AssertionError("a cached run built an env")
+
+        again = ResidualReplay(capacity=500, batch_size=8)
+        reloaded = collect_demos(no_env, again, cfg, None, cache=cache)
+        assert reloaded["cached"] == str(cache) and reloaded["rows"] == summary["rows"]
+        stored, loaded = first.demos.storage[: len(first.demos)], again.demos.storage[: len(again.demos)]
+        for key in ROW_KEYS:
+            torch.testing.assert_close(loaded[key], stored[key], rtol=0, atol=0)
+
+
 class TestConfig:
     @pytest.mark.parametrize("bad, message", [
         (dict(algo="ppo2"), "finetune.algo='ppo2'; expected one of"),

@@ -25,7 +25,31 @@ from crl.finetune.run import FinetuneConfig, evaluate_residual, residual_trainer
 from crl.io import save_figure, spawn_pool, write_text_atomic
 from crl.run_spec import RunSpec
 
-__all__ = ["finetune_config", "check_finetune_config", "finetune", "evaluate_finetuned", "load_finetuned", "plot_finetune"]
+__all__ = ["finetune_config", "check_finetune_config", "finetune", "evaluate_finetuned", "load_finetuned", "plot_finetune",
+           "demo_cache_dir"]
+
+DEMO_CACHE = "residual_demos"  # under data.dir: the expert's rows through a residual env, one directory per setting
+
+
+def demo_cache_dir(root: Path, task: str, init: Path, ft: FinetuneConfig, *, replan_interval: int, env_kwargs: dict) -> Path:
+    """Where the expert's rows through the residual env of these settings are kept (:func:`~crl.finetune.run.collect_demos`):
+    ``root/residual_demos/<task>-<episodes>ep-<hash>``, the hash over all they depend on: the frozen policy's weights
+    (its features and base actions are in every row), the residual's bound, re-plan interval, reward, critic state,
+    returns (gamma, n-step), the episodes' seeds and the env's settings."""
+    import hashlib
+
+    from crl.finetune.run import DEMO_SEED_BASE, ROW_KEYS
+
+    weights = hashlib.sha256()
+    for file in sorted(Path(init).glob("*.safetensors")):
+        with open(file, "rb") as handle:
+            for block in iter(lambda: handle.read(1 << 20), b""):
+                weights.update(block)
+    settings = {"task": task, "weights": weights.hexdigest(), "alpha": ft.alpha, "replan_interval": replan_interval, "reward": ft.reward,
+                "critic_state": ft.critic_state, "gamma": ft.gamma, "n_step": ft.n_step, "episodes": ft.demo_episodes,
+                "seeds": [DEMO_SEED_BASE, ft.seed], "env": env_kwargs, "rows": [str(k) for k in ROW_KEYS]}
+    digest = hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:10]
+    return Path(root) / DEMO_CACHE / f"{task}-{ft.demo_episodes}ep-{digest}"
 
 
 def finetune_config(cfg: DictConfig) -> FinetuneConfig:
@@ -184,8 +208,10 @@ def finetune(cfg: DictConfig, run_dir: Path, started: float | None = None) -> di
 
     logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project)
     demo_factory = residual_env_factory(cfg.env.id, str(init), privileged=ft.critic_state, expert=True, **common) if ft.demo_episodes else None
+    demo_cache = demo_cache_dir(Path(hydra.utils.to_absolute_path(cfg.data.dir)), cfg.env.id, init, ft, replan_interval=replan,
+                                env_kwargs=env_kwargs) if ft.demo_episodes and ft.demo_cache else None
     trainer, collection, evaluation = residual_trainer(agent, ft, factory=factory, run_dir=run_dir, task=cfg.env.id, evaluate=validate,
-                                                       logger=logger, demo_factory=demo_factory,
+                                                       logger=logger, demo_factory=demo_factory, demo_cache=demo_cache,
                                                        identity={"init": str(init), "reward": ft.reward, "n_step": ft.n_step,
                                                                  "gamma": ft.gamma})
     demos = None

@@ -78,6 +78,7 @@ class FinetuneConfig:
     capacity: int = 200_000
     demo_episodes: int = 40  # episodes of the expert acting through the residual env (its action projected into the bound)
     demo_share: float = 0.5  # the share of every batch from those rows, where there are any
+    demo_cache: bool = True  # keep those rows under data.dir/residual_demos/ and reuse them (crl.finetune.job.demo_cache_dir)
     hidden: int = 256
     layers: int = 2
     critics: int = 2
@@ -451,10 +452,12 @@ def make_collector(factory, actor, cfg: FinetuneConfig, seed: int):
 
 
 def residual_trainer(agent: ResidualAgent, cfg: FinetuneConfig, *, factory, run_dir, task: str, evaluate=None, logger=None,
-                     demo_factory=None, identity: dict | None = None) -> tuple[Trainer, ResidualCollection, ResidualEvaluation]:
+                     demo_factory=None, demo_cache: Path | None = None,
+                     identity: dict | None = None) -> tuple[Trainer, ResidualCollection, ResidualEvaluation]:
     """The loop that fine-tunes ``agent`` on the residual env ``factory()`` builds (see the module
     docstring). ``evaluate(agent, episodes) -> result`` runs the in-training evaluations;
-    ``demo_factory``: the same env with the expert's labels, for ``cfg.demo_episodes``; ``identity``: what a
+    ``demo_factory``: the same env with the expert's labels, for ``cfg.demo_episodes`` (their rows kept in
+    ``demo_cache`` where given: :func:`collect_demos`); ``identity``: what a
     resume must match besides the task (the run's init, reward, returns)."""
     replay = ResidualReplay(cfg.capacity, cfg.batch_size, demo_share=cfg.demo_share, seed=cfg.seed)
     multistep = MultiStep(gamma=cfg.gamma, n_steps=cfg.n_step) if cfg.n_step > 1 else None
@@ -466,15 +469,36 @@ def residual_trainer(agent: ResidualAgent, cfg: FinetuneConfig, *, factory, run_
     trainer = Trainer(policy, cfg.train_config(), sampler=replay, losses=[loss], collect=collection, callbacks=callbacks,
                       run_dir=run_dir, identity={"task": task, **(identity or {})}, seed=cfg.seed, logger=logger, desc="fine-tuning")
     if cfg.demo_episodes and demo_factory is not None:
-        trainer.demo_source = lambda: collect_demos(demo_factory, replay, cfg, multistep)
+        trainer.demo_source = lambda: collect_demos(demo_factory, replay, cfg, multistep, cache=demo_cache)
     return trainer, collection, evaluation
 
 
-def collect_demos(factory, replay: ResidualReplay, cfg: FinetuneConfig, multistep: MultiStep | None) -> dict:
+def collect_demos(factory, replay: ResidualReplay, cfg: FinetuneConfig, multistep: MultiStep | None, cache: Path | None = None) -> dict:
     """``cfg.demo_episodes`` episodes of :class:`ExpertResidual` through the residual env into
     ``replay.demos`` (one simulator, seeds from :data:`DEMO_SEED_BASE`, disjoint from the final evaluation's
-    1,000,000 up and the validation's 2,000,000 up); returns their success rate."""
+    1,000,000 up and the validation's 2,000,000 up); returns their success rate.
+
+    ``cache``: a directory named by everything the rows depend on (:func:`crl.finetune.job.demo_cache_dir`): its
+    rows are loaded where it exists (``"cached": true`` in the summary), and written there, atomically, where not."""
+    from tensordict import TensorDict
+
+    from crl.io import staged_directory
+
     started = time.perf_counter()
+    if cache is not None and (Path(cache) / "rows").is_dir():
+        replay.demos.extend(TensorDict.load_memmap(Path(cache) / "rows").clone())
+        summary = json.loads((Path(cache) / "summary.json").read_text())
+        return {**summary, "rows": len(replay.demos), "cached": str(cache), "collect_wall_s": summary["wall_s"],
+                "wall_s": time.perf_counter() - started}
+    summary = _expert_episodes(factory, replay, cfg, multistep, started)
+    if cache is not None:
+        with staged_directory(cache) as staging:
+            replay.demos.storage[: len(replay.demos)].memmap(staging / "rows")
+            (staging / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _expert_episodes(factory, replay: ResidualReplay, cfg: FinetuneConfig, multistep: MultiStep | None, started: float) -> dict:
     env = factory()
     spec = env.base_env.full_action_spec[keys.ACTION_KEY]
     actor = ExpertResidual(cfg.alpha, spec.space.low, spec.space.high)
