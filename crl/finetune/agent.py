@@ -62,8 +62,9 @@ class ResidualConfig:
     # because checkpoints written before the setting existed learnt it (finetune.learn_std sets it for new runs)
     gamma: float = 0.97
     entropy_init: float = 0.05  # SAC's temperature at the start (learnt towards -action_dim entropy); with learn_std
-    # false it stays there: a fixed scale of init_std < e^-1.42 ~ 0.24 has less entropy than that target, so a learnt
-    # temperature grows without bound (0.001 -> 0.037 in 12,000 updates: docs/experiments/2026-12-25-residual-finetune.md)
+    # false it stays there: a fixed scale of 0.05 has ~-1.6 entropy per dimension (log 0.05 + 1.42, less after the Tanh),
+    # below that target's -1, so a learnt temperature grows without bound (0.001 -> 0.037 in 12,000 updates on StackCube:
+    # docs/experiments/2026-12-25-residual-finetune.md)
     replan_interval: int | None = None  # the base policy's re-plan interval (the env's dynamics for the residual)
     privileged: list[str] = field(default_factory=list)  # the simulator entries the critic reads
     base: str = ""  # provenance: where the frozen policy came from (a copy is saved beside the weights)
