@@ -197,12 +197,12 @@ class TestResidualLoss:
                             ("next", keys.TERMINATED_KEY): torch.zeros(B, 1, dtype=torch.bool)}, [B])
         loss = ResidualLoss(agent.loss, actor_params=agent.actor.module[0], bc_weight=0.5, q_weight=2.0)
         assert set(k for k in loss(batch).keys() if k.startswith("loss_")) == {"loss_qvalue"}
-        assert set(loss.stats) == {"entropy", "q_online"}  # no demo_row mask: every row counts as online
+        assert set(loss.stats) == {"entropy"} and set(loss.values(batch)) == {"q_online"}  # no demo_row mask: all online
         batch.set(DEMO_ROW_KEY, torch.arange(B) >= B - 2)
         loss.warming = False
         out = loss(batch)
         assert set(k for k in out.keys() if k.startswith("loss_")) == {"loss_actor", "loss_qvalue", "loss_alpha", "loss_residual_bc"}
-        assert {"q_online", "q_demo", "residual_abs", "residual_scale"} <= set(loss.stats)
+        assert {"residual_abs", "residual_scale"} <= set(loss.stats) and set(loss.values(loss.last_batch)) == {"q_online", "q_demo"}
         assert float(out["loss_actor"].abs()) == pytest.approx(2.0)
         assert float(out["loss_residual_bc"]) == pytest.approx(0.5 * float(batch[keys.ACTION_KEY].pow(2).sum(-1).mean()))
         sum(v for k, v in out.items() if k.startswith("loss_")).backward()
@@ -326,6 +326,7 @@ class TestOnTheLoop:
             collection.shutdown()
         # the defaults: TD3+BC's anchor, and a fixed scale with a fixed temperature (no loss_alpha)
         assert {"loss_actor", "loss_qvalue", "loss_residual_bc"} <= set(trainer.history[-1]) and "loss_alpha" not in trainer.history[-1]
+        assert {"q_online", "residual_abs", "residual_scale"} <= set(trainer.history[-1])  # the critics' value of the rows, logged
         assert any(not torch.equal(v, actor_before[k]) for k, v in agent.actor.state_dict().items())
         assert collection.env_steps == 60 and len(collection.replay.online) == 60
         assert [row["env_steps"] for row in trainer.history if "env_steps" in row] == [20, 40, 60]  # the rows after each collection

@@ -262,11 +262,12 @@ class ResidualLoss(torch.nn.Module):
         self.bc_weight, self.q_weight = bc_weight, q_weight
         self.stats: dict[str, float] = {}  # the last batch's entropy, mean |residual| and scale: TargetUpdate logs them
         self._actor_params = [actor_params]  # a list: the module is the agent's, registered there, not here
+        self.last_batch: TensorDictBase | None = None
 
     def forward(self, batch: TensorDictBase):
         out = self.loss(batch)
         self.stats = {"entropy": float(out.get("entropy").detach())} if "entropy" in out.keys() else {}
-        self.stats.update(self.values(batch))
+        self.last_batch = batch  # the critics' values of it are computed when a row is logged (TargetUpdate)
         if self.loss.fixed_alpha:  # a fixed temperature (learn_std false): nothing to learn, nothing to log
             out = out.exclude("loss_alpha")
         if self.warming:
@@ -301,7 +302,7 @@ class ResidualLoss(torch.nn.Module):
 
 class TargetUpdate(Callback):
     """After every update: the target critics' soft update, the end of the critic warm-up, and the
-    SAC entries (temperature, entropy) in the next log row."""
+    SAC entries (temperature, entropy, the critics' values of the last batch) in the next log row."""
 
     def __init__(self, loss: ResidualLoss, tau: float, critic_warmup: int):
         self.loss, self.critic_warmup = loss, critic_warmup
@@ -313,6 +314,8 @@ class TargetUpdate(Callback):
         if trainer.logs_now:
             trainer.row["entropy_coef"] = float(self.loss.loss.log_alpha.detach().exp())
             trainer.row.update(self.loss.stats)
+            if self.loss.last_batch is not None:
+                trainer.row.update(self.loss.values(self.loss.last_batch))
 
     def on_resume(self, trainer: Trainer) -> None:
         self.loss.warming = trainer.step < self.critic_warmup
