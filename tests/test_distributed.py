@@ -17,6 +17,7 @@ from crl.distributed import Distributed, resolve_device
 from crl.modules.factory import load_config_group, policy_from_config
 from crl.modules.vla import CompressorVLA
 from crl.training import parameter_groups
+from crl.training.loop import checkpoint_fingerprint
 from tests.training.test_loop import make_trainer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -166,7 +167,6 @@ class TestDataParallel:
         assert job.returncode != 0  # torchrun tears the job down
         saved = torch.load(run / "last" / "trainer.pt", weights_only=True)["step"]
         assert 5 <= saved < 400
-        from crl.training.loop import checkpoint_fingerprint
 
         fingerprint = checkpoint_fingerprint(run / "last")  # the weights and AdamW moments the restart must load
         again = torchrun(2, *args, f"train.steps={saved + 5}")
@@ -195,9 +195,10 @@ class TestFullySharded:
         state = torch.load(run / "last" / "trainer.pt", weights_only=True)
         assert state["optimizer_format"] == "names" and any("action_head" in name for name in state["optimizer"]["state"])
 
+        fingerprint = checkpoint_fingerprint(run / "last")  # the full weights and AdamW moments the restart must gather back
         again = torchrun(2, *args, "train.steps=15")
         assert again.returncode == 0, again.stderr[-3000:]
-        assert "at step 10" in again.stdout and json.loads((run / "results.json").read_text())["steps"] == 15
+        assert f"at step 10 ({fingerprint})" in again.stdout and json.loads((run / "results.json").read_text())["steps"] == 15
 
         unsharded = torchrun(2, *[a for a in args if a != "train.strategy=fsdp"], "train.steps=20")
         assert unsharded.returncode != 0 and "was written under train.strategy=fsdp and this run does not shard" in unsharded.stderr
@@ -221,13 +222,15 @@ class TestFullySharded:
         assert any(not torch.equal(trained[k], v) for k, v in initial.state_dict().items())
         assert json.loads((run / "results.json").read_text())["steps"] == 10  # rank 0 evaluated the assembled policy
 
+        fingerprint = checkpoint_fingerprint(run / "last")  # the shards' sums, read whole from the DCP files
         again = torchrun(2, *args, "train.steps=15")
         assert again.returncode == 0, again.stderr[-3000:]
-        assert "at step 10" in again.stdout and json.loads((run / "results.json").read_text())["steps"] == 15
+        assert f"at step 10 ({fingerprint})" in again.stdout and json.loads((run / "results.json").read_text())["steps"] == 15
         # another number of processes resumes the same shards (DCP reshards them): 3 ranks read 2 ranks' files
+        fingerprint = checkpoint_fingerprint(run / "last")
         wider = torchrun(3, *[a for a in args if a != "optim.batch_size=8"], "optim.batch_size=9", "train.steps=20")  # 3 shares of 3
         assert wider.returncode == 0, wider.stderr[-3000:]
-        assert "at step 15" in wider.stdout and json.loads((run / "results.json").read_text())["steps"] == 20
+        assert f"at step 15 ({fingerprint})" in wider.stdout and json.loads((run / "results.json").read_text())["steps"] == 20
         assert len(list((policy / "model.dcp").glob("*.distcp"))) == 3
         full = torchrun(2, *[a for a in args if a != "train.checkpoint_format=sharded"], "train.steps=20")
         assert full.returncode != 0 and "as shards (train.checkpoint_format=sharded) and this run shards the policy and writes full" in full.stderr

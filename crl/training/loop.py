@@ -64,15 +64,33 @@ def resume_fingerprint(model: torch.nn.Module, optimizer: torch.optim.Optimizer)
 
 
 def checkpoint_fingerprint(last: Path) -> str:
-    """:func:`resume_fingerprint` of a one-process or ddp checkpoint directory (``last/``), from its files."""
+    """:func:`resume_fingerprint` of a checkpoint directory (``last/``), from its files: one process, ddp, fsdp's
+    full checkpoints and its sharded ones (DCP directories, read whole in this process)."""
     from safetensors.torch import load_file
 
-    from crl.checkpoint import TRAINER_STATE, load_trainer_state
+    from crl.checkpoint import SHARDED_OPTIMIZER_DIR, TRAINER_STATE, load_trainer_state
 
-    state = load_trainer_state(Path(last) / TRAINER_STATE)
+    last = Path(last)
+    state = load_trainer_state(last / TRAINER_STATE)
+    if state.get("optimizer_format") == "sharded":
+        from crl.modules.vla import SHARDED_WEIGHTS_DIR
+
+        weights, optimizer_state = _read_dcp(last / "policy" / SHARDED_WEIGHTS_DIR), _read_dcp(last / SHARDED_OPTIMIZER_DIR)
+        return _fingerprint(weights.values(), optimizer_state)
     # the iterate training resumes from: trainer.pt's where policy/ publishes a moving average
-    weights = state["iterate"] if "iterate" in state else load_file(str(Path(last) / "policy" / "model.safetensors"))
+    weights = state["iterate"] if "iterate" in state else load_file(str(last / "policy" / "model.safetensors"))
     return _fingerprint(weights.values(), state["optimizer"])
+
+
+def _read_dcp(directory: Path) -> dict:
+    """A DCP checkpoint directory as one state dict in this process (no process group): torch's own conversion."""
+    import tempfile
+
+    from torch.distributed.checkpoint.format_utils import dcp_to_torch_save
+
+    with tempfile.TemporaryDirectory(prefix="crl-dcp-") as tmp:
+        dcp_to_torch_save(str(directory), str(Path(tmp) / "state.pt"))
+        return torch.load(Path(tmp) / "state.pt", weights_only=True)
 
 
 class Callback:
@@ -247,8 +265,13 @@ class Trainer:
         self.generator.set_state(state["rng"]["sampler"])
         for callback in self.callbacks:
             callback.on_resume(self)
-        fingerprint = "" if self.fsdp else f" ({resume_fingerprint(self.policy.model, self.optimizer)})"  # a shard's sums are not the run's
-        print(f"[crl.train] resumed {self.last_checkpoint} at step {self.step}{fingerprint}", flush=True)
+        if self.fsdp:  # a shard's sums are not the run's: the full state, gathered to rank 0 (a collective)
+            weights, optimizer_state = full_state_dicts(self.policy.model, self.optimizer)
+            fingerprint = _fingerprint(weights.values(), optimizer_state) if self.dist.is_main else ""
+        else:
+            fingerprint = resume_fingerprint(self.policy.model, self.optimizer)
+        if self.dist.is_main:
+            print(f"[crl.train] resumed {self.last_checkpoint} at step {self.step} ({fingerprint})", flush=True)
         return True
 
     def evaluation_policy(self) -> CompressorVLAPolicy | None:
