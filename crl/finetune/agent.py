@@ -159,13 +159,14 @@ class ResidualAgent(nn.Module):
         as ``base/``, so the directory loads alone (:func:`crl.finetune.load_finetuned`)."""
         from safetensors.torch import save_file
 
-        source = Path(base if base is not None else self.config.base)
+        source = base if base is not None else self.config.base
+        source = Path(source) if source else None  # "" (no frozen policy named) is not the working directory
         with staged_directory(directory) as staging:
             (staging / CONFIG_FILE).write_text(json.dumps(asdict(self.config), indent=2))
             weights = state_dict if state_dict is not None else self.state_dict()
             # clones: the loss's parameter views share storage with the actor's, which safetensors refuses
             save_file({k: v.detach().clone().contiguous() for k, v in weights.items()}, str(staging / WEIGHTS_FILE))
-            if source.is_dir():
+            if source is not None and source.is_dir():
                 shutil.copytree(source, staging / BASE_DIR)
         return Path(directory)
 
