@@ -33,15 +33,10 @@ from crl import keys  # noqa: E402
 from crl.io import write_text_atomic  # noqa: E402
 
 
-def critic_values(agent, rows) -> torch.Tensor:
-    """``min_i Q_i(s, a)`` of ``rows`` (the loss's own target-free critics), one value per row."""
-    loss = agent.loss
-    inputs = rows.select(*loss.qvalue_network.in_keys)
-    values = []
-    for params in loss.qvalue_network_params.unbind(0):
-        with params.to_module(loss.qvalue_network):
-            values.append(loss.qvalue_network(inputs.copy()).get("state_action_value").squeeze(-1))
-    return torch.stack(values).min(0).values
+def values(agent, rows) -> torch.Tensor:
+    from crl.finetune.agent import critic_values
+
+    return critic_values(agent.loss, rows)
 
 
 def with_action(rows, action: torch.Tensor):
@@ -52,15 +47,15 @@ def describe(agent, rows, *, perturb: float, generator: torch.Generator) -> dict
     action = rows.get(keys.ACTION_KEY)
     terminal = rows.get(("next", keys.TERMINATED_KEY)).reshape(-1)
     with torch.no_grad():
-        own = critic_values(agent, rows)
-        zero = critic_values(agent, with_action(rows, torch.zeros_like(action)))
+        own = values(agent, rows)
+        zero = values(agent, with_action(rows, torch.zeros_like(action)))
         noise = torch.randn(action.shape, generator=generator) * perturb
-        moved = critic_values(agent, with_action(rows, (action + noise).clamp(-1, 1)))
+        moved = values(agent, with_action(rows, (action + noise).clamp(-1, 1)))
         params = agent.actor.module[0](rows.select(*agent.actor.module[0].in_keys).copy())
         mean = params.get("loc").tanh()
-        actor = critic_values(agent, with_action(rows, mean))
+        actor = values(agent, with_action(rows, mean))
     grad_action = action.clone().requires_grad_(True)
-    critic_values(agent, with_action(rows, grad_action)).sum().backward()
+    values(agent, with_action(rows, grad_action)).sum().backward()
     return {
         "rows": int(rows.shape[0]), "success_rows": int(terminal.sum()),
         "q": float(own.mean()), "q_success_rows": float(own[terminal].mean()) if terminal.any() else None,
@@ -80,7 +75,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", type=Path, required=True, help="a scripts/finetune.py run directory (its last/ is read)")
     parser.add_argument("--perturb", type=float, default=0.5, help="std of the Gaussian added to each row's residual")
-    parser.add_argument("--max-rows", type=int, default=20_000, help="rows of each buffer read (the newest; 0: all)")
+    parser.add_argument("--max-rows", type=int, default=20_000, help="rows of each buffer read (the last stored; 0: all)")
     parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/residual_critic.json"))
     args = parser.parse_args(argv)
     last = args.run / "last"

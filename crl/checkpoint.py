@@ -187,6 +187,15 @@ class Checkpointer:
             raise ValueError(f"{self.last} holds an optimizer with {saved_groups} parameter group(s); this run has {groups} "
                              "(no weight decay on biases, norms, queries and FiLM; optim.backbone_lr): resume it with the crl "
                              "version that wrote it, or start another checkpoint_dir from its policy")
+        if state.get("optimizer") is not None:  # the tensors of each group: a model that trains other parameters
+            saved_sizes = [len(g["params"]) for g in state["optimizer"]["param_groups"]]
+            sizes = [len(g["params"]) for g in optimizer.param_groups]
+            if saved_sizes != sizes:
+                names = [g.get("name", str(i)) for i, g in enumerate(optimizer.param_groups)]
+                raise ValueError(f"{self.last} holds an optimizer of {saved_sizes} tensors in its groups {names}; this run trains "
+                                 f"{sizes}: the model's trainable parameters differ (e.g. a residual run written before commit "
+                                 "d1c97ad with finetune.learn_std=false learnt its temperature, which is fixed since): resume it "
+                                 "with the crl version that wrote it, or start another checkpoint_dir from its policy")
         if ema is not None:  # policy/ holds the average; trainer.pt the iterate that training resumes from
             ema.module.load_state_dict(loaded.state_dict())
             ema.n_averaged.copy_(state["ema_updates"])

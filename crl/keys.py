@@ -41,6 +41,8 @@ EXPERT_IS_PAD_KEY = ("expert", "action_is_pad")
 EXPERT_ACTED_KEY = ("expert", "acted")
 #: bool ``[chunk, 1]``: the same for every step of the chunk being executed (what a chunked actor slices).
 EXPERT_ACTED_CHUNK_KEY = ("expert", "acted_chunk")
+#: bool ``[1]`` on a sampled replay batch: the row was drawn from the demos, not the online rows (statistics split by it).
+DEMO_ROW_KEY = "demo_row"
 REWARD_KEY = "reward"
 DONE_KEY = "done"
 TERMINATED_KEY = "terminated"
@@ -54,6 +56,7 @@ __all__ = [
     "VISUAL_TOKENS_KEY",
     "ACTION_IS_PAD_KEY",
     "ACTION_KEY",
+    "DEMO_ROW_KEY",
     "DONE_KEY",
     "EPISODE_SEED_KEY",
     "EXPERT_ACTED_CHUNK_KEY",

@@ -33,7 +33,7 @@ from crl.loggers import make_logger
 from crl.modules import CompressorVLAPolicy
 from crl.modules.factory import policy_from_config
 from crl.run_spec import RunSpec
-from crl.training import CurriculumConfig, TrainConfig, behaviour_cloning_trainer, plot_history, write_history_csv
+from crl.training import CurriculumConfig, TrainConfig, Trainer, behaviour_cloning_trainer, plot_history, write_history_csv
 
 __all__ = ["check_config", "check_correct_config", "check_run_directory", "CheckRunDirectory", "train_config", "curriculum_config", "demo_spec", "demo_specs", "suite_tasks", "eval_instruction_sets", "load_demos", "eval_env_kwargs", "final_evaluation",
            "instruction_set_results", "print_results", "behaviour_cloning", "correct", "resolve_policy_dir"]
@@ -186,7 +186,7 @@ def check_seed_blocks(cfg: DictConfig, specs: Sequence[DemoDatasetSpec]) -> None
                          "(the defaults: 2000000 and 1000000)")
 
 
-def runtime_settings(trainer) -> dict:
+def runtime_settings(trainer: Trainer) -> dict:
     """What this process ran with that changes speed, not results: torch's threads and the optimizer's kernel."""
     return {"threads": torch.get_num_threads(), "interop_threads": torch.get_num_interop_threads(), "fused_adamw": trainer.updater.fused}
 

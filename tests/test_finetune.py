@@ -4,6 +4,7 @@ its resume after a kill."""
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -21,7 +22,7 @@ from crl.envs import get_task, make_env
 from crl.finetune import FinetuneConfig, ResidualAgent, ResidualConfig, ResidualPolicy, residual_env, residual_trainer
 from crl.finetune.agent import BASE_ACTION_KEY, OBSERVATION_KEY, PRIVILEGED_KEY
 from crl.finetune.env import residual_env_factory, residual_sizes
-from crl.finetune.run import DEMO_ROW_KEY, ROW_KEYS, ExpertResidual, ResidualReplay, transitions
+from crl.finetune.run import ROW_KEYS, ExpertResidual, ResidualReplay, transitions
 from crl.modules import make_closed_loop_actor
 from crl.modules.factory import load_config_group, policy_from_config
 from crl.modules.policy import with_init_tracker
@@ -119,17 +120,22 @@ class TestFrozenBasePolicy:
     def test_the_demo_cache_is_named_by_what_the_rows_depend_on(self, policy_dir, tmp_path):
         from crl.finetune.job import demo_cache_dir
 
-        def name(init=policy_dir, replan=4, **overrides):
+        def name(init=policy_dir, replan=4, critic_state=("cube",), **overrides):
             cfg = FinetuneConfig(**{"alpha": 2.0, "demo_episodes": 1, "n_step": 1, **overrides})
-            return demo_cache_dir(tmp_path, "PickCube", init, cfg, replan_interval=replan, env_kwargs={})
+            return demo_cache_dir(tmp_path, "PickCube", init, cfg, replan_interval=replan, env_kwargs={}, critic_state=list(critic_state))
 
         assert name().name.startswith("PickCube-1ep-") and name() == name()
-        other = tmp_path / "other"
-        other.mkdir()
-        weights = bytearray((Path(policy_dir) / "model.safetensors").read_bytes())
+        other, another = tmp_path / "other", tmp_path / "another"
+        shutil.copytree(policy_dir, other)
+        weights = bytearray((other / "model.safetensors").read_bytes())
         weights[-1] ^= 1  # one bit of one weight
         (other / "model.safetensors").write_bytes(bytes(weights))
-        assert len({name(), name(alpha=1.0), name(n_step=3), name(reward="dense"), name(replan=8), name(seed=1), name(init=other)}) == 7
+        shutil.copytree(policy_dir, another)
+        config = json.loads((another / "config.json").read_text())
+        (another / "config.json").write_text(json.dumps({**config, "_note": "another config, the same weights"}))
+        assert name(init=shutil.copytree(policy_dir, tmp_path / "copy")) == name()  # a copy of the policy: the same rows
+        assert len({name(), name(alpha=1.0), name(n_step=3), name(reward="dense"), name(replan=8), name(seed=1), name(init=other),
+                    name(init=another), name(critic_state=())}) == 9
 
     @pytest.mark.slow  # ~25 s: a rendering scene, the frozen policy and the expert's simulator for one episode
     def test_the_experts_rows_are_kept_and_reused(self, policy_dir, tmp_path):
@@ -139,11 +145,11 @@ class TestFrozenBasePolicy:
         from crl.finetune.run import collect_demos
 
         cfg = FinetuneConfig(alpha=2.0, demo_episodes=1, n_step=1)
-        cache = demo_cache_dir(tmp_path, "PickCube", policy_dir, cfg, replan_interval=4, env_kwargs={})
+        cache = demo_cache_dir(tmp_path, "PickCube", policy_dir, cfg, replan_interval=4, env_kwargs={}, critic_state=[])
         factory = residual_env_factory("PickCube", str(policy_dir), alpha=2.0, replan_interval=4, privileged=[], expert=True)
         first = ResidualReplay(capacity=500, batch_size=8)
         summary = collect_demos(factory, first, cfg, None, cache=cache)
-        assert summary["success_rate"] == 1.0 and summary["rows"] == len(first.demos) > 0 and "cached" not in summary
+        assert summary["success_rate"] == 1.0 and summary["rows"] == len(first.demos) > 0 and summary["cached"] is None
         rewards = first.demos.storage[: len(first.demos)]["next", keys.REWARD_KEY].flatten()
         assert rewards[:-1].eq(-1).all() and rewards[-1] == 0  # -1 per step, 0 at the success that ends the episode
 
@@ -198,7 +204,7 @@ class TestResidualLoss:
         loss = ResidualLoss(agent.loss, actor_params=agent.actor.module[0], bc_weight=0.5, q_weight=2.0)
         assert set(k for k in loss(batch).keys() if k.startswith("loss_")) == {"loss_qvalue"}
         assert set(loss.stats) == {"entropy"} and set(loss.values(batch)) == {"q_online"}  # no demo_row mask: all online
-        batch.set(DEMO_ROW_KEY, torch.arange(B) >= B - 2)
+        batch.set(keys.DEMO_ROW_KEY, torch.arange(B) >= B - 2)
         loss.warming = False
         out = loss(batch)
         assert set(k for k in out.keys() if k.startswith("loss_")) == {"loss_actor", "loss_qvalue", "loss_alpha", "loss_residual_bc"}
@@ -233,6 +239,38 @@ class TestResidualLoss:
         learning.warming = False
         assert "loss_alpha" in learning(batch).keys()
 
+
+    def test_a_learnt_temperatures_checkpoint_is_refused_clearly_by_a_fixed_one(self, tmp_path):
+        """A learn_std=false run written while its temperature was learnt (log_alpha trained), resumed now that it is
+        fixed: the same config, one tensor fewer in the optimizer, refused before torch's own size error."""
+        from crl.finetune.run import ResidualLoss
+        from crl.training import TrainConfig, Trainer
+
+        B = 16
+        rows = TensorDict({OBSERVATION_KEY: torch.randn(B, 6), keys.ACTION_KEY: torch.rand(B, 2) * 2 - 1,
+                           ("next", *OBSERVATION_KEY): torch.randn(B, 6), ("next", keys.REWARD_KEY): -torch.ones(B, 1),
+                           ("next", keys.DONE_KEY): torch.zeros(B, 1, dtype=torch.bool),
+                           ("next", keys.TERMINATED_KEY): torch.zeros(B, 1, dtype=torch.bool)}, [B])
+
+        def trainer(learnt_temperature: bool) -> Trainer:
+            torch.manual_seed(0)
+            agent = ResidualAgent(ResidualConfig(observation_dim=6, action_dim=2, hidden=16, learn_std=False))
+            if learnt_temperature:  # what a learn_std=false agent was before commit d1c97ad: log_alpha a parameter
+                log_alpha = agent.loss._buffers.pop("log_alpha")
+                agent.loss.log_alpha = torch.nn.Parameter(log_alpha.clone())
+            replay = ResidualReplay(capacity=B, batch_size=8)
+            replay.online.extend(rows)
+            loss = ResidualLoss(agent.loss, actor_params=agent.actor.module[0])
+            loss.warming = False
+            cfg = TrainConfig(steps=2, batch_size=8, warmup_steps=0, log_every=1, eval_every=100, eval_episodes=0, checkpoint_every=100)
+            return Trainer(ResidualPolicy(agent), cfg, sampler=replay, losses=[loss], run_dir=tmp_path, identity={"task": "PickCube"})
+
+        first = trainer(True)
+        first.run()
+        first.save_checkpoint()
+        with pytest.raises(ValueError, match=r"tensors in its groups \['decay', 'no_decay'\]; this run trains .*learn_std=false"):
+            trainer(False).maybe_resume()
+        assert trainer(True).maybe_resume()  # the same settings resume
 
     @pytest.mark.slow  # ~40 s alone: 400 SAC updates (TorchRL's SACLoss costs ~0.1 s a call here)
     def test_the_anchor_keeps_the_residual_where_the_rows_are(self):
@@ -272,7 +310,7 @@ class TestReplay:
         batch = replay.sample()
         share = float((batch["x"] == 2.0).float().mean())
         assert 0.35 < share < 0.65
-        assert torch.equal(batch[DEMO_ROW_KEY], batch["x"].squeeze(-1) == 2.0)  # the mask the critics' statistics split by
+        assert torch.equal(batch[keys.DEMO_ROW_KEY], batch["x"].squeeze(-1) == 2.0)  # the mask the critics' statistics split by
         replay.dumps(tmp_path)
         again = ResidualReplay(capacity=50, batch_size=8)
         again.loads(tmp_path)

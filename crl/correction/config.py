@@ -10,31 +10,17 @@ from crl.training import TrainConfig
 
 
 REPLAY_MODES = ("images", "tokens")
-
-
 LABELS = ("expert", "self")  # the targets of collected rows: the expert's chunk (DAgger), or the policy's own (self-imitation)
-
-
 COLLECTOR_BACKENDS = ("local", "distributed")
-
-
 LAUNCHERS = ("mp", "submitit")
-
-
 WORKER_SEED_STRIDE = 100_000  # a distributed collector's worker i collects from seeds seed + i x this
-
-
 DISTRIBUTED_UNDER_TORCHRUN = (
     "correct.collector=distributed: TorchRL's DistributedCollector makes its own torch.distributed group (this process and its "
     "collector workers), which cannot coexist with torchrun's training group in the same process; run correct.py as one "
     "process (the workers collect elsewhere), or correct.collector=local under torchrun (each rank collects its own share)")
-
-
 DISTRIBUTED_ONE_INSTRUCTION = (
     "correct.collector=distributed sends the workers' rows as tensors, without their instruction (the buffer takes the "
     "task's one instruction); {task} is collected under the phrasings {instructions}: use correct.collector=local")
-
-
 FSDP_REFUSED = ("train.strategy=fsdp: the correction rounds evaluate and checkpoint on rank 0 alone, which a sharded policy "
                 "cannot do; run them with train.strategy=ddp (the BC stage can be sharded: scripts/bc.py, then init=)")
 

@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictModuleBase
 from torch import nn
 from torchrl.data import Bounded
@@ -32,7 +33,7 @@ from torchrl.objectives import SACLoss, ValueEstimators
 
 from crl.io import staged_directory
 
-__all__ = ["ResidualConfig", "ResidualAgent", "ResidualPolicy", "mlp", "OBSERVATION_KEY", "PRIVILEGED_KEY", "BASE_ACTION_KEY",
+__all__ = ["ResidualConfig", "ResidualAgent", "ResidualPolicy", "critic_values", "mlp", "OBSERVATION_KEY", "PRIVILEGED_KEY", "BASE_ACTION_KEY",
            "CONFIG_FILE", "WEIGHTS_FILE", "BASE_DIR"]
 
 OBSERVATION_KEY = ("residual", "observation")  # what the actor reads (and the critic beside the privileged state)
@@ -118,6 +119,16 @@ class FixedScale(nn.Module):
 
     def forward(self, loc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return loc, torch.full_like(loc, self.std)
+
+
+def critic_values(loss: SACLoss, rows: TensorDictBase) -> torch.Tensor:
+    """``min_i Q_i(s, a)`` of each of ``rows`` (their own action) by ``loss``'s critics (not the target ones)."""
+    inputs = rows.select(*loss.qvalue_network.in_keys)
+    values = []
+    for params in loss.qvalue_network_params.unbind(0):
+        with params.to_module(loss.qvalue_network):
+            values.append(loss.qvalue_network(inputs.copy()).get("state_action_value").squeeze(-1))
+    return torch.stack(values).min(0).values
 
 
 class ResidualAgent(nn.Module):

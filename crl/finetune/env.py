@@ -263,14 +263,17 @@ def residual_env_factory(task: str, policy, *, alpha: float, replan_interval: in
     if reward == "dense":
         kwargs["reward_mode"] = "normalized_dense"
     transform = dict(alpha=alpha, replan_interval=replan_interval, reward=reward, keep_frames=keep_frames)
-    return partial(_residual_env, task, policy, kwargs, transform, privileged, seed, loaded.config.chunk_size if expert else 0)
+    return partial(_residual_env, task, policy, kwargs, transform, privileged, seed,
+                   expert_chunk=loaded.config.chunk_size if expert else None)
 
 
-def _residual_env(task: str, policy, kwargs: dict, transform: dict, privileged, seed: int | None, expert_chunk: int = 0) -> TransformedEnv:
+def _residual_env(task: str, policy, kwargs: dict, transform: dict, privileged, seed: int | None, *,
+                  expert_chunk: int | None = None) -> TransformedEnv:
+    """``expert_chunk``: the length of the expert's labelled chunks (the demo episodes' env); ``None``: no expert."""
     from crl.envs import ManiSkillEnv
     from crl.experts import ExpertLabels
 
-    labels = [ExpertLabels(expert_chunk)] if expert_chunk else []
+    labels = [ExpertLabels(expert_chunk)] if expert_chunk is not None else []
     env = TransformedEnv(ManiSkillEnv(task, **kwargs),
                          Compose(InitTracker(), *labels, SimulatorState(privileged), FrozenBasePolicy(policy, **transform)))
     if seed is not None:

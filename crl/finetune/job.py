@@ -29,25 +29,30 @@ __all__ = ["finetune_config", "check_finetune_config", "finetune", "evaluate_fin
            "demo_cache_dir"]
 
 DEMO_CACHE = "residual_demos"  # under data.dir: the expert's rows through a residual env, one directory per setting
+DEMO_CACHE_VERSION = 1  # raise it whenever what a row holds changes (crl.finetune.env, run.transitions): older caches then miss
 
 
-def demo_cache_dir(root: Path, task: str, init: Path, ft: FinetuneConfig, *, replan_interval: int, env_kwargs: dict) -> Path:
+def demo_cache_dir(root: Path, task: str, init: Path, ft: FinetuneConfig, *, replan_interval: int | None, env_kwargs: dict,
+                   critic_state: list[str]) -> Path:
     """Where the expert's rows through the residual env of these settings are kept (:func:`~crl.finetune.run.collect_demos`):
-    ``root/residual_demos/<task>-<episodes>ep-<hash>``, the hash over all they depend on: the frozen policy's weights
-    (its features and base actions are in every row), the residual's bound, re-plan interval, reward, critic state,
-    returns (gamma, n-step), the episodes' seeds and the env's settings."""
+    ``root/residual_demos/<task>-<episodes>ep-<hash>``, the hash over all they depend on: every file of the frozen
+    policy's directory (weights, config, tokenizer: its features and base actions are in every row), the residual's
+    bound, re-plan interval, reward, the critic's state entries as resolved (``critic_state``), returns (gamma, n-step),
+    the episodes' seeds, the env's settings and :data:`DEMO_CACHE_VERSION`."""
     import hashlib
 
     from crl.finetune.run import DEMO_SEED_BASE, ROW_KEYS
 
-    weights = hashlib.sha256()
-    for file in sorted(Path(init).glob("*.safetensors")):
+    files = hashlib.sha256()
+    for file in sorted(f for f in Path(init).rglob("*") if f.is_file()):
+        files.update(str(file.relative_to(init)).encode() + b"\0")
         with open(file, "rb") as handle:
             for block in iter(lambda: handle.read(1 << 20), b""):
-                weights.update(block)
-    settings = {"task": task, "weights": weights.hexdigest(), "alpha": ft.alpha, "replan_interval": replan_interval, "reward": ft.reward,
-                "critic_state": ft.critic_state, "gamma": ft.gamma, "n_step": ft.n_step, "episodes": ft.demo_episodes,
-                "seeds": [DEMO_SEED_BASE, ft.seed], "env": env_kwargs, "rows": [str(k) for k in ROW_KEYS]}
+                files.update(block)
+    settings = {"version": DEMO_CACHE_VERSION, "task": task, "policy": files.hexdigest(), "alpha": ft.alpha,
+                "replan_interval": replan_interval, "reward": ft.reward, "critic_state": list(critic_state), "gamma": ft.gamma,
+                "n_step": ft.n_step, "episodes": ft.demo_episodes, "seeds": [DEMO_SEED_BASE, ft.seed], "env": env_kwargs,
+                "rows": [str(k) for k in ROW_KEYS]}
     digest = hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:10]
     return Path(root) / DEMO_CACHE / f"{task}-{ft.demo_episodes}ep-{digest}"
 
@@ -209,7 +214,7 @@ def finetune(cfg: DictConfig, run_dir: Path, started: float | None = None) -> di
     logger = make_logger(cfg.logger.backend, run_dir, exp_name=run_dir.name, project=cfg.logger.project)
     demo_factory = residual_env_factory(cfg.env.id, str(init), privileged=ft.critic_state, expert=True, **common) if ft.demo_episodes else None
     demo_cache = demo_cache_dir(Path(hydra.utils.to_absolute_path(cfg.data.dir)), cfg.env.id, init, ft, replan_interval=replan,
-                                env_kwargs=env_kwargs) if ft.demo_episodes and ft.demo_cache else None
+                                env_kwargs=env_kwargs, critic_state=[n for _, n in entries]) if ft.demo_episodes and ft.demo_cache else None
     trainer, collection, evaluation = residual_trainer(agent, ft, factory=factory, run_dir=run_dir, task=cfg.env.id, evaluate=validate,
                                                        logger=logger, demo_factory=demo_factory, demo_cache=demo_cache,
                                                        identity={"init": str(init), "reward": ft.reward, "n_step": ft.n_step,

@@ -39,7 +39,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
 from crl import keys
-from crl.finetune.agent import BASE_ACTION_KEY, OBSERVATION_KEY, PRIVILEGED_KEY, ResidualAgent, ResidualConfig, ResidualPolicy
+from crl.finetune.agent import BASE_ACTION_KEY, OBSERVATION_KEY, PRIVILEGED_KEY, ResidualAgent, ResidualConfig, ResidualPolicy, critic_values
 from crl.finetune.env import REWARDS
 from crl.training import Callback, Collection, TrainConfig, Trainer
 from crl.training.bc import Checkpoints
@@ -157,9 +157,6 @@ class FinetuneConfig:
                               replan_interval=replan_interval, privileged=privileged, base=base)
 
 
-DEMO_ROW_KEY = "demo_row"  # set on every sampled batch: True on the rows drawn from the demos
-
-
 class ResidualReplay:
     """Online rows (a TorchRL buffer, oldest evicted first) and demo rows (kept), a fixed ``demo_share``
     of every batch from the demos where there are any."""
@@ -183,7 +180,7 @@ class ResidualReplay:
         batch = torch.cat(parts) if len(parts) > 1 else parts[0]
         demo = torch.zeros(batch.shape[0], dtype=torch.bool)
         demo[batch.shape[0] - n_demo:] = True
-        return batch.set(DEMO_ROW_KEY, demo)  # which rows are the demos' (the losses ignore it; their statistics split by it)
+        return batch.set(keys.DEMO_ROW_KEY, demo)  # which rows are the demos' (the losses ignore it; their statistics split by it)
 
     def dumps(self, path: Path) -> None:
         """The rows held (not the whole pre-allocated storage) as memory-mapped tensors, and each writer's cursor."""
@@ -250,6 +247,8 @@ class ResidualLoss(torch.nn.Module):
     ``bc_weight * |tanh(loc) - a|^2``: the deterministic residual pulled towards the rows' own residual,
     the behaviour's (about the actor's own recent mean) on online rows and the expert's on demo rows. It
     keeps the actor where the critics have data, which their extrapolation alone does not.
+
+    With a fixed temperature (``learn_std`` false: ``SACLoss(fixed_alpha=True)``) ``loss_alpha`` is left out always.
     """
 
     def __init__(self, loss, *, actor_params=None, bc_weight: float = 0.0, q_weight: float = 2.5):
@@ -287,13 +286,8 @@ class ResidualLoss(torch.nn.Module):
         """The critics' value (their minimum) of the rows' own actions, averaged over the online rows (``q_online``)
         and over the demo rows (``q_demo``, where the batch has any): whether the critics tell the expert's success
         from the policy's rows, which a -1-per-step reward leaves them to learn."""
-        loss, rows = self.loss, batch.select(*self.loss.qvalue_network.in_keys).copy()
-        values = []
-        for params in loss.qvalue_network_params.unbind(0):
-            with params.to_module(loss.qvalue_network):
-                values.append(loss.qvalue_network(rows.copy()).get("state_action_value").squeeze(-1))
-        value = torch.stack(values).min(0).values
-        demo = batch.get(DEMO_ROW_KEY, None)
+        value = critic_values(self.loss, batch)
+        demo = batch.get(keys.DEMO_ROW_KEY, None)
         if demo is None:
             return {"q_online": float(value.mean())}
         return {"q_online": float(value[~demo].mean()) if (~demo).any() else float("nan"),
@@ -301,21 +295,24 @@ class ResidualLoss(torch.nn.Module):
 
 
 class TargetUpdate(Callback):
-    """After every update: the target critics' soft update, the end of the critic warm-up, and the
-    SAC entries (temperature, entropy, the critics' values of the last batch) in the next log row."""
+    """After every update: the target critics' soft update and the end of the critic warm-up; before the
+    weights of a logged update move, its batch's SAC entries (temperature, entropy, the residual's size, the
+    critics' values of the online and demo rows) into that update's log row."""
 
     def __init__(self, loss: ResidualLoss, tau: float, critic_warmup: int):
         self.loss, self.critic_warmup = loss, critic_warmup
         self.updater = SoftUpdate(loss.loss, tau=tau)
 
-    def after_update(self, trainer: Trainer) -> None:
-        self.updater.step()
-        self.loss.warming = trainer.step < self.critic_warmup
-        if trainer.logs_now:
+    def after_backward(self, trainer: Trainer, batch: TensorDictBase) -> None:
+        if (trainer.step + 1) % trainer.cfg.log_every == 0:  # the update being taken writes a row (Trainer.logs_now)
             trainer.row["entropy_coef"] = float(self.loss.loss.log_alpha.detach().exp())
             trainer.row.update(self.loss.stats)
             if self.loss.last_batch is not None:
                 trainer.row.update(self.loss.values(self.loss.last_batch))
+
+    def after_update(self, trainer: Trainer) -> None:
+        self.updater.step()
+        self.loss.warming = trainer.step < self.critic_warmup
 
     def on_resume(self, trainer: Trainer) -> None:
         self.loss.warming = trainer.step < self.critic_warmup
@@ -482,18 +479,22 @@ def collect_demos(factory, replay: ResidualReplay, cfg: FinetuneConfig, multiste
     1,000,000 up and the validation's 2,000,000 up); returns their success rate.
 
     ``cache``: a directory named by everything the rows depend on (:func:`crl.finetune.job.demo_cache_dir`): its
-    rows are loaded where it exists (``"cached": true`` in the summary), and written there, atomically, where not."""
+    rows are loaded where it exists (the summary's ``"cached"`` is then its path, else ``None``), and written there,
+    atomically, where not."""
     from tensordict import TensorDict
 
     from crl.io import staged_directory
 
     started = time.perf_counter()
-    if cache is not None and (Path(cache) / "rows").is_dir():
+    if cache is not None and Path(cache).is_dir():
+        if not (Path(cache) / "rows").is_dir() or not (Path(cache) / "summary.json").is_file():
+            raise FileNotFoundError(f"{cache} is a demo cache without rows/ and summary.json (written atomically, so not by crl): "
+                                    "remove it to collect the expert's episodes again")
         replay.demos.extend(TensorDict.load_memmap(Path(cache) / "rows").clone())
         summary = json.loads((Path(cache) / "summary.json").read_text())
         return {**summary, "rows": len(replay.demos), "cached": str(cache), "collect_wall_s": summary["wall_s"],
                 "wall_s": time.perf_counter() - started}
-    summary = _expert_episodes(factory, replay, cfg, multistep, started)
+    summary = {**_expert_episodes(factory, replay, cfg, multistep, started), "cached": None}
     if cache is not None:
         with staged_directory(cache) as staging:
             replay.demos.storage[: len(replay.demos)].memmap(staging / "rows")

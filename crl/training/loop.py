@@ -84,8 +84,6 @@ def checkpoint_fingerprint(last: Path) -> str:
 
 def _read_dcp(directory: Path) -> dict:
     """A DCP checkpoint directory as one state dict in this process (no process group): torch's own conversion."""
-    import tempfile
-
     from torch.distributed.checkpoint.format_utils import dcp_to_torch_save
 
     with tempfile.TemporaryDirectory(prefix="crl-dcp-") as tmp:
@@ -259,6 +257,8 @@ class Trainer:
         if state is None:
             return False
         self.updater.scheduler.load_state_dict(state["scheduler"])
+        # the loaded groups keep the kernel they were saved with (torch's load_state_dict): report that one
+        self.updater.fused = bool(self.optimizer.param_groups[0].get("fused"))
         self.step, self.history = state["step"], state["history"]
         torch.set_rng_state(state["rng"]["torch"])
         random.setstate(state["rng"]["python"])

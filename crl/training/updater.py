@@ -53,17 +53,25 @@ def parameter_groups(model: torch.nn.Module, *, lr: float, weight_decay: float, 
             for name, params in groups.items() if params]
 
 
+FUSED_DEVICES = ("cpu", "cuda")  # where crl trains (crl.distributed.resolve_device) and torch has the fused AdamW kernel
+
+
 def adamw(groups: list[dict], *, lr: float, weight_decay: float, fused: bool = True) -> tuple[torch.optim.AdamW, bool]:
     """AdamW over ``groups``, and whether it is the fused one. ``fused``: one kernel over every tensor where this
-    build of torch has it for these parameters (the CPU default's 89 tensors: 4.5 against 24-32 ms a step for the
-    per-tensor loop, 2026-12-25, benchmarks/results/train_step-PickCube.json's optimizer row); sharded (FSDP's
-    DTensor) parameters and a build without it take the loop, the latter with one warning."""
+    build of torch has it for these parameters (the CPU default's 89 tensors: 4.5 ms a step against 24-32 ms for the
+    per-tensor loop, measured beside a training run, commit 0665ffe; ``benchmarks/train_step.py --no-fused`` measures
+    both); sharded (FSDP's DTensor) parameters take the loop, and parameters the fused kernel refuses (a complex
+    dtype, another device) take it with one warning."""
     params = [p for group in groups for p in group["params"]]
-    if fused and not any(type(p).__name__ == "DTensor" for p in params):
-        try:
-            return torch.optim.AdamW(groups, lr=lr, weight_decay=weight_decay, fused=True), True
-        except (RuntimeError, TypeError, ValueError) as error:  # no fused kernel for these parameters here
-            warnings.warn(f"optim.fused=true: fused AdamW is not available here ({error}); using the per-tensor AdamW", stacklevel=2)
+    if fused and any(type(p).__name__ == "DTensor" for p in params):
+        fused = False
+    refused = [f"{p.dtype} on {p.device.type}" for p in params if not p.is_floating_point() or p.device.type not in FUSED_DEVICES]
+    if fused and refused:  # torch checks at the first step, not here: an error there would be mid-run
+        warnings.warn(f"optim.fused=true: fused AdamW takes floating-point parameters on {FUSED_DEVICES}, not {sorted(set(refused))}; "
+                      "using the per-tensor AdamW", stacklevel=2)
+        fused = False
+    if fused:
+        return torch.optim.AdamW(groups, lr=lr, weight_decay=weight_decay, fused=True), True
     return torch.optim.AdamW(groups, lr=lr, weight_decay=weight_decay), False
 
 

@@ -1,5 +1,6 @@
 """The update step's optimizer: fused AdamW where torch has it, the same updates as the per-tensor loop."""
 
+import pytest
 import torch
 
 from crl.training.updater import adamw, parameter_groups
@@ -22,3 +23,12 @@ def test_fused_adamw_takes_the_loops_steps():
             optimizer.step()
     for a, b in zip(models[0].parameters(), models[1].parameters()):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_parameters_the_fused_kernel_refuses_take_the_loop_with_a_warning():
+    groups = [{"params": [torch.nn.Parameter(torch.zeros(3, dtype=torch.complex64))]}]
+    with pytest.warns(UserWarning, match="complex64 on cpu.*per-tensor AdamW"):
+        optimizer, is_fused = adamw(groups, lr=1e-3, weight_decay=0.0)
+    assert not is_fused and not optimizer.defaults.get("fused")
+    groups[0]["params"][0].grad = torch.ones(3, dtype=torch.complex64)
+    optimizer.step()  # the fused kernel would refuse here, at the first step
