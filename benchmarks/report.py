@@ -31,6 +31,8 @@ ROWS = [
     ("StackCube", "+ residual SAC, 16,000 env steps, its first defaults (wall: fine-tuning only)", "finetune-StackCube-2026-12-25.json"),
     ("StackCube", "+ residual SAC, 16,000 env steps, the current defaults (TD3+BC anchor, fixed exploration, 40 expert episodes)",
      "finetune-StackCube-2026-12-25-anchor.json"),
+    ("StackCube", "+ residual SAC, 40,000 env steps, the current defaults (the temperature fixed with the scale)",
+     "finetune-StackCube-2026-12-25-fixed-temperature-40k.json"),
     ("PegInsertionSide", "BC 128 px + 4 DAgger rounds", "correct-PegInsertionSide-128px.json"),
     ("TwoRobotStackCube", "BC (800 demos; whole chunks, where the default re-plans every 4 steps)", "bc-TwoRobotStackCube-800demos.json"),
 ]

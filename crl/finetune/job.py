@@ -166,6 +166,7 @@ def plot_finetune(curve: list[dict], path: Path, *, baseline: float | None = Non
         ax.axhline(baseline, color="grey", linestyle="--", label="frozen BC policy")
     ax.set(xlabel="env steps", ylabel="success", ylim=(0, 1.02), title="residual fine-tuning")
     ax.legend(loc="lower right")
+    fig.tight_layout()  # the axis labels inside the saved figure
     return save_figure(fig, path)
 
 
