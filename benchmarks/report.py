@@ -33,6 +33,7 @@ ROWS = [
      "finetune-StackCube-2026-12-25-anchor.json"),
     ("StackCube", "+ residual SAC, 40,000 env steps, the current defaults (the temperature fixed with the scale)",
      "finetune-StackCube-2026-12-25-fixed-temperature-40k.json"),
+    ("StackCube", "+ chunk PPO on the L1 head (`finetune.algo=ppo`, std 0.05), 12,000 env steps", "finetune-StackCube-2026-12-25-ppo-head-12k.json"),
     ("PegInsertionSide", "BC 128 px + 4 DAgger rounds", "correct-PegInsertionSide-128px.json"),
     ("TwoRobotStackCube", "BC (800 demos; whole chunks, where the default re-plans every 4 steps)", "bc-TwoRobotStackCube-800demos.json"),
 ]
