@@ -30,13 +30,8 @@ sys.path.insert(0, str(ROOT))
 import torch  # noqa: E402
 
 from crl import keys  # noqa: E402
+from crl.finetune.agent import critic_values  # noqa: E402
 from crl.io import write_text_atomic  # noqa: E402
-
-
-def values(agent, rows) -> torch.Tensor:
-    from crl.finetune.agent import critic_values
-
-    return critic_values(agent.loss, rows)
 
 
 def with_action(rows, action: torch.Tensor):
@@ -47,15 +42,15 @@ def describe(agent, rows, *, perturb: float, generator: torch.Generator) -> dict
     action = rows.get(keys.ACTION_KEY)
     terminal = rows.get(("next", keys.TERMINATED_KEY)).reshape(-1)
     with torch.no_grad():
-        own = values(agent, rows)
-        zero = values(agent, with_action(rows, torch.zeros_like(action)))
+        own = critic_values(agent.loss, rows)
+        zero = critic_values(agent.loss, with_action(rows, torch.zeros_like(action)))
         noise = torch.randn(action.shape, generator=generator) * perturb
-        moved = values(agent, with_action(rows, (action + noise).clamp(-1, 1)))
+        moved = critic_values(agent.loss, with_action(rows, (action + noise).clamp(-1, 1)))
         params = agent.actor.module[0](rows.select(*agent.actor.module[0].in_keys).copy())
         mean = params.get("loc").tanh()
-        actor = values(agent, with_action(rows, mean))
+        actor = critic_values(agent.loss, with_action(rows, mean))
     grad_action = action.clone().requires_grad_(True)
-    values(agent, with_action(rows, grad_action)).sum().backward()
+    critic_values(agent.loss, with_action(rows, grad_action)).sum().backward()
     return {
         "rows": int(rows.shape[0]), "success_rows": int(terminal.sum()),
         "q": float(own.mean()), "q_success_rows": float(own[terminal].mean()) if terminal.any() else None,

@@ -486,12 +486,13 @@ def collect_demos(factory, replay: ResidualReplay, cfg: FinetuneConfig, multiste
     from crl.io import staged_directory
 
     started = time.perf_counter()
-    if cache is not None and Path(cache).is_dir():
-        if not (Path(cache) / "rows").is_dir() or not (Path(cache) / "summary.json").is_file():
+    cache = Path(cache) if cache is not None else None
+    if cache is not None and cache.is_dir():
+        if not (cache / "rows").is_dir() or not (cache / "summary.json").is_file():
             raise FileNotFoundError(f"{cache} is a demo cache without rows/ and summary.json (written atomically, so not by crl): "
                                     "remove it to collect the expert's episodes again")
-        replay.demos.extend(TensorDict.load_memmap(Path(cache) / "rows").clone())
-        summary = json.loads((Path(cache) / "summary.json").read_text())
+        replay.demos.extend(TensorDict.load_memmap(cache / "rows").clone())
+        summary = json.loads((cache / "summary.json").read_text())
         return {**summary, "rows": len(replay.demos), "cached": str(cache), "collect_wall_s": summary["wall_s"],
                 "wall_s": time.perf_counter() - started}
     summary = {**_expert_episodes(factory, replay, cfg, multistep, started), "cached": None}

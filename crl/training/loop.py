@@ -257,8 +257,6 @@ class Trainer:
         if state is None:
             return False
         self.updater.scheduler.load_state_dict(state["scheduler"])
-        # the loaded groups keep the kernel they were saved with (torch's load_state_dict): report that one
-        self.updater.fused = bool(self.optimizer.param_groups[0].get("fused"))
         self.step, self.history = state["step"], state["history"]
         torch.set_rng_state(state["rng"]["torch"])
         random.setstate(state["rng"]["python"])

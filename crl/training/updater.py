@@ -56,8 +56,8 @@ def parameter_groups(model: torch.nn.Module, *, lr: float, weight_decay: float, 
 FUSED_DEVICES = ("cpu", "cuda")  # where crl trains (crl.distributed.resolve_device) and torch has the fused AdamW kernel
 
 
-def adamw(groups: list[dict], *, lr: float, weight_decay: float, fused: bool = True) -> tuple[torch.optim.AdamW, bool]:
-    """AdamW over ``groups``, and whether it is the fused one. ``fused``: one kernel over every tensor where this
+def adamw(groups: list[dict], *, lr: float, weight_decay: float, fused: bool = True) -> torch.optim.AdamW:
+    """AdamW over ``groups`` (``optimizer.defaults["fused"]`` says which kernel). ``fused``: one kernel over every tensor where this
     build of torch has it for these parameters (the CPU default's 89 tensors: 4.5 ms a step against 24-32 ms for the
     per-tensor loop, measured beside a training run, commit 0665ffe; ``benchmarks/train_step.py --no-fused`` measures
     both); sharded (FSDP's DTensor) parameters take the loop, and parameters the fused kernel refuses (a complex
@@ -71,8 +71,8 @@ def adamw(groups: list[dict], *, lr: float, weight_decay: float, fused: bool = T
                       "using the per-tensor AdamW", stacklevel=2)
         fused = False
     if fused:
-        return torch.optim.AdamW(groups, lr=lr, weight_decay=weight_decay, fused=True), True
-    return torch.optim.AdamW(groups, lr=lr, weight_decay=weight_decay), False
+        return torch.optim.AdamW(groups, lr=lr, weight_decay=weight_decay, fused=True)
+    return torch.optim.AdamW(groups, lr=lr, weight_decay=weight_decay)
 
 
 class Updater:
@@ -94,13 +94,19 @@ class Updater:
     def __init__(self, model: torch.nn.Module, cfg: TrainConfig):
         self.model, self.cfg = model, cfg
         groups = parameter_groups(model, lr=cfg.lr, weight_decay=cfg.weight_decay, backbone_lr=cfg.backbone_lr)
-        self.optimizer, self.fused = adamw(groups, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=cfg.fused)
+        self.optimizer = adamw(groups, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=cfg.fused)
         self.scheduler = paper_schedule(self.optimizer, cfg)
         self.ema = None
         if cfg.ema_decay:
             from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
             self.ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay), use_buffers=True)
+
+    @property
+    def fused(self) -> bool:
+        """Whether the optimizer steps with the fused kernel: as built, or as a resumed state's groups were saved
+        (torch's ``load_state_dict`` keeps the saved groups' setting)."""
+        return bool(self.optimizer.param_groups[0].get("fused"))
 
     @property
     def lr(self) -> float:

@@ -12,8 +12,8 @@ def test_fused_adamw_takes_the_loops_steps():
     models[1].load_state_dict(models[0].state_dict())
     optimizers = []
     for model, fused in zip(models, (True, False)):
-        optimizer, is_fused = adamw(parameter_groups(model, lr=1e-2, weight_decay=0.01), lr=1e-2, weight_decay=0.01, fused=fused)
-        assert is_fused is fused and bool(optimizer.defaults.get("fused")) is fused
+        optimizer = adamw(parameter_groups(model, lr=1e-2, weight_decay=0.01), lr=1e-2, weight_decay=0.01, fused=fused)
+        assert bool(optimizer.param_groups[0].get("fused")) is fused and bool(optimizer.defaults.get("fused")) is fused
         optimizers.append(optimizer)
     x, y = torch.randn(64, 16), torch.randn(64, 4)
     for _ in range(20):
@@ -28,7 +28,7 @@ def test_fused_adamw_takes_the_loops_steps():
 def test_parameters_the_fused_kernel_refuses_take_the_loop_with_a_warning():
     groups = [{"params": [torch.nn.Parameter(torch.zeros(3, dtype=torch.complex64))]}]
     with pytest.warns(UserWarning, match="complex64 on cpu.*per-tensor AdamW"):
-        optimizer, is_fused = adamw(groups, lr=1e-3, weight_decay=0.0)
-    assert not is_fused and not optimizer.defaults.get("fused")
+        optimizer = adamw(groups, lr=1e-3, weight_decay=0.0)
+    assert not optimizer.param_groups[0].get("fused") and not optimizer.defaults.get("fused")
     groups[0]["params"][0].grad = torch.ones(3, dtype=torch.complex64)
     optimizer.step()  # the fused kernel would refuse here, at the first step
